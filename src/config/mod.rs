@@ -1,0 +1,329 @@
+//! Typed run configuration: one section per pipeline stage, three presets, and `--set` overrides.
+//!
+//! A run is fully described by its [`Config`]: the CLI resolves a preset, applies `key=value`
+//! overrides (`--set env.grid=6`), and validates the result. The sweep framework uses the same
+//! [`Config::set`] path for its axes, so a key means the same thing on the command line and in a
+//! sweep file. Stages read only their own section; the section is also what their job hash covers.
+
+mod presets;
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+pub use presets::Preset;
+
+use crate::env::tasks::TaskSet;
+
+/// Everything a run needs, one section per stage (DESIGN.md, "Stages").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// The environment's rules (PAPER.md §1.1).
+    pub env: EnvConfig,
+    /// Expert demonstrations D and D* (PAPER.md §2).
+    pub data: DataConfig,
+}
+
+/// How an observation is laid out for the model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ObsEncoding {
+    /// The paper's G²(W+O+1) one-hot: per cell one channel per colour, per wall, and the agent bit.
+    Paper,
+    /// The same map shifted so the agent sits at the centre of a (2G−1)² window; the agent channel
+    /// is replaced by an "outside the grid" channel. Not the paper's: small models learn it faster.
+    Egocentric,
+}
+
+/// Gridworld-pinpad rules (App. A.1.2).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvConfig {
+    /// G: the grid is G×G.
+    pub grid: usize,
+    /// O: number of uniquely coloured cells.
+    pub colours: usize,
+    /// W: number of wall cells.
+    pub walls: usize,
+    /// T: episodes are truncated after this many steps.
+    pub max_steps: usize,
+    /// Observation encoding handed to models.
+    pub obs: ObsEncoding,
+}
+
+/// Expert datasets D (ε-noisy) and D* (ε = 0).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Which tasks the expert demonstrates: "pretrain" (Table A1), "post", or colour sequences
+    /// such as "0-1-2-3,4-5-6-7".
+    pub tasks: String,
+    /// Episodes per task in D.
+    pub episodes_per_task: usize,
+    /// Episodes per task in D*.
+    pub star_episodes_per_task: usize,
+    /// ε of D: probability that the expert's action is replaced by a random non-terminating one.
+    pub epsilon: f64,
+    /// Seed of all draws (layouts, tie-breaking, ε-actions).
+    pub seed: u64,
+    /// How many episodes per dataset also get a JSON trace channel for Foxglove.
+    pub trace_episodes: usize,
+}
+
+/// A bad configuration key or value; every variant names the key.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ConfigError {
+    #[error("unknown config key `{key}`{}", hint(.known))]
+    UnknownKey { key: String, known: Vec<String> },
+    #[error("config key `{key}` expects {expected}, got {got} (`{value}`)")]
+    WrongType {
+        key: String,
+        expected: &'static str,
+        got: &'static str,
+        value: String,
+    },
+    #[error("config key `{key}`: {message}")]
+    Invalid { key: String, message: String },
+    #[error("override `{0}` is not of the form key=value (e.g. --set env.grid=6)")]
+    Syntax(String),
+}
+
+fn hint(known: &[String]) -> String {
+    if known.is_empty() {
+        String::new()
+    } else {
+        format!("; keys here are: {}", known.join(", "))
+    }
+}
+
+impl Config {
+    /// The configuration of a built-in preset.
+    pub fn preset(preset: Preset) -> Config {
+        presets::config(preset)
+    }
+
+    /// A preset with `key=value` overrides applied in order, validated.
+    pub fn resolve(preset: Preset, overrides: &[String]) -> Result<Config, ConfigError> {
+        let mut config = Config::preset(preset);
+        for spec in overrides {
+            let (key, value) = spec
+                .split_once('=')
+                .ok_or_else(|| ConfigError::Syntax(spec.clone()))?;
+            config.set(key.trim(), value.trim())?;
+        }
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Sets one dotted key from its command-line text. The text is read as a TOML value
+    /// (`6`, `0.5`, `true`, `"paper"`); bare words that are not TOML are taken as strings.
+    pub fn set(&mut self, key: &str, text: &str) -> Result<(), ConfigError> {
+        self.set_value(key, parse_value(text))
+    }
+
+    /// Sets one dotted key to a TOML value, checking that the key exists and the type fits.
+    /// Ranges are checked by [`Config::validate`], once all overrides are in.
+    pub fn set_value(&mut self, key: &str, value: toml::Value) -> Result<(), ConfigError> {
+        let mut root = toml::Value::try_from(&*self).expect("a Config always serialises");
+        let slot = lookup_mut(&mut root, key)?;
+        *slot = coerce(key, slot, value)?;
+        *self = root
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Invalid {
+                key: key.to_string(),
+                message: e.message().to_string(),
+            })?;
+        Ok(())
+    }
+
+    /// The value at a dotted key (a section or a leaf), as TOML.
+    pub fn get(&self, key: &str) -> Result<toml::Value, ConfigError> {
+        let mut root = toml::Value::try_from(self).expect("a Config always serialises");
+        Ok(lookup_mut(&mut root, key)?.clone())
+    }
+
+    /// Every leaf key of the configuration, dotted, in declaration order.
+    pub fn keys(&self) -> Vec<String> {
+        let root = toml::Value::try_from(self).expect("a Config always serialises");
+        let mut out = Vec::new();
+        collect_keys(&root, "", &mut out);
+        out
+    }
+
+    /// The whole configuration as TOML text.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a Config always serialises")
+    }
+
+    /// Checks ranges and cross-field constraints; the error names the offending key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let e = &self.env;
+        let invalid = |key: &str, message: String| ConfigError::Invalid {
+            key: key.to_string(),
+            message,
+        };
+        if !(2..=32).contains(&e.grid) {
+            return Err(invalid(
+                "env.grid",
+                format!("must be in 2..=32, got {}", e.grid),
+            ));
+        }
+        if !(1..=64).contains(&e.colours) {
+            return Err(invalid(
+                "env.colours",
+                format!("must be in 1..=64, got {}", e.colours),
+            ));
+        }
+        let cells = e.grid * e.grid;
+        if e.colours + e.walls + 1 > cells {
+            return Err(invalid(
+                "env.walls",
+                format!(
+                    "{} colours + {} walls + the agent do not fit on a {}×{} grid",
+                    e.colours, e.walls, e.grid, e.grid
+                ),
+            ));
+        }
+        if e.walls > 64 {
+            return Err(invalid(
+                "env.walls",
+                format!("must be ≤ 64, got {}", e.walls),
+            ));
+        }
+        if !(1..=10_000).contains(&e.max_steps) {
+            return Err(invalid(
+                "env.max_steps",
+                format!("must be in 1..=10000, got {}", e.max_steps),
+            ));
+        }
+        let d = &self.data;
+        TaskSet::parse(&d.tasks, e.colours).map_err(|m| invalid("data.tasks", m))?;
+        if !(0.0..1.0).contains(&d.epsilon) {
+            return Err(invalid(
+                "data.epsilon",
+                format!("must be in [0, 1), got {}", d.epsilon),
+            ));
+        }
+        if d.episodes_per_task == 0 {
+            return Err(invalid("data.episodes_per_task", "must be ≥ 1".into()));
+        }
+        if d.star_episodes_per_task == 0 {
+            return Err(invalid("data.star_episodes_per_task", "must be ≥ 1".into()));
+        }
+        Ok(())
+    }
+}
+
+impl fmt::Display for Config {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.to_toml())
+    }
+}
+
+/// Reads command-line text as a TOML value, falling back to a plain string.
+fn parse_value(text: &str) -> toml::Value {
+    #[derive(Deserialize)]
+    struct Probe {
+        v: toml::Value,
+    }
+    match toml::from_str::<Probe>(&format!("v = {text}")) {
+        Ok(p) => p.v,
+        Err(_) => toml::Value::String(text.to_string()),
+    }
+}
+
+fn lookup_mut<'a>(
+    root: &'a mut toml::Value,
+    key: &str,
+) -> Result<&'a mut toml::Value, ConfigError> {
+    let mut node = root;
+    let mut path = String::new();
+    for part in key.split('.') {
+        let table = match node {
+            toml::Value::Table(t) => t,
+            _ => {
+                return Err(ConfigError::UnknownKey {
+                    key: key.to_string(),
+                    known: vec![],
+                });
+            }
+        };
+        if !table.contains_key(part) {
+            let prefix = if path.is_empty() {
+                String::new()
+            } else {
+                format!("{path}.")
+            };
+            return Err(ConfigError::UnknownKey {
+                key: key.to_string(),
+                known: table.keys().map(|k| format!("{prefix}{k}")).collect(),
+            });
+        }
+        if !path.is_empty() {
+            path.push('.');
+        }
+        path.push_str(part);
+        node = table.get_mut(part).expect("checked above");
+    }
+    Ok(node)
+}
+
+fn type_name(v: &toml::Value) -> &'static str {
+    match v {
+        toml::Value::String(_) => "a string",
+        toml::Value::Integer(_) => "an integer",
+        toml::Value::Float(_) => "a number",
+        toml::Value::Boolean(_) => "a boolean",
+        toml::Value::Datetime(_) => "a date",
+        toml::Value::Array(_) => "an array",
+        toml::Value::Table(_) => "a table",
+    }
+}
+
+/// Accepts `new` for the slot currently holding `old` if the types agree (an integer may stand
+/// for a number; a whole number may stand for an integer).
+fn coerce(key: &str, old: &toml::Value, new: toml::Value) -> Result<toml::Value, ConfigError> {
+    use toml::Value as V;
+    let wrong = |new: &V| ConfigError::WrongType {
+        key: key.to_string(),
+        expected: type_name(old),
+        got: type_name(new),
+        value: new.to_string(),
+    };
+    match (old, new) {
+        (V::Table(_), new) => Err(ConfigError::Invalid {
+            key: key.to_string(),
+            message: format!("is a section, not a value (cannot set it to `{new}`)"),
+        }),
+        (V::Float(_), V::Integer(i)) => Ok(V::Float(i as f64)),
+        (V::Integer(_), V::Float(f)) if f.fract() == 0.0 && f.abs() < 9e15 => {
+            Ok(V::Integer(f as i64))
+        }
+        (V::Integer(_), V::Integer(i)) if i < 0 => Err(ConfigError::Invalid {
+            key: key.to_string(),
+            message: format!("must not be negative, got {i}"),
+        }),
+        (old, new) if std::mem::discriminant(old) == std::mem::discriminant(&new) => Ok(new),
+        // A bare word given for a number: report the type clash, not a parse failure.
+        (_, new) => Err(wrong(&new)),
+    }
+}
+
+fn collect_keys(v: &toml::Value, prefix: &str, out: &mut Vec<String>) {
+    if let toml::Value::Table(t) = v {
+        for (k, child) in t {
+            let key = if prefix.is_empty() {
+                k.clone()
+            } else {
+                format!("{prefix}.{k}")
+            };
+            if child.is_table() {
+                collect_keys(child, &key, out);
+            } else {
+                out.push(key);
+            }
+        }
+    } else {
+        out.push(prefix.to_string());
+    }
+}

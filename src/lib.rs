@@ -1,0 +1,10 @@
+//! tempo: an experiment-sweep and ablation framework reproducing "Emergent temporal abstractions
+//! in autoregressive models enable hierarchical reinforcement learning" (arXiv:2512.20605).
+//!
+//! Data flow (DESIGN.md): a [`config::Config`] drives the stages
+//! data → base → {probe, control} → meta | compile → rl. The modules follow that order:
+//! [`env`] and [`expert`] make demonstrations, [`data`] stores them as MCAP.
+
+pub mod cli;
+pub mod config;
+pub mod env;
