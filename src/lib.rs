@@ -5,6 +5,11 @@
 //! data → base → {probe, control} → meta | compile → rl. The modules follow that order:
 //! [`env`] and [`expert`] make demonstrations, [`data`] stores them as MCAP.
 
+pub mod bench;
 pub mod cli;
 pub mod config;
+pub mod data;
 pub mod env;
+pub mod expert;
+pub mod progress;
+pub mod seed;

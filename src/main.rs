@@ -1,7 +1,8 @@
 //! The `tempo` command line: parses arguments and calls the library.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use std::path::PathBuf;
 use tempo::cli::ConfigArgs;
 
 /// Reproduce and extend "Emergent temporal abstractions in autoregressive models enable
@@ -15,9 +16,47 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Generate the expert datasets D and D* as MCAP files.
+    Data {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Folder to write D.mcap, Dstar.mcap, config.toml and summary.json into
+        /// [default: data/PRESET].
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Summarise a dataset file written by `tempo data`.
+    Inspect {
+        /// A D.mcap or Dstar.mcap file.
+        file: PathBuf,
+    },
+    /// Look at the environment.
+    #[command(subcommand)]
+    Env(EnvCmd),
     /// Show the resolved configuration or list its keys.
     #[command(subcommand)]
     Config(ConfigCmd),
+    /// Measure throughput (prints numbers; nothing is asserted).
+    #[command(subcommand)]
+    Bench(BenchCmd),
+}
+
+#[derive(Subcommand)]
+enum EnvCmd {
+    /// Print one episode of the expert as a text grid, step by step.
+    Show {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Task as colours, e.g. 0-1-2-3-4-5-6-7-0-1-2-3 [default: the first of data.tasks].
+        #[arg(long)]
+        task: Option<String>,
+        /// Seed of the layout and of the expert's choices.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Expert noise ε [default: 0, the D* expert].
+        #[arg(long, default_value_t = 0.0)]
+        epsilon: f64,
+    },
 }
 
 #[derive(Subcommand)]
@@ -28,9 +67,72 @@ enum ConfigCmd {
     Keys(ConfigArgs),
 }
 
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Batched env steps per second on one core, and dataset generation time.
+    Env {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Episodes stepped together.
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+        /// Batched steps to time.
+        #[arg(long, default_value_t = 2000)]
+        steps: usize,
+    },
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Data { config, out } => {
+            let resolved = config.resolve()?;
+            let dir = out.unwrap_or_else(|| PathBuf::from("data").join(config.preset.to_string()));
+            let summary = tempo::data::run_stage(&resolved, &dir)?;
+            std::fs::write(dir.join("config.toml"), resolved.to_toml())?;
+            std::fs::write(
+                dir.join("summary.json"),
+                serde_json::to_string_pretty(&summary)?,
+            )?;
+            println!("wrote {}", dir.display());
+            println!("{}\n{}", summary.d, summary.d_star);
+        }
+        Command::Inspect { file } => {
+            let d = tempo::data::read_mcap(&file)?;
+            println!(
+                "{}",
+                tempo::data::generate::DatasetSummary::of(&d, 0.0, std::fs::metadata(&file)?.len())
+            );
+        }
+        Command::Env(EnvCmd::Show {
+            config,
+            task,
+            seed,
+            epsilon,
+        }) => {
+            let resolved = config.resolve()?;
+            let task = match task {
+                Some(text) => tempo::env::tasks::TaskSet::parse(&text, resolved.env.colours)
+                    .map_err(anyhow::Error::msg)
+                    .context("--task")?
+                    .tasks
+                    .remove(0),
+                None => {
+                    tempo::env::tasks::TaskSet::parse(&resolved.data.tasks, resolved.env.colours)
+                        .map_err(anyhow::Error::msg)?
+                        .tasks
+                        .remove(0)
+                }
+            };
+            anyhow::ensure!(
+                (0.0..1.0).contains(&epsilon),
+                "--epsilon must be in [0, 1), got {epsilon}"
+            );
+            print!(
+                "{}",
+                tempo::env::render::episode_text(&resolved.env, task, seed, epsilon)?
+            );
+        }
         Command::Config(ConfigCmd::Show(args)) => print!("{}", args.resolve()?),
         Command::Config(ConfigCmd::Keys(args)) => {
             let config = args.resolve()?;
@@ -38,6 +140,11 @@ fn main() -> Result<()> {
                 println!("{key} = {}", config.get(&key)?);
             }
         }
+        Command::Bench(BenchCmd::Env {
+            config,
+            batch,
+            steps,
+        }) => tempo::bench::env::run(&config.resolve()?, batch, steps)?,
     }
     Ok(())
 }

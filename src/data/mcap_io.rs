@@ -1,0 +1,267 @@
+//! Datasets as MCAP files: compact trajectories, labels on their own channel, generating
+//! settings as metadata, and a JSON trace channel that Foxglove plots.
+//!
+//! Channels: `/episodes` (one message per episode; see the codec for the layout), `/labels`
+//! (ground-truth subgoals and switch flags, evaluation only), `/trace` (JSON, one message per step
+//! of the first few episodes). Each episode is one message, so episode boundaries are explicit;
+//! its log time is the episode's start on a 10 Hz clock, so episodes follow each other on a
+//! timeline. A metadata record `tempo.dataset` holds the config, seed, ε, tasks and episode count.
+
+use super::codec::{self, EPISODE_ENCODING, LABEL_ENCODING};
+use super::{Dataset, DatasetMeta, FORMAT_VERSION, Kind, Trajectory};
+use crate::config::EnvConfig;
+use crate::env::grid_pinpad::LayoutStats;
+use crate::env::tasks::{self, parse_task};
+use anyhow::{Context, Result, anyhow, bail, ensure};
+use mcap::records::{MessageHeader, Metadata, Record};
+use std::collections::BTreeMap;
+use std::io::BufWriter;
+use std::path::Path;
+
+const METADATA_NAME: &str = "tempo.dataset";
+const STEP_NS: u64 = 100_000_000;
+const TRACE_SCHEMA: &str = r#"{"title":"tempo.TraceStep","type":"object","properties":{
+"episode":{"type":"integer"},"t":{"type":"integer"},"task":{"type":"string"},
+"row":{"type":"integer"},"col":{"type":"integer"},"action":{"type":"integer"},
+"subgoal":{"type":"integer"},"switch":{"type":"boolean"}}}"#;
+
+/// Writes `dataset` to `path` (never overwriting an existing file), with per-step JSON traces of
+/// its first `trace_episodes` episodes. The file appears only once complete.
+pub fn write_mcap(path: &Path, dataset: &Dataset, trace_episodes: usize) -> Result<()> {
+    ensure!(
+        !path.exists(),
+        "{} already exists: refusing to overwrite it",
+        path.display()
+    );
+    let partial = path.with_extension("mcap.partial");
+    let file = std::fs::File::create(&partial)
+        .with_context(|| format!("cannot create {}", partial.display()))?;
+    write_to(BufWriter::new(file), dataset, trace_episodes)
+        .with_context(|| format!("writing {}", partial.display()))?;
+    std::fs::rename(&partial, path)
+        .with_context(|| format!("cannot move {} into place", partial.display()))?;
+    Ok(())
+}
+
+fn write_to<W: std::io::Write + std::io::Seek>(w: W, d: &Dataset, trace: usize) -> Result<()> {
+    let mut out = mcap::WriteOptions::new()
+        .library(concat!("tempo ", env!("CARGO_PKG_VERSION")))
+        .create(w)?;
+    out.write_metadata(&Metadata {
+        name: METADATA_NAME.into(),
+        metadata: metadata_of(d),
+    })?;
+    let no_meta = BTreeMap::new();
+    let layout = |s: &str| BTreeMap::from([("layout".to_string(), s.to_string())]);
+    let episodes = out.add_channel(0, "/episodes", EPISODE_ENCODING, &layout(
+        "u32 index, u16 task, u8 outcome (0 success, 1 wrong colour, 2 truncated), u16 L, \
+         u16 n_cells, n_cells x u8 cell codes (0 empty, 1+c colour c, 1+O+w wall w), \
+         (L+1) x u16 agent cell (row-major), L x u8 action (0 up, 1 right, 2 down, 3 left); little-endian",
+    ))?;
+    let labels = out.add_channel(
+        0,
+        "/labels",
+        LABEL_ENCODING,
+        &layout("u32 index, u16 L, L x u8 subgoal label, L x u8 switch flag; little-endian"),
+    )?;
+    let schema = out.add_schema("tempo.TraceStep", "jsonschema", TRACE_SCHEMA.as_bytes())?;
+    let traces = out.add_channel(schema, "/trace", "json", &no_meta)?;
+    let g = d.meta.env.grid as u16;
+    let episode_span = (d.meta.env.max_steps as u64 + 1) * STEP_NS;
+    let mut sequence = 0u32;
+    let mut header = |channel_id: u16, log_time: u64| {
+        sequence += 1;
+        MessageHeader {
+            channel_id,
+            sequence,
+            log_time,
+            publish_time: log_time,
+        }
+    };
+    for (i, t) in d.trajectories.iter().enumerate() {
+        let start = i as u64 * episode_span;
+        out.write_to_known_channel(
+            &header(episodes, start),
+            &codec::encode_episode(i as u32, t),
+        )?;
+        out.write_to_known_channel(&header(labels, start), &codec::encode_labels(i as u32, t))?;
+        if i < trace {
+            let task = tasks::format_task(&d.meta.tasks[t.task as usize]);
+            for (step, &pos) in t.positions.iter().enumerate() {
+                let json = serde_json::json!({
+                    "episode": i, "t": step, "task": task,
+                    "row": pos / g, "col": pos % g,
+                    "action": t.actions.get(step), "subgoal": t.subgoals.get(step),
+                    "switch": t.switches.get(step),
+                });
+                let time = start + step as u64 * STEP_NS;
+                out.write_to_known_channel(&header(traces, time), json.to_string().as_bytes())?;
+            }
+        }
+    }
+    out.finish()?;
+    Ok(())
+}
+
+fn metadata_of(d: &Dataset) -> BTreeMap<String, String> {
+    let m = &d.meta;
+    let tasks: Vec<String> = m.tasks.iter().map(|t| tasks::format_task(t)).collect();
+    BTreeMap::from([
+        ("format_version".into(), FORMAT_VERSION.to_string()),
+        ("kind".into(), m.kind.label().into()),
+        // `{:?}` prints the shortest text that parses back to the same f64.
+        ("epsilon".into(), format!("{:?}", m.epsilon)),
+        ("seed".into(), m.seed.to_string()),
+        (
+            "env".into(),
+            toml::to_string(&m.env).expect("EnvConfig serialises"),
+        ),
+        ("tasks".into(), tasks.join(",")),
+        ("episodes".into(), d.trajectories.len().to_string()),
+        ("layouts_accepted".into(), m.layouts.accepted.to_string()),
+        ("layouts_blocked".into(), m.layouts.blocked.to_string()),
+        ("layouts_too_long".into(), m.layouts.too_long.to_string()),
+        ("config".into(), m.config_toml.clone()),
+    ])
+}
+
+/// Reads a dataset written by [`write_mcap`]. A truncated or corrupt file is an error naming
+/// the file and what is wrong, never a panic.
+pub fn read_mcap(path: &Path) -> Result<Dataset> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    read_bytes(&bytes).with_context(|| format!("{} is not a valid tempo dataset", path.display()))
+}
+
+fn read_bytes(bytes: &[u8]) -> Result<Dataset> {
+    let records = mcap::read::ChunkFlattener::new_with_options(
+        bytes,
+        mcap::read::Options::ValidateChunkCrcs.into(),
+    )?;
+    let mut topics = BTreeMap::new();
+    let mut meta = None;
+    let mut episodes: Vec<Option<Trajectory>> = Vec::new();
+    let mut labels: Vec<Option<(Vec<u8>, Vec<bool>)>> = Vec::new();
+    let mut saw_footer = false;
+    for record in records {
+        match record.context("the MCAP record stream is damaged (truncated or corrupt file?)")? {
+            Record::Metadata(m) if m.name == METADATA_NAME => {
+                let parsed = parse_metadata(&m.metadata).context("bad `tempo.dataset` metadata")?;
+                episodes = vec![None; parsed.1];
+                labels = vec![None; parsed.1];
+                meta = Some(parsed.0);
+            }
+            Record::Channel(c) => {
+                topics.insert(c.id, c.topic);
+            }
+            Record::Message { header, data } => {
+                let topic = topics
+                    .get(&header.channel_id)
+                    .ok_or_else(|| anyhow!("message on unknown channel {}", header.channel_id))?;
+                ensure!(
+                    meta.is_some(),
+                    "messages before the `tempo.dataset` metadata"
+                );
+                match topic.as_str() {
+                    "/episodes" => {
+                        let (i, t) = codec::decode_episode(&data)
+                            .map_err(|e| anyhow!("episode message {}: {e}", header.sequence))?;
+                        *slot(&mut episodes, i)? = Some(t);
+                    }
+                    "/labels" => {
+                        let (i, s, w) = codec::decode_labels(&data)
+                            .map_err(|e| anyhow!("label message {}: {e}", header.sequence))?;
+                        *slot(&mut labels, i)? = Some((s, w));
+                    }
+                    _ => {}
+                }
+            }
+            Record::Footer(_) => saw_footer = true,
+            _ => {}
+        }
+    }
+    ensure!(saw_footer, "the file has no footer: it was truncated");
+    let meta = meta.ok_or_else(|| anyhow!("no `{METADATA_NAME}` metadata record"))?;
+    let mut trajectories = Vec::with_capacity(episodes.len());
+    for (i, (e, l)) in episodes.into_iter().zip(labels).enumerate() {
+        let mut t = e.ok_or_else(|| anyhow!("episode {i} is missing"))?;
+        let (subgoals, switches) = l.ok_or_else(|| anyhow!("labels of episode {i} are missing"))?;
+        t.subgoals = subgoals;
+        t.switches = switches;
+        check(&meta, &t).map_err(|e| anyhow!("episode {i}: {e}"))?;
+        trajectories.push(t);
+    }
+    Ok(Dataset { meta, trajectories })
+}
+
+fn slot<T>(v: &mut [Option<T>], index: u32) -> Result<&mut Option<T>> {
+    let n = v.len();
+    let s = v.get_mut(index as usize).ok_or_else(|| {
+        anyhow!("episode index {index} beyond the {n} episodes the metadata lists")
+    })?;
+    ensure!(s.is_none(), "episode {index} appears twice");
+    Ok(s)
+}
+
+/// Checks that a decoded trajectory fits the dataset's grid and tasks.
+fn check(meta: &DatasetMeta, t: &Trajectory) -> Result<(), String> {
+    let cells = meta.env.grid * meta.env.grid;
+    let codes = 1 + meta.env.colours + meta.env.walls;
+    if t.task as usize >= meta.tasks.len() {
+        return Err(format!(
+            "task index {} of {} tasks",
+            t.task,
+            meta.tasks.len()
+        ));
+    }
+    if t.cells.len() != cells || t.cells.iter().any(|&c| c as usize >= codes) {
+        return Err("cell codes do not fit the grid".into());
+    }
+    if t.positions.iter().any(|&p| p as usize >= cells) || t.actions.iter().any(|&a| a >= 4) {
+        return Err("agent cell or action out of range".into());
+    }
+    if t.subgoals.len() != t.len() || t.switches.len() != t.len() {
+        return Err(format!(
+            "{} actions but {} labels",
+            t.len(),
+            t.subgoals.len()
+        ));
+    }
+    Ok(())
+}
+
+fn parse_metadata(m: &BTreeMap<String, String>) -> Result<(DatasetMeta, usize)> {
+    let get = |k: &str| m.get(k).ok_or_else(|| anyhow!("key `{k}` is missing"));
+    let num = |k: &str| -> Result<u64> {
+        get(k)?
+            .parse()
+            .map_err(|_| anyhow!("key `{k}` is not a number"))
+    };
+    let version = num("format_version")?;
+    if version != FORMAT_VERSION as u64 {
+        bail!("format version {version}, this tempo reads version {FORMAT_VERSION}");
+    }
+    let kind = get("kind")?;
+    let kind = Kind::from_label(kind).ok_or_else(|| anyhow!("unknown dataset kind `{kind}`"))?;
+    let env: EnvConfig = toml::from_str(get("env")?).context("key `env`")?;
+    let tasks = get("tasks")?
+        .split(',')
+        .map(parse_task)
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| anyhow!("key `tasks`: {e}"))?;
+    let meta = DatasetMeta {
+        kind,
+        epsilon: get("epsilon")?
+            .parse()
+            .map_err(|_| anyhow!("key `epsilon` is not a number"))?,
+        seed: num("seed")?,
+        env,
+        tasks,
+        config_toml: get("config")?.clone(),
+        layouts: LayoutStats {
+            accepted: num("layouts_accepted")?,
+            blocked: num("layouts_blocked")?,
+            too_long: num("layouts_too_long")?,
+        },
+    };
+    Ok((meta, num("episodes")? as usize))
+}

@@ -1,0 +1,477 @@
+//! Gridworld-pinpad (PAPER.md §1.1, App. A.1): visit coloured cells in the task's order.
+//!
+//! Rules, exactly as the paper states them: a G×G grid holds O uniquely coloured cells and W walls;
+//! the agent moves in 4 directions, and moving into a wall or off the grid is a no-op. A colour is
+//! *visited* when the agent enters its cell from a different cell. Visiting the next colour of the
+//! task advances it; visiting any other colour ends the episode; completing the task ends it with
+//! reward 1; otherwise the reward is 0, and the episode is truncated after T steps. Layouts
+//! (colours, walls, agent) are resampled every episode without overlap, and a layout in which the
+//! task cannot be completed within T steps is rejected and resampled (and counted).
+
+use super::{BatchEnv, StepInfo};
+use crate::config::EnvConfig;
+use crate::env::tasks::{self, Task};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
+
+/// The four moves; index = action id.
+pub const ACTIONS: usize = 4;
+/// Row/column offsets of actions 0 = up, 1 = right, 2 = down, 3 = left.
+const DELTAS: [(i32, i32); ACTIONS] = [(-1, 0), (0, 1), (1, 0), (0, -1)];
+/// Arrows for text rendering, by action id.
+pub const ARROWS: [char; ACTIONS] = ['↑', '→', '↓', '←'];
+
+/// Attempts at drawing a solvable layout before giving up with an error.
+const MAX_LAYOUT_ATTEMPTS: u32 = 100_000;
+/// Distance of an unreachable cell.
+pub const UNREACHABLE: u16 = u16::MAX;
+
+/// What occupies one cell, in the compact code stored in datasets:
+/// 0 = empty, 1 + c = colour c, 1 + O + w = wall w.
+pub type CellCode = u8;
+
+/// The static part of an episode: what is in each cell (row-major) and where the agent starts.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Layout {
+    /// G² cell codes, row-major.
+    pub cells: Vec<CellCode>,
+    /// The cell index of each colour.
+    pub colour_cells: Vec<u16>,
+    /// The agent's starting cell.
+    pub start: u16,
+}
+
+/// Why layouts were rejected at reset.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct LayoutStats {
+    /// Layouts handed out.
+    pub accepted: u64,
+    /// Rejected: walls or other colours block the path to some next colour.
+    pub blocked: u64,
+    /// Rejected: every leg is reachable but the shortest completion is longer than T.
+    pub too_long: u64,
+}
+
+impl LayoutStats {
+    /// Adds another counter's totals into this one.
+    pub fn merge(&mut self, other: &LayoutStats) {
+        self.accepted += other.accepted;
+        self.blocked += other.blocked;
+        self.too_long += other.too_long;
+    }
+}
+
+/// How an episode stands.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Status {
+    Running,
+    /// Every colour visited in order: reward 1.
+    Success,
+    /// A colour other than the next one was visited.
+    WrongColour,
+    /// T steps passed without finishing.
+    Truncated,
+}
+
+/// The rules of one grid, shared by every episode on it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Grid {
+    /// G.
+    pub size: usize,
+    /// O.
+    pub colours: usize,
+    /// W.
+    pub walls: usize,
+    /// T.
+    pub max_steps: usize,
+}
+
+impl Grid {
+    /// The grid described by the `env` config section.
+    pub fn new(cfg: &EnvConfig) -> Grid {
+        Grid {
+            size: cfg.grid,
+            colours: cfg.colours,
+            walls: cfg.walls,
+            max_steps: cfg.max_steps,
+        }
+    }
+
+    /// G².
+    pub fn cells(&self) -> usize {
+        self.size * self.size
+    }
+
+    /// The cell reached from `cell` by `action`, or `cell` itself for a move off the grid.
+    /// Walls are not considered here.
+    pub fn neighbour(&self, cell: u16, action: usize) -> u16 {
+        let g = self.size as i32;
+        let (r, c) = (cell as i32 / g, cell as i32 % g);
+        let (dr, dc) = DELTAS[action];
+        let (nr, nc) = (r + dr, c + dc);
+        if nr < 0 || nr >= g || nc < 0 || nc >= g {
+            cell
+        } else {
+            (nr * g + nc) as u16
+        }
+    }
+
+    /// Whether a cell code is a wall.
+    pub fn is_wall(&self, code: CellCode) -> bool {
+        code as usize > self.colours
+    }
+
+    /// The colour in a cell, if any.
+    pub fn colour_of(&self, code: CellCode) -> Option<u8> {
+        (code >= 1 && code as usize <= self.colours).then(|| code - 1)
+    }
+
+    /// Where an action from `cell` really leads: the neighbour, or `cell` when a wall or the edge
+    /// blocks the move.
+    pub fn destination(&self, layout: &Layout, cell: u16, action: usize) -> u16 {
+        let next = self.neighbour(cell, action);
+        if self.is_wall(layout.cells[next as usize]) {
+            cell
+        } else {
+            next
+        }
+    }
+
+    /// Steps needed to *enter* the cell of `target` from each cell, moving only through cells that
+    /// are neither walls nor other colours (entering those would be a no-op or end the episode).
+    /// Obstacle cells get [`UNREACHABLE`]; the target itself gets 0.
+    pub fn distances_to(&self, layout: &Layout, target: u8) -> Vec<u16> {
+        let goal = layout.colour_cells[target as usize];
+        let mut dist = vec![UNREACHABLE; self.cells()];
+        dist[goal as usize] = 0;
+        let mut queue = VecDeque::from([goal]);
+        while let Some(cell) = queue.pop_front() {
+            for a in 0..ACTIONS {
+                let n = self.neighbour(cell, a);
+                if n != cell && dist[n as usize] == UNREACHABLE && self.passable(layout, n, target)
+                {
+                    dist[n as usize] = dist[cell as usize] + 1;
+                    queue.push_back(n);
+                }
+            }
+        }
+        dist
+    }
+
+    /// Whether the agent may walk through `cell` on its way to `target`.
+    fn passable(&self, layout: &Layout, cell: u16, target: u8) -> bool {
+        let code = layout.cells[cell as usize];
+        code == 0 || self.colour_of(code) == Some(target)
+    }
+
+    /// The shortest number of steps to enter `target`'s cell from `from` (which may be any cell,
+    /// including a colour the agent stands on, or the target itself: then it must leave and come
+    /// back), or `None` if it cannot be reached.
+    pub fn leg_length(&self, dist: &[u16], from: u16) -> Option<u16> {
+        (0..ACTIONS)
+            .map(|a| self.neighbour(from, a))
+            .filter(|&n| n != from && dist[n as usize] != UNREACHABLE)
+            .map(|n| dist[n as usize] + 1)
+            .min()
+    }
+
+    /// The length of the shortest completion of `task` from the layout's start, or why there is none.
+    pub fn shortest_completion(&self, layout: &Layout, task: &[u8]) -> Result<usize, Rejection> {
+        let mut from = layout.start;
+        let mut total = 0usize;
+        for &target in task {
+            let dist = self.distances_to(layout, target);
+            total += self.leg_length(&dist, from).ok_or(Rejection::Blocked)? as usize;
+            from = layout.colour_cells[target as usize];
+        }
+        if total > self.max_steps {
+            return Err(Rejection::TooLong);
+        }
+        Ok(total)
+    }
+
+    /// Draws layouts until one admits a completion of `task` within T steps.
+    pub fn sample_layout(
+        &self,
+        task: &[u8],
+        rng: &mut impl Rng,
+        stats: &mut LayoutStats,
+    ) -> anyhow::Result<Layout> {
+        for _ in 0..MAX_LAYOUT_ATTEMPTS {
+            let layout = self.random_layout(rng);
+            match self.shortest_completion(&layout, task) {
+                Ok(_) => {
+                    stats.accepted += 1;
+                    return Ok(layout);
+                }
+                Err(Rejection::Blocked) => stats.blocked += 1,
+                Err(Rejection::TooLong) => stats.too_long += 1,
+            }
+        }
+        anyhow::bail!(
+            "no layout of a {g}×{g} grid with {} colours and {} walls lets task {} finish within \
+             {} steps ({} attempts); lower env.walls or raise env.max_steps",
+            self.colours,
+            self.walls,
+            tasks::format_task(task),
+            self.max_steps,
+            MAX_LAYOUT_ATTEMPTS,
+            g = self.size,
+        )
+    }
+
+    /// Colours, walls and agent on distinct uniformly drawn cells.
+    fn random_layout(&self, rng: &mut impl Rng) -> Layout {
+        let n = self.cells();
+        let mut order: Vec<u16> = (0..n as u16).collect();
+        let take = self.colours + self.walls + 1;
+        for i in 0..take {
+            let j = rng.random_range(i..n);
+            order.swap(i, j);
+        }
+        let mut cells = vec![0; n];
+        for (c, &cell) in order[..self.colours].iter().enumerate() {
+            cells[cell as usize] = 1 + c as u8;
+        }
+        for (w, &cell) in order[self.colours..self.colours + self.walls]
+            .iter()
+            .enumerate()
+        {
+            cells[cell as usize] = 1 + (self.colours + w) as u8;
+        }
+        Layout {
+            cells,
+            colour_cells: order[..self.colours].to_vec(),
+            start: order[take - 1],
+        }
+    }
+}
+
+/// Why a layout was rejected.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Rejection {
+    Blocked,
+    TooLong,
+}
+
+/// One running episode: a layout, a task, and the agent's progress through it.
+#[derive(Clone, Debug)]
+pub struct Episode {
+    pub layout: Layout,
+    pub task: Task,
+    /// The agent's cell.
+    pub agent: u16,
+    /// Colours of the task visited so far.
+    pub progress: usize,
+    /// Steps taken.
+    pub t: usize,
+    pub status: Status,
+    /// Subgoal labels of the task's chunks (pairs on the grid).
+    labels: Vec<u8>,
+}
+
+impl Episode {
+    /// A fresh episode on `layout`.
+    pub fn new(layout: Layout, task: Task) -> Episode {
+        let labels = tasks::subgoal_labels(&task, tasks::GRID_SUBGOAL_LEN);
+        Episode {
+            agent: layout.start,
+            layout,
+            task,
+            progress: 0,
+            t: 0,
+            status: Status::Running,
+            labels,
+        }
+    }
+
+    /// The colour to visit next (meaningful while running).
+    pub fn target(&self) -> u8 {
+        self.task[self.progress.min(self.task.len() - 1)]
+    }
+
+    /// Index of the abstract subgoal being pursued.
+    pub fn subgoal_index(&self) -> usize {
+        (self.progress / tasks::GRID_SUBGOAL_LEN).min(self.labels.len() - 1)
+    }
+
+    /// Ground-truth label of the subgoal being pursued (the colour pair: 0-1 → 0, …, 6-7 → 3).
+    pub fn subgoal(&self) -> u8 {
+        self.labels[self.subgoal_index()]
+    }
+
+    /// Whether the episode has ended.
+    pub fn done(&self) -> bool {
+        self.status != Status::Running
+    }
+
+    /// Applies one action under the rules above.
+    pub fn step(&mut self, grid: &Grid, action: usize) -> StepInfo {
+        assert!(action < ACTIONS, "action {action} out of range 0..4");
+        assert!(!self.done(), "stepping an episode that has ended");
+        let subgoal_index = self.subgoal_index();
+        let subgoal = self.labels[subgoal_index];
+        let next = grid.destination(&self.layout, self.agent, action);
+        let mut reward = 0.0;
+        if next != self.agent {
+            if let Some(colour) = grid.colour_of(self.layout.cells[next as usize]) {
+                if colour == self.task[self.progress] {
+                    self.progress += 1;
+                    if self.progress == self.task.len() {
+                        self.status = Status::Success;
+                        reward = 1.0;
+                    }
+                } else {
+                    self.status = Status::WrongColour;
+                }
+            }
+        }
+        self.agent = next;
+        self.t += 1;
+        if self.status == Status::Running && self.t >= grid.max_steps {
+            self.status = Status::Truncated;
+        }
+        StepInfo {
+            reward,
+            done: self.done(),
+            success: self.status == Status::Success,
+            truncated: self.status == Status::Truncated,
+            subgoal,
+            subgoal_completed: self.subgoal_index() != subgoal_index
+                || self.status == Status::Success,
+        }
+    }
+
+    /// Actions that do not end the episode by entering a wrong colour.
+    pub fn safe_actions(&self, grid: &Grid) -> impl Iterator<Item = usize> + '_ {
+        let grid = grid.clone();
+        (0..ACTIONS).filter(move |&a| {
+            let next = grid.destination(&self.layout, self.agent, a);
+            next == self.agent
+                || grid
+                    .colour_of(self.layout.cells[next as usize])
+                    .is_none_or(|c| c == self.target())
+        })
+    }
+}
+
+/// Many gridworld-pinpad episodes stepped together. Each slot has its own random stream, so an
+/// episode's layouts do not depend on the batch size or on the other slots.
+pub struct GridPinpad {
+    pub grid: Grid,
+    /// The tasks slots are reset to.
+    pub tasks: Vec<Task>,
+    encoding: crate::config::ObsEncoding,
+    slots: Vec<Episode>,
+    rngs: Vec<ChaCha8Rng>,
+    infos: Vec<StepInfo>,
+    /// Layout rejections so far, over every slot.
+    pub stats: LayoutStats,
+}
+
+impl GridPinpad {
+    /// `batch` episodes on the grid of `cfg`, every slot reset to a task drawn from `tasks`.
+    pub fn new(cfg: &EnvConfig, tasks: Vec<Task>, batch: usize, seed: u64) -> anyhow::Result<Self> {
+        anyhow::ensure!(!tasks.is_empty(), "GridPinpad needs at least one task");
+        anyhow::ensure!(
+            batch > 0,
+            "GridPinpad needs a batch of at least one episode"
+        );
+        let grid = Grid::new(cfg);
+        for task in &tasks {
+            anyhow::ensure!(!task.is_empty(), "empty task");
+            if let Some(&c) = task.iter().find(|&&c| c as usize >= grid.colours) {
+                anyhow::bail!(
+                    "task {} uses colour {c}, but env.colours = {}",
+                    tasks::format_task(task),
+                    grid.colours
+                );
+            }
+        }
+        let rngs = (0..batch)
+            .map(|i| ChaCha8Rng::seed_from_u64(crate::seed::derive(seed, &[i as u64])))
+            .collect();
+        let mut env = GridPinpad {
+            grid,
+            tasks,
+            encoding: cfg.obs,
+            slots: Vec::with_capacity(batch),
+            rngs,
+            infos: vec![StepInfo::default(); batch],
+            stats: LayoutStats::default(),
+        };
+        for i in 0..batch {
+            let episode = env.fresh_episode(i)?;
+            env.slots.push(episode);
+        }
+        Ok(env)
+    }
+
+    fn fresh_episode(&mut self, slot: usize) -> anyhow::Result<Episode> {
+        let rng = &mut self.rngs[slot];
+        let task = self.tasks[rng.random_range(0..self.tasks.len())].clone();
+        let layout = self.grid.sample_layout(&task, rng, &mut self.stats)?;
+        Ok(Episode::new(layout, task))
+    }
+
+    /// Starts a new episode in one slot.
+    pub fn reset_slot(&mut self, slot: usize) -> anyhow::Result<()> {
+        self.slots[slot] = self.fresh_episode(slot)?;
+        Ok(())
+    }
+
+    /// The episode in a slot.
+    pub fn episode(&self, slot: usize) -> &Episode {
+        &self.slots[slot]
+    }
+}
+
+impl BatchEnv for GridPinpad {
+    type Action = usize;
+
+    fn batch(&self) -> usize {
+        self.slots.len()
+    }
+
+    fn obs_dim(&self) -> usize {
+        super::obs::obs_dim(self.encoding, &self.grid)
+    }
+
+    fn reset(&mut self) -> anyhow::Result<()> {
+        for i in 0..self.slots.len() {
+            self.reset_slot(i)?;
+        }
+        Ok(())
+    }
+
+    /// Steps every running slot; slots whose episode has ended are left alone (their info says done).
+    fn step(&mut self, actions: &[usize]) -> &[StepInfo] {
+        assert_eq!(actions.len(), self.slots.len(), "one action per slot");
+        for ((episode, info), &a) in self.slots.iter_mut().zip(&mut self.infos).zip(actions) {
+            if episode.done() {
+                *info = StepInfo {
+                    done: true,
+                    ..StepInfo::default()
+                };
+            } else {
+                *info = episode.step(&self.grid, a);
+            }
+        }
+        &self.infos
+    }
+
+    fn write_obs(&self, out: &mut [f32]) {
+        let dim = self.obs_dim();
+        assert_eq!(out.len(), dim * self.slots.len(), "observation buffer size");
+        for (episode, chunk) in self.slots.iter().zip(out.chunks_mut(dim)) {
+            super::obs::write(
+                self.encoding,
+                &self.grid,
+                &episode.layout.cells,
+                episode.agent,
+                chunk,
+            );
+        }
+    }
+}
