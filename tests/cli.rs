@@ -1,0 +1,76 @@
+//! The `tempo` binary end to end: data generation, refusals, and error messages.
+
+use std::process::Command;
+
+fn tempo(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_tempo"))
+        .args(args)
+        .env("TEMPO_NO_PROGRESS", "1")
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn data_writes_both_datasets_and_refuses_to_overwrite() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("d");
+    let out_s = out.to_str().unwrap();
+    let args = [
+        "data",
+        "--preset",
+        "ci",
+        "--set",
+        "data.episodes_per_task=4",
+        "--set",
+        "data.star_episodes_per_task=2",
+        "--out",
+        out_s,
+    ];
+    let o = tempo(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("64 episodes") && stdout.contains("32 episodes"),
+        "{stdout}"
+    );
+    for f in ["D.mcap", "Dstar.mcap", "config.toml", "summary.json"] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    let d = std::fs::read(out.join("D.mcap")).unwrap();
+    let o = tempo(&args);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("refusing to overwrite"));
+    assert_eq!(
+        std::fs::read(out.join("D.mcap")).unwrap(),
+        d,
+        "the stored file is untouched"
+    );
+    let o = tempo(&["inspect", out.join("Dstar.mcap").to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("32 episodes, "));
+}
+
+#[test]
+fn bad_input_names_the_key() {
+    let o = tempo(&["config", "show", "--set", "env.gird=5"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("env.gird"));
+    let o = tempo(&["env", "show", "--task", "0-1-8"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--task") && err.contains("colour 8"), "{err}");
+}
+
+#[test]
+fn env_show_prints_an_episode_to_success() {
+    let o = tempo(&[
+        "env",
+        "show",
+        "--task",
+        "0-1-2-3-4-5-6-7-0-1-2-3",
+        "--seed",
+        "3",
+    ]);
+    assert!(o.status.success());
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(s.contains("Success") && s.contains('@'), "{s}");
+}

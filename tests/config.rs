@@ -1,0 +1,120 @@
+//! Configuration: presets, `--set` overrides, and errors that name the key.
+
+use tempo::config::{Config, ConfigError, ObsEncoding, Preset};
+
+fn set(overrides: &[&str]) -> Result<Config, ConfigError> {
+    Config::resolve(
+        Preset::Cpu,
+        &overrides.iter().map(|s| s.to_string()).collect::<Vec<_>>(),
+    )
+}
+
+#[test]
+fn presets_are_valid_and_paper_is_the_paper() {
+    for p in [Preset::Paper, Preset::Cpu, Preset::Ci] {
+        Config::preset(p).validate().unwrap();
+    }
+    let p = Config::preset(Preset::Paper);
+    assert_eq!(
+        (p.env.grid, p.env.colours, p.env.walls, p.env.max_steps),
+        (7, 8, 4, 100)
+    );
+    assert_eq!(p.env.obs, ObsEncoding::Paper);
+    assert_eq!(p.data.tasks, "pretrain");
+}
+
+#[test]
+fn overrides_set_typed_values() {
+    let c = set(&[
+        "env.grid=6",
+        "data.epsilon=0",
+        "env.obs=egocentric",
+        "data.tasks=0-1-2-3",
+    ])
+    .unwrap();
+    assert_eq!(c.env.grid, 6);
+    assert_eq!(c.data.epsilon, 0.0);
+    assert_eq!(c.env.obs, ObsEncoding::Egocentric);
+    assert_eq!(c.data.tasks, "0-1-2-3");
+    let c = set(&["env.obs=\"paper\"", "data.episodes_per_task = 500"]).unwrap();
+    assert_eq!(c.env.obs, ObsEncoding::Paper);
+    assert_eq!(c.data.episodes_per_task, 500);
+    // Every listed key can be set to its own value.
+    let base = Config::preset(Preset::Cpu);
+    for key in base.keys() {
+        let mut c = base.clone();
+        c.set_value(&key, base.get(&key).unwrap()).unwrap();
+        assert_eq!(c, base, "{key}");
+    }
+}
+
+#[test]
+fn unknown_key_is_named() {
+    let err = set(&["env.gird=6"]).unwrap_err();
+    assert!(matches!(&err, ConfigError::UnknownKey { key, .. } if key == "env.gird"));
+    let msg = err.to_string();
+    assert!(
+        msg.contains("env.gird") && msg.contains("env.grid"),
+        "{msg}"
+    );
+    assert!(
+        set(&["meta.kl_weight=0.1"])
+            .unwrap_err()
+            .to_string()
+            .contains("meta.kl_weight")
+    );
+    assert!(
+        set(&["env.grid.x=1"])
+            .unwrap_err()
+            .to_string()
+            .contains("env.grid.x")
+    );
+}
+
+#[test]
+fn wrong_type_is_named() {
+    let err = set(&["env.grid=seven"]).unwrap_err();
+    assert!(
+        matches!(&err, ConfigError::WrongType { key, .. } if key == "env.grid"),
+        "{err}"
+    );
+    assert!(err.to_string().contains("integer"), "{err}");
+    let err = set(&["env.grid=6.5"]).unwrap_err();
+    assert!(err.to_string().contains("env.grid"), "{err}");
+    let err = set(&["env.obs=pixels"]).unwrap_err();
+    assert!(err.to_string().contains("env.obs"), "{err}");
+    let err = set(&["env=3"]).unwrap_err();
+    assert!(err.to_string().contains("section"), "{err}");
+    assert!(matches!(
+        set(&["env.grid"]).unwrap_err(),
+        ConfigError::Syntax(_)
+    ));
+}
+
+#[test]
+fn out_of_range_values_are_named() {
+    for (o, key) in [
+        ("env.grid=1", "env.grid"),
+        ("env.grid=-3", "env.grid"),
+        ("env.walls=41", "env.walls"),
+        ("data.epsilon=1.5", "data.epsilon"),
+        ("data.episodes_per_task=0", "data.episodes_per_task"),
+        ("env.max_steps=0", "env.max_steps"),
+    ] {
+        let err = set(&[o]).unwrap_err();
+        assert!(err.to_string().contains(key), "{o}: {err}");
+    }
+}
+
+#[test]
+fn task_colours_beyond_the_grid_are_rejected() {
+    let err = set(&["data.tasks=0-1-9"]).unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        msg.contains("data.tasks") && msg.contains("colour 9"),
+        "{msg}"
+    );
+    // Fewer colours make the Table A1 tasks invalid.
+    let err = set(&["env.colours=6"]).unwrap_err();
+    assert!(err.to_string().contains("data.tasks"), "{err}");
+}

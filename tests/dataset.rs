@@ -1,0 +1,178 @@
+//! Datasets D and D*: generation invariants and exact MCAP round-trips (PAPER.md §2).
+
+use tempo::config::{Config, ObsEncoding, Preset};
+use tempo::data::{self, Kind, Outcome, read_mcap, write_mcap};
+use tempo::env::grid_pinpad::{Episode, Grid, Layout};
+use tempo::env::obs;
+
+fn small() -> Config {
+    let mut c = Config::preset(Preset::Ci);
+    c.data.episodes_per_task = 12;
+    c.data.star_episodes_per_task = 6;
+    c.data.epsilon = 0.2;
+    c.data.trace_episodes = 3;
+    c
+}
+
+#[test]
+fn mcap_round_trip_is_exact() {
+    let dir = tempfile::tempdir().unwrap();
+    for kind in [Kind::D, Kind::DStar] {
+        let d = data::generate(&small(), kind).unwrap();
+        let path = dir.path().join(kind.file_name());
+        write_mcap(&path, &d, 3).unwrap();
+        let back = read_mcap(&path).unwrap();
+        assert_eq!(back, d);
+        assert_eq!(
+            back.trajectories.len(),
+            16 * if kind == Kind::D { 12 } else { 6 }
+        );
+    }
+}
+
+#[test]
+fn trace_channel_is_json_per_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = data::generate(&small(), Kind::DStar).unwrap();
+    let path = dir.path().join("x.mcap");
+    write_mcap(&path, &d, 2).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let mut steps = 0;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic == "/trace" {
+            assert_eq!(m.channel.message_encoding, "json");
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            assert!(v["episode"].as_u64().unwrap() < 2);
+            steps += 1;
+        }
+    }
+    assert_eq!(
+        steps,
+        d.trajectories[0].positions.len() + d.trajectories[1].positions.len()
+    );
+}
+
+#[test]
+fn damaged_files_give_errors_not_panics() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = data::generate(&small(), Kind::D).unwrap();
+    let path = dir.path().join("D.mcap");
+    write_mcap(&path, &d, 3).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let bad = dir.path().join("bad.mcap");
+    let mut cases: Vec<(String, Vec<u8>)> = vec![
+        ("empty".into(), vec![]),
+        (
+            "not mcap".into(),
+            b"hello world, definitely not an mcap file".to_vec(),
+        ),
+    ];
+    for cut in [
+        8,
+        bytes.len() / 3,
+        bytes.len() / 2,
+        bytes.len() - 40,
+        bytes.len() - 1,
+    ] {
+        cases.push((format!("truncated at {cut}"), bytes[..cut].to_vec()));
+    }
+    for at in [bytes.len() / 4, bytes.len() / 2] {
+        let mut b = bytes.clone();
+        for x in &mut b[at..at + 16] {
+            *x ^= 0xA5;
+        }
+        cases.push((format!("corrupted at {at}"), b));
+    }
+    for (what, b) in cases {
+        std::fs::write(&bad, &b).unwrap();
+        let err = read_mcap(&bad).expect_err(&what);
+        let msg = format!("{err:#}");
+        assert!(
+            msg.contains("bad.mcap"),
+            "{what}: error should name the file: {msg}"
+        );
+    }
+}
+
+#[test]
+fn writing_never_overwrites() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = data::generate(&small(), Kind::DStar).unwrap();
+    let path = dir.path().join("Dstar.mcap");
+    write_mcap(&path, &d, 0).unwrap();
+    let before = std::fs::read(&path).unwrap();
+    let err = write_mcap(&path, &d, 0).unwrap_err();
+    assert!(err.to_string().contains("already exists"), "{err}");
+    assert_eq!(std::fs::read(&path).unwrap(), before);
+    let err = data::run_stage(&small(), dir.path()).unwrap_err();
+    assert!(err.to_string().contains("refusing to overwrite"), "{err}");
+}
+
+#[test]
+fn generation_is_deterministic_whatever_the_thread_count() {
+    let cfg = small();
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let two = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let a = one.install(|| data::generate(&cfg, Kind::D).unwrap());
+    let b = two.install(|| data::generate(&cfg, Kind::D).unwrap());
+    assert_eq!(a, b);
+    let mut other = cfg.clone();
+    other.data.seed += 1;
+    assert_ne!(
+        data::generate(&other, Kind::D).unwrap().trajectories,
+        a.trajectories
+    );
+}
+
+#[test]
+fn trajectories_replay_and_expand_to_the_env_observations() {
+    let cfg = small();
+    let grid = Grid::new(&cfg.env);
+    for kind in [Kind::D, Kind::DStar] {
+        let d = data::generate(&cfg, kind).unwrap();
+        for t in &d.trajectories {
+            let task = d.meta.tasks[t.task as usize].clone();
+            let colour_cells = (0..grid.colours as u8)
+                .map(|c| t.cells.iter().position(|&x| x == c + 1).unwrap() as u16)
+                .collect();
+            let layout = Layout {
+                cells: t.cells.clone(),
+                colour_cells,
+                start: t.positions[0],
+            };
+            let mut ep = Episode::new(layout, task);
+            let o = t.observations(&cfg.env, ObsEncoding::Paper);
+            let dim = obs::obs_dim(ObsEncoding::Paper, &grid);
+            let mut expect = vec![0.0; dim];
+            let mut switches = 0;
+            for step in 0..t.len() {
+                obs::write(ObsEncoding::Paper, &grid, &t.cells, ep.agent, &mut expect);
+                assert_eq!(&o[step * dim..(step + 1) * dim], &expect[..]);
+                assert_eq!(t.subgoals[step], ep.subgoal());
+                switches += t.switches[step] as usize;
+                ep.step(&grid, t.actions[step] as usize);
+                assert_eq!(ep.agent, t.positions[step + 1]);
+            }
+            assert!(ep.done());
+            assert!(!t.switches[0]);
+            if t.outcome == Outcome::Success {
+                assert_eq!(switches, 2, "three subgoals, two switches");
+            }
+            if kind == Kind::DStar {
+                assert_eq!(
+                    t.outcome,
+                    Outcome::Success,
+                    "the clean expert always succeeds"
+                );
+            }
+            assert_ne!(t.outcome, Outcome::WrongColour);
+        }
+    }
+}
