@@ -139,14 +139,7 @@ fn trajectories_replay_and_expand_to_the_env_observations() {
         let d = data::generate(&cfg, kind).unwrap();
         for t in &d.trajectories {
             let task = d.meta.tasks[t.task as usize].clone();
-            let colour_cells = (0..grid.colours as u8)
-                .map(|c| t.cells.iter().position(|&x| x == c + 1).unwrap() as u16)
-                .collect();
-            let layout = Layout {
-                cells: t.cells.clone(),
-                colour_cells,
-                start: t.positions[0],
-            };
+            let layout = Layout::from_cells(&grid, t.cells.clone(), t.positions[0]).unwrap();
             let mut ep = Episode::new(layout, task);
             let o = t.observations(&cfg.env, ObsEncoding::Paper);
             let dim = obs::obs_dim(ObsEncoding::Paper, &grid);

@@ -26,13 +26,9 @@ fn clean_expert_completes_every_task_along_a_shortest_path() {
             let t = expert_episode(&grid, task, k as u16, expert, &mut rng, &mut stats).unwrap();
             assert_eq!(t.outcome, Outcome::Success, "task {task:?}");
             // Replay the layout to get the BFS length of the whole task.
-            let layout = tempo::env::grid_pinpad::Layout {
-                colour_cells: (0..grid.colours as u8)
-                    .map(|c| t.cells.iter().position(|&x| x == c + 1).unwrap() as u16)
-                    .collect(),
-                cells: t.cells.clone(),
-                start: t.positions[0],
-            };
+            let layout =
+                tempo::env::grid_pinpad::Layout::from_cells(&grid, t.cells.clone(), t.positions[0])
+                    .unwrap();
             assert_eq!(
                 t.len(),
                 grid.shortest_completion(&layout, task).unwrap(),

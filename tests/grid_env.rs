@@ -293,11 +293,7 @@ fn same_seed_same_episodes_different_seed_different() {
                 .map(|_| rand::Rng::random_range(&mut rng, 0..ACTIONS))
                 .collect();
             let infos = env.step(&actions).to_vec();
-            for (i, info) in infos.iter().enumerate() {
-                if info.done {
-                    env.reset_slot(i).unwrap();
-                }
-            }
+            env.reset_done().unwrap();
             env.write_obs(&mut o);
             trace.push((infos, o.clone()));
         }

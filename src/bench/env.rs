@@ -33,17 +33,8 @@ pub fn run(config: &Config, batch: usize, steps: usize) -> anyhow::Result<()> {
                         _ => expert.act(&env.grid, env.episode(i), &mut rng),
                     };
                 }
-                let done: Vec<usize> = env
-                    .step(&actions)
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, s)| s.done)
-                    .map(|(i, _)| i)
-                    .collect();
-                for i in done {
-                    env.reset_slot(i)?;
-                    resets += 1;
-                }
+                env.step(&actions);
+                resets += env.reset_done()?;
                 env.write_obs(&mut obs);
             }
             let secs = start.elapsed().as_secs_f64();

@@ -66,8 +66,8 @@ fn paper() -> Config {
             episodes_per_task: 10_000,
             star_episodes_per_task: 10_000, // not stated either; same as D
             epsilon: 0.0,                   // App. C.1.1: "ε = 0 by default"
-            seed: 0,
-            trace_episodes: 16,
+            seed: 0, // not in the paper (10 base-model seeds, C.1.3, come from sweeps)
+            trace_episodes: 16, // tempo's own: Foxglove traces of the first episodes
         },
     }
 }

@@ -42,6 +42,33 @@ pub struct Layout {
     pub start: u16,
 }
 
+impl Layout {
+    /// Rebuilds a layout from stored cell codes (as in a dataset) and a starting cell.
+    pub fn from_cells(grid: &Grid, cells: Vec<CellCode>, start: u16) -> anyhow::Result<Layout> {
+        anyhow::ensure!(
+            cells.len() == grid.cells(),
+            "{} cell codes for a {}×{} grid",
+            cells.len(),
+            grid.size,
+            grid.size
+        );
+        let colour_cells = (0..grid.colours as u8)
+            .map(|c| {
+                cells
+                    .iter()
+                    .position(|&x| x == c + 1)
+                    .map(|i| i as u16)
+                    .ok_or_else(|| anyhow::anyhow!("colour {c} is missing from the layout"))
+            })
+            .collect::<anyhow::Result<_>>()?;
+        Ok(Layout {
+            cells,
+            colour_cells,
+            start,
+        })
+    }
+}
+
 /// Why layouts were rejected at reset.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct LayoutStats {
@@ -314,17 +341,19 @@ impl Episode {
         let subgoal = self.labels[subgoal_index];
         let next = grid.destination(&self.layout, self.agent, action);
         let mut reward = 0.0;
-        if next != self.agent {
-            if let Some(colour) = grid.colour_of(self.layout.cells[next as usize]) {
-                if colour == self.task[self.progress] {
-                    self.progress += 1;
-                    if self.progress == self.task.len() {
-                        self.status = Status::Success;
-                        reward = 1.0;
-                    }
-                } else {
-                    self.status = Status::WrongColour;
+        // A colour counts only when entered from a different cell.
+        let entered = (next != self.agent)
+            .then(|| grid.colour_of(self.layout.cells[next as usize]))
+            .flatten();
+        if let Some(colour) = entered {
+            if colour == self.task[self.progress] {
+                self.progress += 1;
+                if self.progress == self.task.len() {
+                    self.status = Status::Success;
+                    reward = 1.0;
                 }
+            } else {
+                self.status = Status::WrongColour;
             }
         }
         self.agent = next;
@@ -419,6 +448,18 @@ impl GridPinpad {
     pub fn reset_slot(&mut self, slot: usize) -> anyhow::Result<()> {
         self.slots[slot] = self.fresh_episode(slot)?;
         Ok(())
+    }
+
+    /// Starts new episodes in every slot whose episode has ended; returns how many.
+    pub fn reset_done(&mut self) -> anyhow::Result<usize> {
+        let mut n = 0;
+        for i in 0..self.slots.len() {
+            if self.slots[i].done() {
+                self.reset_slot(i)?;
+                n += 1;
+            }
+        }
+        Ok(n)
     }
 
     /// The episode in a slot.
