@@ -327,3 +327,65 @@ fn subgoal_labels_follow_the_colour_pairs() {
     assert_eq!(labels, vec![0, 2, 0]);
     assert_eq!(completed, 3);
 }
+
+#[test]
+fn task_agnostic_episodes_accept_any_candidate_and_end_on_the_rest() {
+    // 3×3: colours 0..3 around an agent in the centre.
+    //   0 1 .
+    //   . @ 2
+    //   . 3 .
+    let grid = Grid {
+        size: 3,
+        colours: 4,
+        walls: 0,
+        max_steps: 50,
+    };
+    let mut cells = vec![0u8; 9];
+    for (colour, cell) in [(0u8, 0usize), (1, 1), (2, 5), (3, 7)] {
+        cells[cell] = colour + 1;
+    }
+    let layout = Layout::from_cells(&grid, cells, 4).unwrap();
+    let candidates: std::sync::Arc<[Vec<u8>]> = vec![vec![1, 0], vec![2, 3]].into();
+    // Starting into colour 2 follows the second candidate, though the layout's task is the first.
+    let mut ep = Episode::any_of(layout.clone(), vec![1, 0], candidates.clone());
+    ep.step(&grid, RIGHT);
+    assert_eq!((ep.visited(), ep.status), (&[2u8][..], Status::Running));
+    ep.step(&grid, LEFT);
+    let info = ep.step(&grid, DOWN);
+    assert!(
+        info.success && info.reward == 1.0,
+        "2-3 completes a candidate"
+    );
+    // Colour 3 first continues no candidate.
+    let mut ep = Episode::any_of(layout.clone(), vec![1, 0], candidates);
+    ep.step(&grid, DOWN);
+    assert_eq!(ep.status, Status::WrongColour);
+    // Without candidates only the task itself counts.
+    let mut ep = Episode::new(layout, vec![1, 0]);
+    ep.step(&grid, RIGHT);
+    assert_eq!(ep.status, Status::WrongColour);
+}
+
+#[test]
+fn batch_env_can_score_task_agnostically() {
+    let cfg = paper();
+    let mut env = GridPinpad::new(&cfg.env, pretrain(), 64, 1).unwrap();
+    env.set_task_agnostic(true);
+    env.reset().unwrap();
+    let expert = tempo::expert::grid::GridExpert { epsilon: 0.0 };
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut successes = 0;
+    for _ in 0..100 {
+        let actions: Vec<usize> = (0..64)
+            .map(|i| expert.act(&env.grid, env.episode(i), &mut rng))
+            .collect();
+        successes += env.step(&actions).iter().filter(|s| s.success).count();
+        if (0..64).all(|i| env.episode(i).done()) {
+            break;
+        }
+    }
+    assert_eq!(
+        successes, 64,
+        "the expert completes its own task, which is a candidate"
+    );
+}

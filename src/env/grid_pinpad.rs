@@ -14,6 +14,7 @@ use crate::env::tasks::{self, Task};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
+use std::sync::Arc;
 
 /// The four moves; index = action id.
 pub const ACTIONS: usize = 4;
@@ -296,6 +297,9 @@ pub struct Episode {
     pub status: Status,
     /// Subgoal labels of the task's chunks (pairs on the grid).
     labels: Vec<u8>,
+    /// Task-agnostic mode: any of these tasks is accepted, and `task` follows whichever one the
+    /// colours visited so far agree with.
+    candidates: Option<Arc<[Task]>>,
 }
 
 impl Episode {
@@ -310,6 +314,48 @@ impl Episode {
             t: 0,
             status: Status::Running,
             labels,
+            candidates: None,
+        }
+    }
+
+    /// A fresh episode that succeeds when the visited colours complete *any* of `candidates`, and
+    /// ends at the first colour that no candidate continues with. A model never told its task is
+    /// measured this way (the layout is solvable for `task`, which must be one of them).
+    pub fn any_of(layout: Layout, task: Task, candidates: Arc<[Task]>) -> Episode {
+        assert!(
+            candidates.contains(&task),
+            "the layout's task must be a candidate"
+        );
+        Episode {
+            candidates: Some(candidates),
+            ..Episode::new(layout, task)
+        }
+    }
+
+    /// The colours visited so far, in order.
+    pub fn visited(&self) -> &[u8] {
+        &self.task[..self.progress]
+    }
+
+    /// Whether entering `colour` now continues the task (or, task-agnostic, some candidate);
+    /// switches `task` to that candidate if needed.
+    fn accept(&mut self, colour: u8) -> bool {
+        if colour == self.task[self.progress] {
+            return true;
+        }
+        let (visited, progress) = (self.visited(), self.progress);
+        let next = self.candidates.as_ref().and_then(|c| {
+            c.iter()
+                .find(|t| t.len() > progress && t[..progress] == *visited && t[progress] == colour)
+                .cloned()
+        });
+        match next {
+            Some(task) => {
+                self.labels = tasks::subgoal_labels(&task, tasks::GRID_SUBGOAL_LEN);
+                self.task = task;
+                true
+            }
+            None => false,
         }
     }
 
@@ -346,7 +392,7 @@ impl Episode {
             .then(|| grid.colour_of(self.layout.cells[next as usize]))
             .flatten();
         if let Some(colour) = entered {
-            if colour == self.task[self.progress] {
+            if self.accept(colour) {
                 self.progress += 1;
                 if self.progress == self.task.len() {
                     self.status = Status::Success;
@@ -395,6 +441,8 @@ pub struct GridPinpad {
     slots: Vec<Episode>,
     rngs: Vec<ChaCha8Rng>,
     infos: Vec<StepInfo>,
+    /// Set when episodes accept any of `tasks` (see [`Episode::any_of`]).
+    any_of: Option<Arc<[Task]>>,
     /// Layout rejections so far, over every slot.
     pub stats: LayoutStats,
 }
@@ -428,6 +476,7 @@ impl GridPinpad {
             slots: Vec::with_capacity(batch),
             rngs,
             infos: vec![StepInfo::default(); batch],
+            any_of: None,
             stats: LayoutStats::default(),
         };
         for i in 0..batch {
@@ -441,7 +490,16 @@ impl GridPinpad {
         let rng = &mut self.rngs[slot];
         let task = self.tasks[rng.random_range(0..self.tasks.len())].clone();
         let layout = self.grid.sample_layout(&task, rng, &mut self.stats)?;
-        Ok(Episode::new(layout, task))
+        Ok(match &self.any_of {
+            Some(all) => Episode::any_of(layout, task, all.clone()),
+            None => Episode::new(layout, task),
+        })
+    }
+
+    /// Makes episodes task-agnostic: from the next reset on, visiting the colours of *any* of
+    /// the env's tasks in order succeeds (how a model that is never told its task is scored).
+    pub fn set_task_agnostic(&mut self, on: bool) {
+        self.any_of = on.then(|| self.tasks.clone().into());
     }
 
     /// Starts a new episode in one slot.
