@@ -169,3 +169,55 @@ fn trajectories_replay_and_expand_to_the_env_observations() {
         }
     }
 }
+
+#[test]
+fn batches_pad_mask_and_feed_the_previous_action() {
+    use tempo::data::batch::{InputSpec, Sampler, SeqBatch, split};
+    let cfg = small();
+    let d = data::generate(&cfg, Kind::DStar).unwrap();
+    let (train, val) = split(d.trajectories.len(), 0.25, 1);
+    assert_eq!(val.len(), 24);
+    let mut all: Vec<usize> = train.iter().chain(&val).copied().collect();
+    all.sort();
+    assert_eq!(all, (0..96).collect::<Vec<_>>(), "a partition");
+    let spec = InputSpec::new(&cfg.env, true);
+    assert_eq!(spec.dim(), 637 + 4);
+    let idx = [3, 10, 50];
+    let b = SeqBatch::new(&d, &idx, &spec);
+    let longest = idx.iter().map(|&i| d.trajectories[i].len()).max().unwrap();
+    assert_eq!(b.steps, longest);
+    assert_eq!(
+        b.real_steps(),
+        idx.iter().map(|&i| d.trajectories[i].len()).sum::<usize>()
+    );
+    for (row, &i) in idx.iter().enumerate() {
+        let t = &d.trajectories[i];
+        let o = t.observations(&cfg.env, ObsEncoding::Paper);
+        for s in 0..b.steps {
+            let at = row * b.steps + s;
+            let x = &b.inputs[at * spec.dim()..(at + 1) * spec.dim()];
+            if s < t.len() {
+                assert_eq!(&x[..637], &o[s * 637..(s + 1) * 637]);
+                let prev: Vec<f32> = (0..4)
+                    .map(|a| (s > 0 && t.actions[s - 1] as usize == a) as u8 as f32)
+                    .collect();
+                assert_eq!(&x[637..], &prev[..]);
+                assert_eq!((b.actions[at], b.mask[at]), (t.actions[s] as usize, 1.0));
+            } else {
+                assert!(x.iter().all(|&v| v == 0.0) && b.mask[at] == 0.0);
+            }
+        }
+    }
+    // Every index comes once per epoch, and the stream is seeded.
+    let mut s = Sampler::new(train.clone(), 9);
+    let mut epoch: Vec<usize> = (0..8).flat_map(|_| s.next_indices(9)).collect();
+    epoch.sort();
+    assert_eq!(epoch, {
+        let mut t = train.clone();
+        t.sort();
+        t
+    });
+    let mut a = Sampler::new(train.clone(), 9);
+    let mut b2 = Sampler::new(train, 9);
+    assert_eq!(a.next_indices(100), b2.next_indices(100));
+}

@@ -5,6 +5,7 @@
 //! demand. Ground-truth subgoal labels and switch flags are kept beside the trajectory for
 //! evaluation; they are stored on a channel of their own and never enter an observation.
 
+pub mod batch;
 mod codec;
 pub mod generate;
 pub mod mcap_io;
