@@ -10,6 +10,7 @@ pub mod cli;
 pub mod config;
 pub mod data;
 pub mod env;
+pub mod eval;
 pub mod expert;
 pub mod progress;
 pub mod seed;
