@@ -1,0 +1,140 @@
+//! Matrix products on faer, with the parallelism chosen per call.
+//!
+//! Measured on the 2-core target: a faer call split over 2 threads is ~10× slower than 1 thread on
+//! a 64×16 attention GEMM, while a 2048×64×256 projection gains from both cores. So a product runs
+//! sequentially below [`PAR_MIN_FLOPS`] and small products are parallelised over batch or heads
+//! with rayon by the callers instead. faer's threaded GEMM splits only the output, so results are
+//! bit-identical for a given thread count.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+/// Multiply-adds below which a product runs on one thread.
+pub const PAR_MIN_FLOPS: usize = 1 << 21;
+
+/// Element count below which an elementwise pass runs on one thread.
+pub const PAR_MIN_ELEMS: usize = 1 << 15;
+
+/// Fixed chunk of elementwise work; fixed (not per thread) so reductions are deterministic.
+pub const CHUNK: usize = 1 << 13;
+
+/// faer parallelism for an `m × k` by `k × n` product in the current rayon pool.
+pub fn par_for(m: usize, n: usize, k: usize) -> Par {
+    let threads = rayon::current_num_threads();
+    if threads > 1 && m * n * k >= PAR_MIN_FLOPS {
+        Par::rayon(threads)
+    } else {
+        Par::Seq
+    }
+}
+
+/// Row-major view of `rows × cols` elements of `s`, consecutive rows `stride` apart.
+pub fn view(s: &[f32], rows: usize, cols: usize, stride: usize) -> MatRef<'_, f32> {
+    MatRef::from_row_major_slice_with_stride(s, rows, cols, stride)
+}
+
+/// Mutable row-major view of `rows × cols` elements of `s`, consecutive rows `stride` apart.
+pub fn view_mut(s: &mut [f32], rows: usize, cols: usize, stride: usize) -> MatMut<'_, f32> {
+    MatMut::from_row_major_slice_with_stride_mut(s, rows, cols, stride)
+}
+
+/// `dst = alpha · a · b` (or `dst += …` when `accumulate`), parallelism chosen by size.
+pub fn gemm(
+    dst: MatMut<'_, f32>,
+    accumulate: bool,
+    a: MatRef<'_, f32>,
+    b: MatRef<'_, f32>,
+    alpha: f32,
+) {
+    let par = par_for(a.nrows(), b.ncols(), a.ncols());
+    gemm_with(dst, accumulate, a, b, alpha, par);
+}
+
+/// [`gemm`] with explicit parallelism (callers already inside a rayon task pass `Par::Seq`).
+pub fn gemm_with(
+    dst: MatMut<'_, f32>,
+    accumulate: bool,
+    a: MatRef<'_, f32>,
+    b: MatRef<'_, f32>,
+    alpha: f32,
+    par: Par,
+) {
+    let acc = if accumulate {
+        Accum::Add
+    } else {
+        Accum::Replace
+    };
+    matmul(dst, acc, a, b, alpha, par);
+}
+
+/// A raw pointer that rayon tasks share to write disjoint regions of one buffer.
+#[derive(Clone, Copy)]
+pub(crate) struct SharedMut(pub *mut f32);
+// SAFETY: every user writes only a region no other task touches (documented at each use).
+unsafe impl Send for SharedMut {}
+unsafe impl Sync for SharedMut {}
+
+/// Runs `f` on fixed-size chunks of `out` (with the chunk's offset), in parallel when large.
+pub fn par_chunks(out: &mut [f32], f: impl Fn(usize, &mut [f32]) + Sync) {
+    if out.len() < PAR_MIN_ELEMS || rayon::current_num_threads() == 1 {
+        for (i, c) in out.chunks_mut(CHUNK).enumerate() {
+            f(i * CHUNK, c);
+        }
+    } else {
+        out.par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(i, c)| f(i * CHUNK, c));
+    }
+}
+
+/// Runs `f(i)` for `i in 0..n`, in parallel when there is more than one thread and `n > 1`.
+pub fn par_range(n: usize, f: impl Fn(usize) + Sync + Send) {
+    if n < 2 || rayon::current_num_threads() == 1 {
+        (0..n).for_each(f);
+    } else {
+        (0..n).into_par_iter().for_each(f);
+    }
+}
+
+/// Adds `src` into `dst` elementwise.
+pub fn add_assign(dst: &mut [f32], src: &[f32]) {
+    par_chunks(dst, |o, c| {
+        let n = c.len();
+        for (d, s) in c.iter_mut().zip(&src[o..o + n]) {
+            *d += s;
+        }
+    });
+}
+
+/// Column sums of a row-major `rows × cols` matrix added into `out` (length `cols`), computed in
+/// fixed row blocks and combined in order so the result does not depend on the thread count.
+pub fn add_col_sums(out: &mut [f32], m: &[f32], cols: usize) {
+    const ROWS: usize = 256;
+    let rows = m.len() / cols.max(1);
+    let blocks = rows.div_ceil(ROWS);
+    let mut parts = crate::tensor::pool::Buf::zeros(blocks * cols);
+    let block_sum = |blk: usize, acc: &mut [f32]| {
+        for r in blk * ROWS..((blk + 1) * ROWS).min(rows) {
+            for (a, x) in acc.iter_mut().zip(&m[r * cols..(r + 1) * cols]) {
+                *a += x;
+            }
+        }
+    };
+    if blocks > 1 && rayon::current_num_threads() > 1 {
+        parts
+            .par_chunks_mut(cols)
+            .enumerate()
+            .for_each(|(b, acc)| block_sum(b, acc));
+    } else {
+        parts
+            .chunks_mut(cols)
+            .enumerate()
+            .for_each(|(b, acc)| block_sum(b, acc));
+    }
+    for p in parts.chunks(cols) {
+        for (o, x) in out.iter_mut().zip(p) {
+            *o += x;
+        }
+    }
+}

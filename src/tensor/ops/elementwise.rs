@@ -1,0 +1,228 @@
+//! Elementwise ops: `a + b` and `a ⊙ b` (with `b` broadcast over the leading dimensions of `a`
+//! when its shape is a suffix of `a`'s: biases, learned positions, per-feature gates), the affine
+//! map `αx + β`, and the unary functions of [`Unary`].
+//!
+//! Backward: `d(a+b)`: `da = g`, `db = Σ_repeats g`; `d(a⊙b)`: `da = g⊙b`, `db = Σ_repeats g⊙a`;
+//! `d(αx+β) = αg`; `d f(x) = g ⊙ f'(x)`, with `f'` written from `x` and/or `y = f(x)`.
+
+use crate::tensor::gemm::{add_col_sums, par_chunks};
+use crate::tensor::pool::Buf;
+use crate::tensor::tape::{Op, Slots, Tape, Unary, Vals, Var};
+
+const GELU_C: f32 = 0.797_884_6; // √(2/π)
+const GELU_K: f32 = 0.044_715;
+
+impl Unary {
+    /// f(x).
+    pub fn apply(self, x: f32) -> f32 {
+        match self {
+            Unary::Relu => x.max(0.0),
+            Unary::Gelu => 0.5 * x * (1.0 + (GELU_C * (x + GELU_K * x * x * x)).tanh()),
+            Unary::Sigmoid => sigmoid(x),
+            Unary::Tanh => x.tanh(),
+            Unary::Softplus => x.max(0.0) + (-x.abs()).exp().ln_1p(),
+            Unary::Exp => x.exp(),
+            Unary::Sqrt => x.sqrt(),
+        }
+    }
+
+    /// f'(x), given x and y = f(x).
+    fn derivative(self, x: f32, y: f32) -> f32 {
+        match self {
+            Unary::Relu => {
+                if x > 0.0 {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            Unary::Gelu => {
+                let t = (GELU_C * (x + GELU_K * x * x * x)).tanh();
+                0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_C * (1.0 + 3.0 * GELU_K * x * x)
+            }
+            Unary::Sigmoid => y * (1.0 - y),
+            Unary::Tanh => 1.0 - y * y,
+            Unary::Softplus => sigmoid(x),
+            Unary::Exp => y,
+            Unary::Sqrt => 0.5 / y,
+        }
+    }
+}
+
+/// The logistic function, stable for large |x|.
+pub fn sigmoid(x: f32) -> f32 {
+    if x >= 0.0 {
+        1.0 / (1.0 + (-x).exp())
+    } else {
+        let e = x.exp();
+        e / (1.0 + e)
+    }
+}
+
+impl Tape<'_> {
+    fn broadcast_check(&self, a: Var, b: Var, what: &str) {
+        let (sa, sb) = (self.shape(a), self.shape(b));
+        assert!(
+            sa.ends_with(&sb),
+            "{what}: shape {sb:?} does not broadcast to {sa:?}"
+        );
+    }
+
+    /// `a + b`, `b` broadcast over the leading dimensions of `a`.
+    pub fn add(&mut self, a: Var, b: Var) -> Var {
+        self.broadcast_check(a, b, "add");
+        let vals = self.vals();
+        let (av, bv) = (vals.get(a), vals.get(b));
+        let mut y = Buf::scratch(av.len());
+        par_chunks(&mut y, |o, c| {
+            for (j, y) in c.iter_mut().enumerate() {
+                *y = av[o + j] + bv[(o + j) % bv.len()];
+            }
+        });
+        self.push(y, self.shape(a), &[a, b], Op::Add { a, b })
+    }
+
+    /// `a ⊙ b`, `b` broadcast over the leading dimensions of `a`.
+    pub fn mul(&mut self, a: Var, b: Var) -> Var {
+        self.broadcast_check(a, b, "mul");
+        let vals = self.vals();
+        let (av, bv) = (vals.get(a), vals.get(b));
+        let mut y = Buf::scratch(av.len());
+        par_chunks(&mut y, |o, c| {
+            for (j, y) in c.iter_mut().enumerate() {
+                *y = av[o + j] * bv[(o + j) % bv.len()];
+            }
+        });
+        self.push(y, self.shape(a), &[a, b], Op::Mul { a, b })
+    }
+
+    /// `αx + β`.
+    pub fn affine(&mut self, x: Var, alpha: f32, beta: f32) -> Var {
+        let xv = self.value(x);
+        let mut y = Buf::scratch(xv.len());
+        par_chunks(&mut y, |o, c| {
+            for (y, x) in c.iter_mut().zip(&xv[o..]) {
+                *y = alpha * x + beta;
+            }
+        });
+        self.push(y, self.shape(x), &[x], Op::Affine { x, alpha })
+    }
+
+    /// `sx`.
+    pub fn scale(&mut self, x: Var, s: f32) -> Var {
+        self.affine(x, s, 0.0)
+    }
+
+    /// `a − b` (same broadcasting as [`Tape::add`]).
+    pub fn sub(&mut self, a: Var, b: Var) -> Var {
+        let nb = self.scale(b, -1.0);
+        self.add(a, nb)
+    }
+
+    /// `f(x)` elementwise.
+    pub fn unary(&mut self, x: Var, f: Unary) -> Var {
+        let xv = self.value(x);
+        let mut y = Buf::scratch(xv.len());
+        par_chunks(&mut y, |o, c| {
+            for (y, &x) in c.iter_mut().zip(&xv[o..]) {
+                *y = f.apply(x);
+            }
+        });
+        self.push(y, self.shape(x), &[x], Op::Unary { x, f })
+    }
+
+    /// ReLU.
+    pub fn relu(&mut self, x: Var) -> Var {
+        self.unary(x, Unary::Relu)
+    }
+
+    /// GELU (tanh approximation).
+    pub fn gelu(&mut self, x: Var) -> Var {
+        self.unary(x, Unary::Gelu)
+    }
+
+    /// Logistic sigmoid.
+    pub fn sigmoid(&mut self, x: Var) -> Var {
+        self.unary(x, Unary::Sigmoid)
+    }
+
+    /// tanh.
+    pub fn tanh(&mut self, x: Var) -> Var {
+        self.unary(x, Unary::Tanh)
+    }
+
+    /// Softplus ln(1 + eˣ).
+    pub fn softplus(&mut self, x: Var) -> Var {
+        self.unary(x, Unary::Softplus)
+    }
+
+    /// eˣ.
+    pub fn exp(&mut self, x: Var) -> Var {
+        self.unary(x, Unary::Exp)
+    }
+}
+
+pub(crate) fn add_backward(g: &[f32], a: Var, b: Var, s: &mut Slots) {
+    let mut da = s.take(a);
+    if let Some(da) = da.as_deref_mut() {
+        crate::tensor::gemm::add_assign(da, g);
+    }
+    s.put(a, da);
+    let mut db = s.take(b);
+    if let Some(db) = db.as_deref_mut() {
+        let n = db.len();
+        add_col_sums(db, g, n);
+    }
+    s.put(b, db);
+}
+
+pub(crate) fn mul_backward(g: &[f32], a: Var, b: Var, v: &Vals, s: &mut Slots) {
+    let (av, bv) = (v.get(a), v.get(b));
+    let mut da = s.take(a);
+    if let Some(da) = da.as_deref_mut() {
+        par_chunks(da, |o, c| {
+            for (j, d) in c.iter_mut().enumerate() {
+                *d += g[o + j] * bv[(o + j) % bv.len()];
+            }
+        });
+    }
+    s.put(a, da);
+    let mut db = s.take(b);
+    if let Some(db) = db.as_deref_mut() {
+        let mut ga = Buf::scratch(g.len());
+        par_chunks(&mut ga, |o, c| {
+            for (j, d) in c.iter_mut().enumerate() {
+                *d = g[o + j] * av[o + j];
+            }
+        });
+        let n = db.len();
+        add_col_sums(db, &ga, n);
+    }
+    s.put(b, db);
+}
+
+pub(crate) fn affine_backward(g: &[f32], x: Var, alpha: f32, s: &mut Slots) {
+    let mut dx = s.take(x);
+    if let Some(dx) = dx.as_deref_mut() {
+        par_chunks(dx, |o, c| {
+            for (d, g) in c.iter_mut().zip(&g[o..]) {
+                *d += alpha * g;
+            }
+        });
+    }
+    s.put(x, dx);
+}
+
+pub(crate) fn unary_backward(g: &[f32], y: &[f32], x: Var, f: Unary, v: &Vals, s: &mut Slots) {
+    let xv = v.get(x);
+    let mut dx = s.take(x);
+    if let Some(dx) = dx.as_deref_mut() {
+        par_chunks(dx, |o, c| {
+            for (j, d) in c.iter_mut().enumerate() {
+                let i = o + j;
+                *d += g[i] * f.derivative(xv[i], y[i]);
+            }
+        });
+    }
+    s.put(x, dx);
+}

@@ -1,0 +1,231 @@
+//! Linear layers `y = x·Wᵀ + b` (weights `[out, in]` as in PyTorch) and batched matrix products
+//! `C_i = op(A_i)·op(B_i)` (op = optional transpose), e.g. per-time-step controller matrices.
+//!
+//! Backward of `y = x·Wᵀ + b`: `dx = dy·W`, `dW = dyᵀ·x`, `db = Σ_rows dy`.
+//! Backward of `C = op(A)·op(B)`: `d op(A) = dC·op(B)ᵀ`, `d op(B) = op(A)ᵀ·dC`, each written
+//! through the same transposed view as its input, so no transpose is ever materialised.
+
+use faer::{MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+use crate::tensor::gemm::{PAR_MIN_FLOPS, add_col_sums, gemm, gemm_with, par_for, view, view_mut};
+use crate::tensor::pool::Buf;
+use crate::tensor::shape::Shape;
+use crate::tensor::tape::{Op, Slots, Tape, Vals, Var};
+
+/// `y[n, o] = x[n, i]·w[o, i]ᵀ + b[o]`.
+pub fn linear_forward(
+    y: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    n: usize,
+    i: usize,
+    o: usize,
+) {
+    if let Some(b) = b {
+        y.chunks_mut(o).for_each(|r| r.copy_from_slice(b));
+    }
+    gemm(
+        view_mut(y, n, o, o),
+        b.is_some(),
+        view(x, n, i, i),
+        view(w, o, i, i).transpose(),
+        1.0,
+    );
+}
+
+pub(crate) fn linear_backward(g: &[f32], x: Var, w: Var, b: Option<Var>, v: &Vals, s: &mut Slots) {
+    let ws = s.shape(w);
+    let (o, i) = (ws.dim(0), ws.dim(1));
+    let n = g.len() / o;
+    let mut dx = s.take(x);
+    if let Some(dx) = dx.as_deref_mut() {
+        gemm(
+            view_mut(dx, n, i, i),
+            true,
+            view(g, n, o, o),
+            view(v.get(w), o, i, i),
+            1.0,
+        );
+    }
+    s.put(x, dx);
+    let mut dw = s.take(w);
+    if let Some(dw) = dw.as_deref_mut() {
+        gemm(
+            view_mut(dw, o, i, i),
+            true,
+            view(g, n, o, o).transpose(),
+            view(v.get(x), n, i, i),
+            1.0,
+        );
+    }
+    s.put(w, dw);
+    if let Some(b) = b {
+        let mut db = s.take(b);
+        if let Some(db) = db.as_deref_mut() {
+            add_col_sums(db, g, o);
+        }
+        s.put(b, db);
+    }
+}
+
+/// `op(M)` for a stored row-major `rows × cols` matrix: itself or its transpose.
+fn op_view(m: &[f32], rows: usize, cols: usize, t: bool) -> MatRef<'_, f32> {
+    let m = view(m, rows, cols, cols);
+    if t { m.transpose() } else { m }
+}
+
+fn op_view_mut(m: &mut [f32], rows: usize, cols: usize, t: bool) -> MatMut<'_, f32> {
+    let m = view_mut(m, rows, cols, cols);
+    if t { m.transpose_mut() } else { m }
+}
+
+/// Runs `f(index, chunk, par)` over the `per`-sized chunks of `out`: in parallel over the batch
+/// with sequential GEMMs when each product is small, else one after another with threaded GEMMs.
+fn over_batch(
+    out: &mut [f32],
+    per: usize,
+    (m, n, k): (usize, usize, usize),
+    f: impl Fn(usize, &mut [f32], Par) + Sync,
+) {
+    if m * n * k < PAR_MIN_FLOPS && rayon::current_num_threads() > 1 {
+        out.par_chunks_mut(per)
+            .enumerate()
+            .for_each(|(i, c)| f(i, c, Par::Seq));
+    } else {
+        let par = par_for(m, n, k);
+        out.chunks_mut(per)
+            .enumerate()
+            .for_each(|(i, c)| f(i, c, par));
+    }
+}
+
+/// Dimensions `(batch, m, k, n)` of `op(A)·op(B)` for stored shapes `a`, `b` (rank 3).
+fn bmm_dims(a: Shape, b: Shape, ta: bool, tb: bool) -> (usize, usize, usize, usize) {
+    assert!(
+        a.rank() == 3 && b.rank() == 3 && a.dim(0) == b.dim(0),
+        "bmm of {a:?} and {b:?}"
+    );
+    let (m, k) = if ta {
+        (a.dim(2), a.dim(1))
+    } else {
+        (a.dim(1), a.dim(2))
+    };
+    let (k2, n) = if tb {
+        (b.dim(2), b.dim(1))
+    } else {
+        (b.dim(1), b.dim(2))
+    };
+    assert_eq!(
+        k, k2,
+        "bmm inner dimensions of {a:?} (t={ta}) and {b:?} (t={tb})"
+    );
+    (a.dim(0), m, k, n)
+}
+
+impl Tape<'_> {
+    /// `x·Wᵀ + b` over the last dimension of `x` (`w: [out, in]`, `b: [out]`).
+    pub fn linear(&mut self, x: Var, w: Var, b: Option<Var>) -> Var {
+        let (xs, ws) = (self.shape(x), self.shape(w));
+        assert!(
+            ws.rank() == 2 && xs.last() == ws.dim(1),
+            "linear: x {xs:?} with weight {ws:?}"
+        );
+        let (n, i, o) = (xs.rows(), ws.dim(1), ws.dim(0));
+        if let Some(b) = b {
+            assert_eq!(self.shape(b).dims(), &[o], "linear: bias shape");
+        }
+        let mut y = Buf::scratch(n * o);
+        let vals = self.vals();
+        linear_forward(
+            &mut y,
+            vals.get(x),
+            vals.get(w),
+            b.map(|b| vals.get(b)),
+            n,
+            i,
+            o,
+        );
+        self.push(
+            y,
+            xs.with_last(o),
+            &[x, w, b.unwrap_or(x)],
+            Op::Linear { x, w, b },
+        )
+    }
+
+    /// Batched `op(a_i)·op(b_i)` for rank-3 `a`, `b` (`ta`/`tb` transpose each matrix).
+    pub fn bmm(&mut self, a: Var, b: Var, ta: bool, tb: bool) -> Var {
+        let (sa, sb) = (self.shape(a), self.shape(b));
+        let (batch, m, k, n) = bmm_dims(sa, sb, ta, tb);
+        let mut c = Buf::scratch(batch * m * n);
+        let vals = self.vals();
+        let (av, bv) = (vals.get(a), vals.get(b));
+        let (ra, ca) = (sa.dim(1), sa.dim(2));
+        let (rb, cb) = (sb.dim(1), sb.dim(2));
+        over_batch(&mut c, m * n, (m, n, k), |i, ci, par| {
+            gemm_with(
+                view_mut(ci, m, n, n),
+                false,
+                op_view(&av[i * ra * ca..(i + 1) * ra * ca], ra, ca, ta),
+                op_view(&bv[i * rb * cb..(i + 1) * rb * cb], rb, cb, tb),
+                1.0,
+                par,
+            );
+        });
+        self.push(
+            c,
+            Shape::new(&[batch, m, n]),
+            &[a, b],
+            Op::Bmm { a, b, ta, tb },
+        )
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn bmm_backward(
+    g: &[f32],
+    out: Shape,
+    a: Var,
+    b: Var,
+    ta: bool,
+    tb: bool,
+    v: &Vals,
+    s: &mut Slots,
+) {
+    let (sa, sb) = (s.shape(a), s.shape(b));
+    let (m, n) = (out.dim(1), out.dim(2));
+    let (ra, ca) = (sa.dim(1), sa.dim(2));
+    let (rb, cb) = (sb.dim(1), sb.dim(2));
+    let k = if ta { ra } else { ca };
+    let (av, bv) = (v.get(a), v.get(b));
+    let mut da = s.take(a);
+    if let Some(da) = da.as_deref_mut() {
+        over_batch(da, ra * ca, (m, k, n), |i, dai, par| {
+            gemm_with(
+                op_view_mut(dai, ra, ca, ta),
+                true,
+                view(&g[i * m * n..(i + 1) * m * n], m, n, n),
+                op_view(&bv[i * rb * cb..(i + 1) * rb * cb], rb, cb, tb).transpose(),
+                1.0,
+                par,
+            );
+        });
+    }
+    s.put(a, da);
+    let mut db = s.take(b);
+    if let Some(db) = db.as_deref_mut() {
+        over_batch(db, rb * cb, (k, n, m), |i, dbi, par| {
+            gemm_with(
+                op_view_mut(dbi, rb, cb, tb),
+                true,
+                op_view(&av[i * ra * ca..(i + 1) * ra * ca], ra, ca, ta).transpose(),
+                view(&g[i * m * n..(i + 1) * m * n], m, n, n),
+                1.0,
+                par,
+            );
+        });
+    }
+    s.put(b, db);
+}

@@ -1,0 +1,90 @@
+//! AdamW (decoupled weight decay, bias-corrected moments; exactly PyTorch's `torch.optim.AdamW`)
+//! and gradient clipping by global norm.
+//!
+//! One step at count t: `p ← p·(1 − lr·wd)`, `m ← β₁m + (1−β₁)g`, `v ← β₂v + (1−β₂)g²`,
+//! `p ← p − (lr / (1−β₁ᵗ)) · m / (√v / √(1−β₂ᵗ) + ε)`. Frozen parameters and parameters without a
+//! gradient are skipped entirely (no decay, no moment update).
+
+use super::params::{Grads, ParamStore};
+
+/// The AdamW optimiser with its moment estimates.
+#[derive(Clone, Debug)]
+pub struct AdamW {
+    /// Learning rate.
+    pub lr: f32,
+    /// First-moment decay β₁.
+    pub beta1: f32,
+    /// Second-moment decay β₂.
+    pub beta2: f32,
+    /// Denominator offset ε.
+    pub eps: f32,
+    /// Decoupled weight decay.
+    pub weight_decay: f32,
+    t: u64,
+    moments: Vec<Option<(Vec<f32>, Vec<f32>)>>,
+}
+
+impl AdamW {
+    /// AdamW with PyTorch's defaults for β (0.9, 0.999) and ε (1e-8).
+    pub fn new(lr: f32, weight_decay: f32) -> Self {
+        Self {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay,
+            t: 0,
+            moments: Vec::new(),
+        }
+    }
+
+    /// Number of steps taken.
+    pub fn steps(&self) -> u64 {
+        self.t
+    }
+
+    /// Applies one update to every unfrozen parameter that has a gradient in `grads`.
+    pub fn step(&mut self, store: &mut ParamStore, grads: &Grads) {
+        self.t += 1;
+        if self.moments.len() < store.len() {
+            self.moments.resize(store.len(), None);
+        }
+        let t = self.t as i32;
+        let bc1 = 1.0 - self.beta1.powi(t);
+        let bc2_sqrt = (1.0 - self.beta2.powi(t)).sqrt();
+        let step_size = self.lr / bc1;
+        let decay = 1.0 - self.lr * self.weight_decay;
+        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
+        for (id, g) in grads.iter() {
+            if store.is_frozen(id) {
+                continue;
+            }
+            let p = store.value_mut(id);
+            let (m, v) = self.moments[id.index()]
+                .get_or_insert_with(|| (vec![0.0; p.len()], vec![0.0; p.len()]));
+            for j in 0..p.len() {
+                m[j] = b1 * m[j] + (1.0 - b1) * g[j];
+                v[j] = b2 * v[j] + (1.0 - b2) * g[j] * g[j];
+                p[j] *= decay;
+                p[j] -= step_size * m[j] / (v[j].sqrt() / bc2_sqrt + eps);
+            }
+        }
+    }
+}
+
+/// Scales all gradients so their global L2 norm is at most `max_norm` (as
+/// `torch.nn.utils.clip_grad_norm_`); returns the norm before clipping.
+pub fn clip_grad_norm(grads: &mut Grads, max_norm: f32) -> f32 {
+    let total = grads
+        .iter()
+        .map(|(_, g)| g.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>())
+        .sum::<f64>()
+        .sqrt() as f32;
+    if total > max_norm {
+        let s = max_norm / (total + 1e-6);
+        for (_, g) in grads.iter_mut() {
+            g.iter_mut().for_each(|x| *x *= s);
+        }
+    }
+    total
+}
