@@ -35,8 +35,18 @@ pub fn view(s: &[f32], rows: usize, cols: usize, stride: usize) -> MatRef<'_, f3
 }
 
 /// Mutable row-major view of `rows × cols` elements of `s`, consecutive rows `stride` apart.
+///
+/// (faer 0.24.4's `from_row_major_slice_with_stride_mut` swaps the strides, so the view is built
+/// from raw parts here.)
 pub fn view_mut(s: &mut [f32], rows: usize, cols: usize, stride: usize) -> MatMut<'_, f32> {
-    MatMut::from_row_major_slice_with_stride_mut(s, rows, cols, stride)
+    assert!(
+        rows == 0 || cols == 0 || ((rows - 1) * stride + cols <= s.len() && cols <= stride),
+        "view_mut: {rows}×{cols} with row stride {stride} exceeds {} elements",
+        s.len()
+    );
+    // SAFETY: the assertion keeps every element (i, j) at i·stride + j inside `s`, distinct
+    // (cols ≤ stride), and the view borrows `s` mutably for its lifetime.
+    unsafe { MatMut::from_raw_parts_mut(s.as_mut_ptr(), rows, cols, stride as isize, 1) }
 }
 
 /// `dst = alpha · a · b` (or `dst += …` when `accumulate`), parallelism chosen by size.

@@ -1,0 +1,280 @@
+//! Finite-difference gradient checks of every op of the tape, at several shapes, including masks
+//! and the attention's relative-position bias (see `tempo::tensor::gradcheck` for the method).
+
+use tempo::tensor::gradcheck::{Input, assert_grads, check};
+use tempo::tensor::{GruWeights, ParamStore, RelBias, Tape, Unary, Var, t5_buckets};
+
+const TOL: f64 = 1e-2;
+
+fn randn(shape: &[usize], seed: u64) -> Input {
+    Input::randn(shape, 1.0, 0.0, seed)
+}
+
+fn run(name: &str, inputs: &[Input], f: &dyn Fn(&mut Tape, &[Var]) -> Var) {
+    assert_grads(name, &ParamStore::new(), inputs, f, TOL);
+}
+
+#[test]
+fn checker_catches_a_wrong_gradient() {
+    // y = detach(x) ⊙ x: the tape sees dy/dx = x, finite differences see 2x.
+    let f = |t: &mut Tape, v: &[Var]| {
+        let c = t.detach(v[0]);
+        t.mul(c, v[0])
+    };
+    let res = check(&ParamStore::new(), &[randn(&[4, 5], 1)], &f, 1e-2, 3, 7);
+    assert!(res[0].rel_err > 0.3, "a wrong gradient passed: {res:?}");
+}
+
+#[test]
+fn linear_and_bmm() {
+    for (n, i, o) in [(1, 1, 1), (5, 3, 4), (17, 8, 6)] {
+        run(
+            "linear",
+            &[randn(&[n, i], 1), randn(&[o, i], 2), randn(&[o], 3)],
+            &|t, v| t.linear(v[0], v[1], Some(v[2])),
+        );
+        run(
+            "linear no bias",
+            &[randn(&[2, n, i], 4), randn(&[o, i], 5)],
+            &|t, v| t.linear(v[0], v[1], None),
+        );
+    }
+    for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+        let (b, m, k, n) = (3, 4, 5, 2);
+        let a = if ta { [b, k, m] } else { [b, m, k] };
+        let bb = if tb { [b, n, k] } else { [b, k, n] };
+        run("bmm", &[randn(&a, 6), randn(&bb, 7)], &move |t, v| {
+            t.bmm(v[0], v[1], ta, tb)
+        });
+    }
+}
+
+#[test]
+fn elementwise_binary_and_affine() {
+    for (a, b) in [
+        (vec![3, 4], vec![3, 4]),
+        (vec![2, 3, 4], vec![4]),
+        (vec![2, 3, 4], vec![3, 4]),
+    ] {
+        run("add", &[randn(&a, 1), randn(&b, 2)], &|t, v| {
+            t.add(v[0], v[1])
+        });
+        run("sub", &[randn(&a, 1), randn(&b, 2)], &|t, v| {
+            t.sub(v[0], v[1])
+        });
+        run("mul", &[randn(&a, 3), randn(&b, 4)], &|t, v| {
+            t.mul(v[0], v[1])
+        });
+    }
+    run("affine", &[randn(&[7, 3], 5)], &|t, v| {
+        t.affine(v[0], -1.7, 0.3)
+    });
+    // Aliased inputs: x ⊙ x and x + x.
+    run("mul alias", &[randn(&[6], 6)], &|t, v| t.mul(v[0], v[0]));
+    run("add alias", &[randn(&[6], 6)], &|t, v| t.add(v[0], v[0]));
+}
+
+/// Values of `shape` at least 0.2 away from zero (ReLU's and GELU's kink region).
+fn away_from_zero(shape: &[usize], seed: u64) -> Input {
+    let mut x = randn(shape, seed);
+    x.data
+        .iter_mut()
+        .for_each(|v| *v = v.signum() * (v.abs() + 0.2));
+    x
+}
+
+#[test]
+fn unary_functions() {
+    for f in [
+        Unary::Relu,
+        Unary::Gelu,
+        Unary::Sigmoid,
+        Unary::Tanh,
+        Unary::Softplus,
+        Unary::Exp,
+    ] {
+        for shape in [vec![5], vec![3, 7]] {
+            run(
+                &format!("{f:?}"),
+                &[away_from_zero(&shape, 9)],
+                &move |t, v| t.unary(v[0], f),
+            );
+        }
+    }
+    let pos = Input::randn([4, 4], 0.3, 2.0, 3);
+    run("sqrt", &[pos], &|t, v| t.unary(v[0], Unary::Sqrt));
+}
+
+#[test]
+fn layout_ops() {
+    for axis in 0..3 {
+        let (mut s1, mut s2) = (vec![2, 3, 4], vec![2, 3, 4]);
+        s2[axis] = 5;
+        s1[axis] = 1;
+        run("concat", &[randn(&s1, 1), randn(&s2, 2)], &move |t, v| {
+            t.concat(&[v[0], v[1]], axis)
+        });
+        run("slice", &[randn(&[3, 4, 5], 3)], &move |t, v| {
+            t.slice(v[0], axis, 1, 2)
+        });
+    }
+    run("reshape", &[randn(&[2, 3, 4], 4)], &|t, v| {
+        let r = t.reshape(v[0], [6, 4]);
+        t.mul(r, r)
+    });
+}
+
+#[test]
+fn layer_norm() {
+    for shape in [vec![1, 8], vec![5, 8], vec![2, 70, 16]] {
+        let d = *shape.last().unwrap();
+        let g = Input::randn([d], 0.5, 1.0, 2);
+        run(
+            "layer_norm",
+            &[randn(&shape, 1), g, randn(&[d], 3)],
+            &|t, v| t.layer_norm(v[0], v[1], v[2], 1e-5),
+        );
+    }
+}
+
+#[test]
+fn attention_with_and_without_bias() {
+    for (b, len, heads, dh) in [(1, 1, 1, 2), (2, 5, 2, 3), (2, 20, 4, 4)] {
+        let d = heads * dh;
+        let qkv = randn(&[b, len, 3 * d], 1);
+        run("attention", std::slice::from_ref(&qkv), &move |t, v| {
+            t.attention(v[0], heads, None)
+        });
+        if len == 1 {
+            continue; // one key: the bias cancels in the softmax
+        }
+        // 6 buckets so that several distances share one (log buckets beyond distance 3).
+        let buckets = t5_buckets(len, 6, 16);
+        let table = randn(&[heads, 6], 2);
+        run("attention+bias", &[qkv, table], &move |t, v| {
+            let bias = RelBias {
+                table: v[1],
+                buckets: buckets.clone(),
+            };
+            t.attention(v[0], heads, Some(bias))
+        });
+    }
+}
+
+fn gru_inputs(b: usize, len: usize, i: usize, h: usize) -> Vec<Input> {
+    vec![
+        randn(&[b, len, i], 1),
+        Input::randn([3 * h, i], 0.5, 0.0, 2),
+        Input::randn([3 * h, h], 0.5, 0.0, 3),
+        Input::randn([3 * h], 0.5, 0.0, 4),
+        Input::randn([3 * h], 0.5, 0.0, 5),
+        Input::randn([b, h], 0.5, 0.0, 6),
+    ]
+}
+
+fn gru_weights(v: &[Var]) -> GruWeights {
+    GruWeights {
+        wih: v[1],
+        whh: v[2],
+        bih: v[3],
+        bhh: v[4],
+    }
+}
+
+#[test]
+fn gru_sequence() {
+    for (b, len, i, h) in [(1, 1, 2, 3), (2, 4, 3, 5), (3, 9, 4, 4)] {
+        let inp = gru_inputs(b, len, i, h);
+        run("gru h0", &inp, &|t, v| {
+            t.gru(v[0], Some(v[5]), gru_weights(v))
+        });
+        if len > 1 {
+            // (from a zero state, weight_hh has no effect on the first step)
+            run("gru", &inp[..5], &|t, v| t.gru(v[0], None, gru_weights(v)));
+        }
+    }
+}
+
+#[test]
+fn linear_scan() {
+    for (b, len, d) in [(1, 1, 3), (2, 6, 4), (3, 30, 5)] {
+        // Decays in (0, 1) as Hawk's RG-LRU produces them.
+        let mut a = randn(&[b, len, d], 1);
+        a.data.iter_mut().for_each(|v| *v = 0.5 + 0.4 * v.tanh());
+        let inp = [a, randn(&[b, len, d], 2), randn(&[b, d], 3)];
+        run("scan h0", &inp, &|t, v| t.scan(v[0], v[1], Some(v[2])));
+        if len > 1 {
+            // (from a zero state, the first decay has no effect)
+            run("scan", &inp[..2], &|t, v| t.scan(v[0], v[1], None));
+        }
+    }
+}
+
+#[test]
+fn cross_entropy_with_mask() {
+    for (n, c) in [(1, 2), (7, 4), (40, 9)] {
+        let targets: Vec<u32> = (0..n).map(|i| ((i * 7 + 3) % c) as u32).collect();
+        let mask: Vec<f32> = (0..n)
+            .map(|i| {
+                if i % 3 == 1 {
+                    0.0
+                } else {
+                    1.0 + (i % 2) as f32
+                }
+            })
+            .collect();
+        let (t1, t2) = (targets.clone(), targets.clone());
+        run("xent", &[randn(&[n, c], 1)], &move |t, v| {
+            t.cross_entropy(v[0], &t1, None)
+        });
+        if n > 1 {
+            run("xent mask", &[randn(&[n, c], 2)], &move |t, v| {
+                t.cross_entropy(v[0], &t2, Some(&mask))
+            });
+        }
+    }
+}
+
+#[test]
+fn masked_rows_get_no_gradient() {
+    let mut t = Tape::without_params();
+    let x = t.leaf(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], [3, 2], true);
+    let loss = t.cross_entropy(x, &[0, 1, 0], Some(&[1.0, 0.0, 1.0]));
+    t.backward_seeded(loss, &[1.0]);
+    let g = t.grad(x).unwrap();
+    assert_eq!(&g[2..4], &[0.0, 0.0]);
+    assert!(g[0] != 0.0 && g[4] != 0.0);
+}
+
+#[test]
+fn gaussian_and_kl() {
+    for shape in [vec![1, 1], vec![5, 3], vec![2, 4, 6]] {
+        let d = *shape.last().unwrap();
+        let lv = Input::randn(&shape[..], 0.5, 0.0, 3);
+        let inp = [randn(&shape, 1), randn(&shape, 2), lv];
+        run("gauss", &inp, &|t, v| t.gaussian_loglik(v[0], v[1], v[2]));
+        let shared = [
+            randn(&shape, 1),
+            randn(&shape, 2),
+            Input::randn([d], 0.5, 0.0, 4),
+        ];
+        run("gauss shared var", &shared, &|t, v| {
+            t.gaussian_loglik(v[0], v[1], v[2])
+        });
+        run("kl", &inp[1..], &|t, v| t.kl_std_normal(v[0], v[1]));
+    }
+}
+
+#[test]
+fn reductions() {
+    for shape in [vec![1], vec![4, 5], vec![2, 3, 4]] {
+        run("sum", &[randn(&shape, 1)], &|t, v| {
+            let s = t.mul(v[0], v[0]);
+            t.sum(s)
+        });
+        run("mean", &[randn(&shape, 2)], &|t, v| {
+            let s = t.mul(v[0], v[0]);
+            t.mean(s)
+        });
+    }
+}
