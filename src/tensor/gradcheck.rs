@@ -151,3 +151,63 @@ pub fn assert_grads(
         );
     }
 }
+
+/// [`check`] for the parameters of a model: each unfrozen parameter of `store` is perturbed on
+/// its own along `dirs` random directions; `f` builds the model's output on a fresh tape.
+pub fn check_params(
+    store: &ParamStore,
+    f: &dyn Fn(&mut Tape) -> Var,
+    eps: f32,
+    dirs: usize,
+    seed: u64,
+) -> Vec<(String, Check)> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut t = Tape::new(store);
+    let y = f(&mut t);
+    let w: Vec<f32> = (0..t.shape(y).numel()).map(|_| normal(&mut rng)).collect();
+    t.backward_seeded(y, &w);
+    let grads = t.take_param_grads();
+    drop(t);
+    let eval = |s: &ParamStore| -> f64 {
+        let mut t = Tape::new(s);
+        let y = f(&mut t);
+        t.value(y)
+            .iter()
+            .zip(&w)
+            .map(|(&a, &b)| f64::from(a) * f64::from(b))
+            .sum()
+    };
+    let mut out = Vec::new();
+    for (id, p) in store.iter().filter(|(_, p)| !p.frozen) {
+        let rms = (p.value.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>()
+            / p.value.len() as f64)
+            .sqrt();
+        let h = eps * rms.max(1e-1) as f32;
+        let mut worst = Check {
+            rel_err: 0.0,
+            numeric: f64::INFINITY,
+        };
+        for _ in 0..dirs {
+            let u: Vec<f32> = (0..p.value.len()).map(|_| normal(&mut rng)).collect();
+            let g = grads.get(id).unwrap_or(&[]);
+            let analytic: f64 = g
+                .iter()
+                .zip(&u)
+                .map(|(&g, &u)| f64::from(g) * f64::from(u))
+                .sum();
+            let mut shifted = store.clone();
+            let mut at = |sign: f32| {
+                for (x, (x0, du)) in shifted.value_mut(id).iter_mut().zip(p.value.iter().zip(&u)) {
+                    *x = x0 + sign * h * du;
+                }
+                eval(&shifted)
+            };
+            let numeric = (at(1.0) - at(-1.0)) / (2.0 * f64::from(h));
+            let denom = analytic.abs().max(numeric.abs()).max(1e-12);
+            worst.rel_err = worst.rel_err.max((analytic - numeric).abs() / denom);
+            worst.numeric = worst.numeric.min(numeric.abs());
+        }
+        out.push((p.name.clone(), worst));
+    }
+    out
+}

@@ -1,6 +1,6 @@
 //! The reference model of the core's benchmark and tests: a pre-LN causal transformer
 //! (observation → Linear → learned positions → L blocks of [LN → causal MHA (+ optional T5
-//! relative-position bias) → residual; LN → MLP(ReLU) → residual] → LN → Linear to classes),
+//! relative-position bias) → residual; LN → MLP → residual] → LN → Linear to classes),
 //! with a low-rank linear controller `ê = e + U·D·e` that can be inserted after any block (the
 //! metacontroller's intervention), and tape-free incremental stepping for rollouts.
 //! `benches/core_torch.py` is the same model in PyTorch. The model issues build their own models
@@ -37,6 +37,8 @@ pub struct TransformerConfig {
     pub max_len: usize,
     /// Relative-position buckets (0: no relative-position bias).
     pub rel_buckets: usize,
+    /// MLP activation (the paper: ReLU).
+    pub act: Unary,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -174,7 +176,7 @@ impl Transformer {
             e = t.add(e, a);
             let h = Self::ln(t, e, blk.ln2);
             let h = Self::linear(t, h, blk.fc1);
-            let h = t.relu(h);
+            let h = t.unary(h, self.cfg.act);
             let h = Self::linear(t, h, blk.fc2);
             e = t.add(e, h);
         }
@@ -234,7 +236,7 @@ impl Transformer {
             e.iter_mut().zip(h.iter()).for_each(|(x, y)| *x += y);
             layer_norm_forward(h, e, v(blk.ln2.w), v(blk.ln2.b), LN_EPS, None);
             linear_forward(m, h, v(blk.fc1.w), Some(v(blk.fc1.b)), b, d, hm);
-            unary_inplace(m, Unary::Relu);
+            unary_inplace(m, self.cfg.act);
             linear_forward(h, m, v(blk.fc2.w), Some(v(blk.fc2.b)), b, hm, d);
             e.iter_mut().zip(h.iter()).for_each(|(x, y)| *x += y);
         }
