@@ -3,7 +3,8 @@
 //!
 //! Data flow (DESIGN.md): a [`config::Config`] drives the stages
 //! data → base → {probe, control} → meta | compile → rl. The modules follow that order:
-//! [`env`] and [`expert`] make demonstrations, [`data`] stores them as MCAP.
+//! [`env`] and [`expert`] make demonstrations, [`data`] stores them as MCAP, [`tensor`] is the
+//! differentiable core every model is built on, [`eval`] scores policies in the environment.
 
 pub mod bench;
 pub mod cli;
@@ -14,3 +15,4 @@ pub mod eval;
 pub mod expert;
 pub mod progress;
 pub mod seed;
+pub mod tensor;
