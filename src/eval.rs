@@ -8,7 +8,7 @@
 //! * per subgoal transition g → g′: how often the pair g′ is completed once g is done — the
 //!   post-training task consists only of transitions absent from pretraining.
 
-use crate::config::EnvConfig;
+use crate::config::{EnvConfig, ObsEncoding};
 use crate::data::batch::InputSpec;
 use crate::env::BatchEnv;
 use crate::env::grid_pinpad::{ACTIONS, GridPinpad, Status};
@@ -41,6 +41,7 @@ pub struct RolloutSpec {
     pub batch: usize,
     pub seed: u64,
     /// The inputs the policy expects.
+    pub encoding: ObsEncoding,
     pub prev_action: bool,
 }
 
@@ -70,7 +71,7 @@ impl RolloutStats {
 
 /// Runs `spec.episodes` episodes of `policy` and measures them.
 pub fn rollout(spec: &RolloutSpec, policy: &mut dyn Policy) -> anyhow::Result<RolloutStats> {
-    let input = InputSpec::new(&spec.env, spec.prev_action);
+    let input = InputSpec::new(&spec.env, spec.encoding, spec.prev_action);
     let dim = input.dim();
     let mut stats = RolloutStats::default();
     let (mut successes, mut wrong, mut truncated, mut steps) = (0, 0, 0, 0);

@@ -19,7 +19,7 @@ fn presets_are_valid_and_paper_is_the_paper() {
         (p.env.grid, p.env.colours, p.env.walls, p.env.max_steps),
         (7, 8, 4, 100)
     );
-    assert_eq!(p.env.obs, ObsEncoding::Paper);
+    assert_eq!(p.base.obs, ObsEncoding::Paper);
     assert_eq!(p.data.tasks, "pretrain");
 }
 
@@ -28,16 +28,16 @@ fn overrides_set_typed_values() {
     let c = set(&[
         "env.grid=6",
         "data.epsilon=0",
-        "env.obs=egocentric",
+        "base.obs=egocentric",
         "data.tasks=0-1-2-3",
     ])
     .unwrap();
     assert_eq!(c.env.grid, 6);
     assert_eq!(c.data.epsilon, 0.0);
-    assert_eq!(c.env.obs, ObsEncoding::Egocentric);
+    assert_eq!(c.base.obs, ObsEncoding::Egocentric);
     assert_eq!(c.data.tasks, "0-1-2-3");
-    let c = set(&["env.obs=\"paper\"", "data.episodes_per_task = 500"]).unwrap();
-    assert_eq!(c.env.obs, ObsEncoding::Paper);
+    let c = set(&["base.obs=\"paper\"", "data.episodes_per_task = 500"]).unwrap();
+    assert_eq!(c.base.obs, ObsEncoding::Paper);
     assert_eq!(c.data.episodes_per_task, 500);
     // Every listed key can be set to its own value.
     let base = Config::preset(Preset::Cpu);
@@ -81,8 +81,8 @@ fn wrong_type_is_named() {
     assert!(err.to_string().contains("integer"), "{err}");
     let err = set(&["env.grid=6.5"]).unwrap_err();
     assert!(err.to_string().contains("env.grid"), "{err}");
-    let err = set(&["env.obs=pixels"]).unwrap_err();
-    assert!(err.to_string().contains("env.obs"), "{err}");
+    let err = set(&["base.obs=pixels"]).unwrap_err();
+    assert!(err.to_string().contains("base.obs"), "{err}");
     let err = set(&["env=3"]).unwrap_err();
     assert!(err.to_string().contains("section"), "{err}");
     assert!(matches!(

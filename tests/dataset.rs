@@ -180,7 +180,7 @@ fn batches_pad_mask_and_feed_the_previous_action() {
     let mut all: Vec<usize> = train.iter().chain(&val).copied().collect();
     all.sort();
     assert_eq!(all, (0..96).collect::<Vec<_>>(), "a partition");
-    let spec = InputSpec::new(&cfg.env, true);
+    let spec = InputSpec::new(&cfg.env, ObsEncoding::Paper, true);
     assert_eq!(spec.dim(), 637 + 4);
     let idx = [3, 10, 50];
     let b = SeqBatch::new(&d, &idx, &spec);

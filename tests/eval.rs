@@ -13,6 +13,7 @@ fn spec(tasks: Vec<Vec<u8>>, task_agnostic: bool) -> RolloutSpec {
         episodes: 300,
         batch: 128,
         seed: 4,
+        encoding: tempo::config::ObsEncoding::Paper,
         prev_action: true,
     }
 }

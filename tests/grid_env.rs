@@ -94,9 +94,9 @@ fn paper_observation_is_637_one_hot_with_one_agent_bit() {
 
 #[test]
 fn egocentric_view_centres_the_agent() {
-    let mut cfg = paper();
-    cfg.env.obs = ObsEncoding::Egocentric;
-    let env = GridPinpad::new(&cfg.env, pretrain(), 16, 3).unwrap();
+    let cfg = paper();
+    let mut env = GridPinpad::new(&cfg.env, pretrain(), 16, 3).unwrap();
+    env.set_encoding(ObsEncoding::Egocentric);
     let grid = env.grid.clone();
     assert_eq!(env.obs_dim(), 13 * 13 * 13);
     let mut o = vec![0.0; 16 * env.obs_dim()];

@@ -39,9 +39,8 @@ pub fn run(config: &Config, batch: usize, steps: usize) -> anyhow::Result<()> {
             }
             let secs = start.elapsed().as_secs_f64();
             println!(
-                "env step ({policy:>6} actions, batch {batch}, obs {:?} {}): {:.2} M env-steps/s on 1 core \
+                "env step ({policy:>6} actions, batch {batch}, paper obs {}): {:.2} M env-steps/s on 1 core \
                  ({resets} resets, observations written every step)",
-                config.env.obs,
                 env.obs_dim(),
                 (steps * batch) as f64 / secs / 1e6,
             );

@@ -22,6 +22,12 @@ pub struct Config {
     pub env: EnvConfig,
     /// Expert demonstrations D and D* (PAPER.md §2).
     pub data: DataConfig,
+    /// The pretrained autoregressive model (PAPER.md §3).
+    pub base: BaseConfig,
+    /// Linear probes of the subgoal per layer (PAPER.md §4.1).
+    pub probe: ProbeConfig,
+    /// Supervised per-subgoal controllers (PAPER.md §4.2).
+    pub control: ControlConfig,
 }
 
 /// How an observation is laid out for the model.
@@ -47,8 +53,6 @@ pub struct EnvConfig {
     pub walls: usize,
     /// T: episodes are truncated after this many steps.
     pub max_steps: usize,
-    /// Observation encoding handed to models.
-    pub obs: ObsEncoding,
 }
 
 /// Expert datasets D (ε-noisy) and D* (ε = 0).
@@ -68,6 +72,88 @@ pub struct DataConfig {
     pub seed: u64,
     /// How many episodes per dataset also get a JSON trace channel for Foxglove.
     pub trace_episodes: usize,
+}
+
+/// The base autoregressive model and its training (Eq. 5, Tables A4, A16).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BaseConfig {
+    /// Observation encoding fed to the model (stored datasets are encoding-free).
+    pub obs: ObsEncoding,
+    /// Transformer blocks L.
+    pub layers: usize,
+    /// Residual width n_e.
+    pub width: usize,
+    /// Attention heads (head dimension = width / heads).
+    pub heads: usize,
+    /// MLP hidden size (a multiple of `width`).
+    pub mlp: usize,
+    /// T5 relative-position buckets of the attention bias (0: none).
+    pub rel_buckets: usize,
+    /// Also learn absolute position embeddings (the paper uses only the relative bias).
+    pub abs_pos: bool,
+    /// Variance scaling of every initialiser.
+    pub init_scale: f64,
+    /// Feed the previous action as an input (PAPER.md open question 6).
+    pub prev_action: bool,
+    /// λ: weight of the next-observation loss (a categorical over the agent's next cell, the
+    /// only part of o_{t+1} that changes within an episode).
+    pub obs_weight: f64,
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Trajectories per batch.
+    pub batch: usize,
+    /// AdamW learning rate (constant).
+    pub lr: f64,
+    /// AdamW decoupled weight decay.
+    pub weight_decay: f64,
+    /// Gradient clipping by global norm (0: off).
+    pub grad_clip: f64,
+    /// Fraction of D held out for validation.
+    pub val_fraction: f64,
+    /// Steps between validation, metrics and checkpoints.
+    pub eval_every: usize,
+    /// Stop after this many validations without a better validation NLL (0: never stop early).
+    pub patience: usize,
+    /// Episodes per evaluation rollout.
+    pub eval_episodes: usize,
+    /// Sample rollout actions greedily (arg max) rather than from the policy.
+    pub greedy: bool,
+    /// Seed of initialisation, batching and rollouts.
+    pub seed: u64,
+}
+
+/// Linear probes of the ground-truth subgoal from e_{t,l} (App. C.2, Table A6).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProbeConfig {
+    /// Optimiser steps per layer.
+    pub steps: usize,
+    /// Time steps per batch.
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Fraction of D* trajectories held out for scoring.
+    pub val_fraction: f64,
+    pub seed: u64,
+}
+
+/// Supervised low-rank controllers, one per subgoal (App. C.3, Table A7).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlConfig {
+    /// Rank of each controller U = up · down.
+    pub rank: usize,
+    /// Controlled layers (after block l; 0 = the embedding). Empty: L/2 only.
+    pub layers: Vec<usize>,
+    pub steps: usize,
+    /// Trajectories per batch.
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Episodes of the post-training task per evaluation.
+    pub eval_episodes: usize,
+    pub seed: u64,
 }
 
 /// A bad configuration key or value; every variant names the key.
@@ -209,6 +295,66 @@ impl Config {
         }
         if d.star_episodes_per_task == 0 {
             return Err(invalid("data.star_episodes_per_task", "must be ≥ 1".into()));
+        }
+        let b = &self.base;
+        let positive = [
+            ("base.layers", b.layers),
+            ("base.width", b.width),
+            ("base.heads", b.heads),
+            ("base.steps", b.steps),
+            ("base.batch", b.batch),
+            ("base.eval_every", b.eval_every),
+            ("probe.steps", self.probe.steps),
+            ("probe.batch", self.probe.batch),
+            ("control.rank", self.control.rank),
+            ("control.steps", self.control.steps),
+            ("control.batch", self.control.batch),
+        ];
+        for (key, v) in positive {
+            if v == 0 {
+                return Err(invalid(key, "must be ≥ 1".into()));
+            }
+        }
+        if b.width % b.heads != 0 {
+            return Err(invalid(
+                "base.heads",
+                format!("must divide base.width = {}, got {}", b.width, b.heads),
+            ));
+        }
+        if b.mlp == 0 || b.mlp % b.width != 0 {
+            return Err(invalid(
+                "base.mlp",
+                format!(
+                    "must be a positive multiple of base.width = {}, got {}",
+                    b.width, b.mlp
+                ),
+            ));
+        }
+        for (key, v) in [
+            ("base.val_fraction", b.val_fraction),
+            ("probe.val_fraction", self.probe.val_fraction),
+        ] {
+            if !(0.0..0.9).contains(&v) {
+                return Err(invalid(key, format!("must be in [0, 0.9), got {v}")));
+            }
+        }
+        for (key, v) in [
+            ("base.lr", b.lr),
+            ("probe.lr", self.probe.lr),
+            ("control.lr", self.control.lr),
+        ] {
+            if !(v > 0.0 && v < 1.0) {
+                return Err(invalid(key, format!("must be in (0, 1), got {v}")));
+            }
+        }
+        if let Some(&l) = self.control.layers.iter().find(|&&l| l > b.layers) {
+            return Err(invalid(
+                "control.layers",
+                format!(
+                    "layer {l} does not exist: the base has layers 0..={}",
+                    b.layers
+                ),
+            ));
         }
         Ok(())
     }

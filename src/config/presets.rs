@@ -4,7 +4,7 @@
 //! environment rules and scales budgets to a 2-core machine; `ci` is the smallest setting at which
 //! the paper's claims still hold. Departures from the paper are named in the comments.
 
-use super::{Config, DataConfig, EnvConfig, ObsEncoding};
+use super::{BaseConfig, Config, ControlConfig, DataConfig, EnvConfig, ObsEncoding, ProbeConfig};
 use serde::{Deserialize, Serialize};
 
 /// A named starting point for a configuration.
@@ -54,11 +54,10 @@ pub(super) fn config(preset: Preset) -> Config {
 fn paper() -> Config {
     Config {
         env: EnvConfig {
-            grid: 7,                 // App. A.1.2: G = 7
-            colours: 8,              // App. A.1.2: O = 8
-            walls: 4,                // App. A.1.2: W = 4
-            max_steps: 100,          // App. A.1.2: T = 100
-            obs: ObsEncoding::Paper, // App. A.1: one-hot G²(W+O+1) = 637
+            grid: 7,        // App. A.1.2: G = 7
+            colours: 8,     // App. A.1.2: O = 8
+            walls: 4,       // App. A.1.2: W = 4
+            max_steps: 100, // App. A.1.2: T = 100
         },
         data: DataConfig {
             tasks: "pretrain".into(), // Table A1: the 16 pretraining tasks
@@ -68,6 +67,47 @@ fn paper() -> Config {
             epsilon: 0.0,                   // App. C.1.1: "ε = 0 by default"
             seed: 0, // not in the paper (10 base-model seeds, C.1.3, come from sweeps)
             trace_episodes: 16, // tempo's own: Foxglove traces of the first episodes
+        },
+        base: BaseConfig {
+            obs: ObsEncoding::Paper, // App. A.1: one-hot G²(W+O+1) = 637
+            layers: 6,               // Table A4: depth 6
+            width: 256,              // Table A4: n_e 256
+            heads: 4,                // Table A4: 4 heads of dimension 64
+            mlp: 512,                // Table A4: MLP hidden 512, ReLU
+            rel_buckets: 32,         // Table A16: relative positional encodings, 32 buckets
+            abs_pos: false,          // Table A16: only relative attention biases
+            init_scale: 0.1,         // Table A16: variance scaling 0.1
+            prev_action: false,      // Eq. 5 conditions on o_{1:t} only (open question 6)
+            obs_weight: 0.0,         // Table A4: λ searched over [0, 0.01]
+            steps: 256_000,          // Table A4
+            batch: 1024,             // Table A4
+            lr: 3e-4,                // Table A4: AdamW, constant
+            weight_decay: 0.03,      // Table A4
+            grad_clip: 0.0,          // not in the paper
+            val_fraction: 0.02,      // tempo's own: held-out D for validation NLL
+            eval_every: 4000,
+            patience: 0, // the paper trains a fixed budget
+            eval_episodes: 1000,
+            greedy: false,
+            seed: 0,
+        },
+        probe: ProbeConfig {
+            steps: 8000,       // Table A6
+            batch: 512,        // Table A6
+            lr: 1e-3,          // Table A6: AdamW, constant
+            weight_decay: 0.0, // Table A6
+            val_fraction: 0.2, // tempo's own: held-out split
+            seed: 0,
+        },
+        control: ControlConfig {
+            rank: 16,           // Table A7: low-rank (16) linear controller
+            layers: vec![],     // Table A7: L/2
+            steps: 3200,        // Table A7
+            batch: 512,         // Table A7
+            lr: 1e-3,           // Table A7
+            weight_decay: 0.03, // Table A7
+            eval_episodes: 1000,
+            seed: 0,
         },
     }
 }
@@ -79,6 +119,24 @@ fn cpu() -> Config {
     c.data.star_episodes_per_task = 1_000;
     // D is slightly noisy so that D* (ε = 0) is "cleaner", as in App. C.4.4.
     c.data.epsilon = 0.05;
+    // Departures from the paper, chosen by measurement so a small model learns in minutes:
+    // the egocentric view and the previous action as input (see README, "Presets").
+    c.base.obs = ObsEncoding::Egocentric;
+    c.base.prev_action = true;
+    c.base.layers = 4;
+    c.base.width = 64;
+    c.base.mlp = 128; // 2 × width, as 512 = 2 × 256 in Table A4
+    c.base.steps = 8000;
+    c.base.batch = 64;
+    c.base.lr = 1e-3;
+    c.base.grad_clip = 1.0;
+    c.base.eval_every = 500;
+    c.base.patience = 6; // early stopping on validation NLL
+    c.base.eval_episodes = 500;
+    c.probe.steps = 2000;
+    c.control.steps = 2000;
+    c.control.batch = 64;
+    c.control.eval_episodes = 500;
     c
 }
 
@@ -87,5 +145,13 @@ fn ci() -> Config {
     c.data.episodes_per_task = 500;
     c.data.star_episodes_per_task = 200;
     c.data.trace_episodes = 4;
+    c.base.width = 32;
+    c.base.mlp = 64;
+    c.base.steps = 1500;
+    c.base.eval_every = 250;
+    c.base.eval_episodes = 200;
+    c.probe.steps = 500;
+    c.control.steps = 500;
+    c.control.eval_episodes = 200;
     c
 }

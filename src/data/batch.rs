@@ -26,10 +26,10 @@ pub struct InputSpec {
 
 impl InputSpec {
     /// The input layout for an environment.
-    pub fn new(env: &EnvConfig, prev_action: bool) -> InputSpec {
+    pub fn new(env: &EnvConfig, encoding: ObsEncoding, prev_action: bool) -> InputSpec {
         InputSpec {
             grid: Grid::new(env),
-            encoding: env.obs,
+            encoding,
             prev_action,
         }
     }

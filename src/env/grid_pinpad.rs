@@ -472,7 +472,7 @@ impl GridPinpad {
         let mut env = GridPinpad {
             grid,
             tasks,
-            encoding: cfg.obs,
+            encoding: crate::config::ObsEncoding::Paper,
             slots: Vec::with_capacity(batch),
             rngs,
             infos: vec![StepInfo::default(); batch],
@@ -494,6 +494,11 @@ impl GridPinpad {
             Some(all) => Episode::any_of(layout, task, all.clone()),
             None => Episode::new(layout, task),
         })
+    }
+
+    /// Chooses the encoding of [`BatchEnv::write_obs`] (the paper's one-hot by default).
+    pub fn set_encoding(&mut self, encoding: crate::config::ObsEncoding) {
+        self.encoding = encoding;
     }
 
     /// Makes episodes task-agnostic: from the next reset on, visiting the colours of *any* of
