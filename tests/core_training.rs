@@ -23,6 +23,8 @@ fn cfg(layers: usize, rel_buckets: usize) -> TransformerConfig {
         classes: 3,
         max_len: 12,
         rel_buckets,
+        abs_pos: true,
+        init_scale: 0.1,
         act: Unary::Gelu,
     }
 }
@@ -433,6 +435,8 @@ fn train_bits(threads: usize) -> Vec<u32> {
             classes: 4,
             max_len: 32,
             rel_buckets: 8,
+            abs_pos: true,
+            init_scale: 0.1,
             act: Unary::Relu,
         };
         let m = Transformer::new(&mut store, big, &mut rng).unwrap();

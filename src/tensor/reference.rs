@@ -19,7 +19,7 @@ use super::tape::{Tape, Unary, Var};
 pub const LN_EPS: f32 = 1e-5;
 
 /// Sizes of a [`Transformer`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TransformerConfig {
     /// Observation features.
     pub obs: usize,
@@ -37,6 +37,10 @@ pub struct TransformerConfig {
     pub max_len: usize,
     /// Relative-position buckets (0: no relative-position bias).
     pub rel_buckets: usize,
+    /// Learned absolute position embeddings added after the input projection.
+    pub abs_pos: bool,
+    /// Variance scaling of the linear layers' initialisers (the paper: 0.1).
+    pub init_scale: f32,
     /// MLP activation (the paper: ReLU).
     pub act: Unary,
 }
@@ -64,7 +68,7 @@ pub struct Transformer {
     /// Sizes.
     pub cfg: TransformerConfig,
     embed: Lin,
-    pos: ParamId,
+    pos: Option<ParamId>,
     blocks: Vec<Block>,
     ln_f: Lin,
     head: Lin,
@@ -74,15 +78,15 @@ pub struct Transformer {
 fn lin(
     s: &mut ParamStore,
     name: &str,
-    out: usize,
-    inp: usize,
+    [out, inp]: [usize; 2],
+    scale: f32,
     rng: &mut impl Rng,
 ) -> Result<Lin, ParamError> {
     Ok(Lin {
         w: s.add(
             &format!("{name}.weight"),
             [out, inp],
-            Init::fan_in(0.1),
+            Init::fan_in(scale),
             rng,
         )?,
         b: s.add(&format!("{name}.bias"), [out], Init::Constant(0.0), rng)?,
@@ -103,9 +107,13 @@ impl Transformer {
         cfg: TransformerConfig,
         rng: &mut impl Rng,
     ) -> Result<Self, ParamError> {
-        let d = cfg.d;
-        let embed = lin(store, "embed", d, cfg.obs, rng)?;
-        let pos = store.add("pos", [cfg.max_len, d], Init::Normal(0.02), rng)?;
+        let (d, sc) = (cfg.d, cfg.init_scale);
+        let embed = lin(store, "embed", [d, cfg.obs], sc, rng)?;
+        let pos = if cfg.abs_pos {
+            Some(store.add("pos", [cfg.max_len, d], Init::Normal(0.02), rng)?)
+        } else {
+            None
+        };
         let mut blocks = Vec::new();
         for i in 0..cfg.layers {
             let p = format!("blocks.{i}");
@@ -121,16 +129,28 @@ impl Transformer {
             };
             blocks.push(Block {
                 ln1: norm(store, &format!("{p}.ln1"), d, rng)?,
-                qkv: lin(store, &format!("{p}.attn.qkv"), 3 * d, d, rng)?,
+                qkv: lin(store, &format!("{p}.attn.qkv"), [3 * d, d], sc, rng)?,
                 rel,
-                out: lin(store, &format!("{p}.attn.out"), d, d, rng)?,
+                out: lin(store, &format!("{p}.attn.out"), [d, d], sc, rng)?,
                 ln2: norm(store, &format!("{p}.ln2"), d, rng)?,
-                fc1: lin(store, &format!("{p}.mlp.fc1"), cfg.mlp_mult * d, d, rng)?,
-                fc2: lin(store, &format!("{p}.mlp.fc2"), d, cfg.mlp_mult * d, rng)?,
+                fc1: lin(
+                    store,
+                    &format!("{p}.mlp.fc1"),
+                    [cfg.mlp_mult * d, d],
+                    sc,
+                    rng,
+                )?,
+                fc2: lin(
+                    store,
+                    &format!("{p}.mlp.fc2"),
+                    [d, cfg.mlp_mult * d],
+                    sc,
+                    rng,
+                )?,
             });
         }
         let ln_f = norm(store, "ln_f", d, rng)?;
-        let head = lin(store, "head", cfg.classes, d, rng)?;
+        let head = lin(store, "head", [cfg.classes, d], sc, rng)?;
         let buckets = t5_buckets(cfg.max_len, cfg.rel_buckets.max(1), 128);
         Ok(Self {
             cfg,
@@ -157,9 +177,14 @@ impl Transformer {
     pub fn embed(&self, t: &mut Tape, obs: Var) -> Var {
         let len = t.shape(obs).dim(1);
         let e = Self::linear(t, obs, self.embed);
-        let pos = t.param(self.pos);
-        let pos = t.slice(pos, 0, 0, len);
-        t.add(e, pos)
+        match self.pos {
+            Some(pos) => {
+                let pos = t.param(pos);
+                let pos = t.slice(pos, 0, 0, len);
+                t.add(e, pos)
+            }
+            None => e,
+        }
     }
 
     /// Blocks `from..to` applied to the residual stream `e [B, T, d]`.
@@ -205,16 +230,25 @@ impl Transformer {
             caches: (0..self.cfg.layers)
                 .map(|_| KvCache::new(b, self.cfg.heads, d, self.cfg.max_len))
                 .collect(),
-            bufs: [d, d, 3 * d, d, self.cfg.mlp_mult * d].map(|n| vec![0.0; b * n]),
+            e: vec![0.0; b * d],
+            bufs: [d, 3 * d, d, self.cfg.mlp_mult * d].map(|n| vec![0.0; b * n]),
         }
     }
 
     /// One time step for every sequence of `st`: `obs [B, obs]` → `logits [B, classes]`,
     /// extending each layer's key/value cache.
     pub fn step(&self, store: &ParamStore, st: &mut StepState, obs: &[f32], logits: &mut [f32]) {
-        let (b, d, t) = (st.b, self.cfg.d, st.t);
+        let mut e = std::mem::take(&mut st.e);
+        self.step_embed(store, st, obs, &mut e);
+        self.step_blocks(store, st, &mut e, 0, self.cfg.layers);
+        self.step_head(store, st, &e, logits);
+        st.e = e;
+    }
+
+    /// The embedding of one step, `obs [B, obs]` → the residual stream `e [B, d]` (e_0).
+    pub fn step_embed(&self, store: &ParamStore, st: &StepState, obs: &[f32], e: &mut [f32]) {
+        let (b, d) = (st.b, self.cfg.d);
         let v = |id: ParamId| store.value(id);
-        let [e, h, qkv, a, m] = &mut st.bufs;
         linear_forward(
             e,
             obs,
@@ -224,11 +258,28 @@ impl Transformer {
             self.cfg.obs,
             d,
         );
-        let pos = &v(self.pos)[t * d..(t + 1) * d];
-        e.chunks_mut(d)
-            .for_each(|r| r.iter_mut().zip(pos).for_each(|(x, p)| *x += p));
+        if let Some(pos) = self.pos {
+            let pos = &v(pos)[st.t * d..(st.t + 1) * d];
+            e.chunks_mut(d)
+                .for_each(|r| r.iter_mut().zip(pos).for_each(|(x, p)| *x += p));
+        }
+    }
+
+    /// Blocks `from..to` of one step on the residual stream `e [B, d]`, in place, extending
+    /// those blocks' key/value caches.
+    pub fn step_blocks(
+        &self,
+        store: &ParamStore,
+        st: &mut StepState,
+        e: &mut [f32],
+        from: usize,
+        to: usize,
+    ) {
+        let (b, d) = (st.b, self.cfg.d);
+        let v = |id: ParamId| store.value(id);
+        let [h, qkv, a, m] = &mut st.bufs;
         let hm = self.cfg.mlp_mult * d;
-        for (blk, cache) in self.blocks.iter().zip(&mut st.caches) {
+        for (blk, cache) in self.blocks[from..to].iter().zip(&mut st.caches[from..to]) {
             layer_norm_forward(h, e, v(blk.ln1.w), v(blk.ln1.b), LN_EPS, None);
             linear_forward(qkv, h, v(blk.qkv.w), Some(v(blk.qkv.b)), b, d, 3 * d);
             cache.step(qkv, blk.rel.map(|r| (v(r), &self.buckets[..])), a);
@@ -240,6 +291,13 @@ impl Transformer {
             linear_forward(h, m, v(blk.fc2.w), Some(v(blk.fc2.b)), b, hm, d);
             e.iter_mut().zip(h.iter()).for_each(|(x, y)| *x += y);
         }
+    }
+
+    /// Final norm and head of one step, `e [B, d]` → `logits [B, classes]`; ends the step.
+    pub fn step_head(&self, store: &ParamStore, st: &mut StepState, e: &[f32], logits: &mut [f32]) {
+        let (b, d) = (st.b, self.cfg.d);
+        let v = |id: ParamId| store.value(id);
+        let h = &mut st.bufs[0];
         layer_norm_forward(h, e, v(self.ln_f.w), v(self.ln_f.b), LN_EPS, None);
         linear_forward(
             logits,
@@ -260,7 +318,8 @@ pub struct StepState {
     b: usize,
     t: usize,
     caches: Vec<KvCache>,
-    bufs: [Vec<f32>; 5],
+    e: Vec<f32>,
+    bufs: [Vec<f32>; 4],
 }
 
 impl StepState {
