@@ -13,6 +13,7 @@ pub mod data;
 pub mod env;
 pub mod eval;
 pub mod expert;
+pub mod model;
 pub mod progress;
 pub mod seed;
 pub mod tensor;

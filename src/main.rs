@@ -30,6 +30,9 @@ enum Command {
         /// A D.mcap or Dstar.mcap file.
         file: PathBuf,
     },
+    /// Pretrain the base model on D and measure it in the environment.
+    #[command(subcommand)]
+    Base(BaseCmd),
     /// Look at the environment.
     #[command(subcommand)]
     Env(EnvCmd),
@@ -56,6 +59,21 @@ enum EnvCmd {
         /// Expert noise ε [default: 0, the D* expert].
         #[arg(long, default_value_t = 0.0)]
         epsilon: f64,
+    },
+}
+
+#[derive(Subcommand)]
+enum BaseCmd {
+    /// Train on DATA/D.mcap, writing metrics, checkpoints and weights into OUT (resumes there).
+    Train {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Folder written by `tempo data`.
+        #[arg(long)]
+        data: PathBuf,
+        /// Run folder.
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -103,6 +121,13 @@ fn main() -> Result<()> {
                 "{}",
                 tempo::data::generate::DatasetSummary::of(&d, 0.0, std::fs::metadata(&file)?.len())
             );
+        }
+        Command::Base(BaseCmd::Train { config, data, out }) => {
+            let resolved = config.resolve()?;
+            std::fs::create_dir_all(&out)?;
+            std::fs::write(out.join("config.toml"), resolved.to_toml())?;
+            let r = tempo::model::stage::run_stage(&resolved, &data, &out)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Env(EnvCmd::Show {
             config,

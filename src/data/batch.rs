@@ -80,6 +80,8 @@ pub struct SeqBatch {
     pub actions: Vec<usize>,
     /// [batch, steps]: 1 for real steps, 0 for padding.
     pub mask: Vec<f32>,
+    /// [batch, steps] the agent's cell after each action (the part of o_{t+1} that changes).
+    pub next_cells: Vec<usize>,
     /// [batch, steps] ground-truth subgoal labels (evaluation only; 0 where padded).
     pub subgoals: Vec<u8>,
     /// [batch, steps] ground-truth switch flags (evaluation only).
@@ -99,6 +101,7 @@ impl SeqBatch {
             inputs: vec![0.0; b * steps * d],
             actions: vec![0; b * steps],
             mask: vec![0.0; b * steps],
+            next_cells: vec![0; b * steps],
             subgoals: vec![0; b * steps],
             switches: vec![false; b * steps],
         };
@@ -114,6 +117,7 @@ impl SeqBatch {
                 );
                 out.actions[at] = t.actions[s] as usize;
                 out.mask[at] = 1.0;
+                out.next_cells[at] = t.positions[s + 1] as usize;
                 out.subgoals[at] = t.subgoals[s];
                 out.switches[at] = t.switches[s];
             }

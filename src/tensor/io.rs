@@ -10,6 +10,14 @@ use super::params::ParamStore;
 
 /// Serialises every parameter of `store` to safetensors bytes.
 pub fn to_bytes(store: &ParamStore) -> anyhow::Result<Vec<u8>> {
+    to_bytes_with_metadata(store, [])
+}
+
+/// [`to_bytes`] with string metadata in the safetensors header.
+pub fn to_bytes_with_metadata(
+    store: &ParamStore,
+    metadata: impl IntoIterator<Item = (String, String)>,
+) -> anyhow::Result<Vec<u8>> {
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = store
         .iter()
         .map(|(_, p)| {
@@ -21,7 +29,35 @@ pub fn to_bytes(store: &ParamStore) -> anyhow::Result<Vec<u8>> {
         .iter()
         .map(|(n, s, d)| Ok((n.as_str(), TensorView::new(Dtype::F32, s.clone(), d)?)))
         .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
-    Ok(safetensors::serialize(views, None)?)
+    let metadata: std::collections::HashMap<String, String> = metadata.into_iter().collect();
+    let metadata = (!metadata.is_empty()).then_some(metadata);
+    Ok(safetensors::serialize(views, metadata)?)
+}
+
+/// Every f32 tensor of safetensors bytes by name, and the header metadata.
+pub fn read_all(
+    bytes: &[u8],
+) -> anyhow::Result<(
+    std::collections::HashMap<String, Vec<f32>>,
+    std::collections::HashMap<String, String>,
+)> {
+    let (_, header) = SafeTensors::read_metadata(bytes)?;
+    let st = SafeTensors::deserialize(bytes)?;
+    let mut out = std::collections::HashMap::new();
+    for (name, view) in st.tensors() {
+        ensure!(
+            view.dtype() == Dtype::F32,
+            "`{name}`: dtype {:?}, expected F32",
+            view.dtype()
+        );
+        let values = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        out.insert(name, values);
+    }
+    Ok((out, header.metadata().clone().unwrap_or_default()))
 }
 
 /// Overwrites every parameter of `store` from safetensors bytes; the names, shapes and dtype must

@@ -88,3 +88,43 @@ pub fn clip_grad_norm(grads: &mut Grads, max_norm: f32) -> f32 {
     }
     total
 }
+
+impl AdamW {
+    /// The optimiser state as safetensors bytes: `NAME.exp_avg` and `NAME.exp_avg_sq` per
+    /// parameter that has moments (PyTorch's state names), the step count in the metadata.
+    pub fn state_to_bytes(&self, store: &ParamStore) -> anyhow::Result<Vec<u8>> {
+        let mut moments = ParamStore::new();
+        for (id, p) in store.iter() {
+            if let Some(Some((m, v))) = self.moments.get(id.index()) {
+                moments.insert(&format!("{}.exp_avg", p.name), p.shape.clone(), m.clone())?;
+                moments.insert(
+                    &format!("{}.exp_avg_sq", p.name),
+                    p.shape.clone(),
+                    v.clone(),
+                )?;
+            }
+        }
+        super::io::to_bytes_with_metadata(&moments, [("step".to_string(), self.t.to_string())])
+    }
+
+    /// Restores a state written by [`AdamW::state_to_bytes`] for the parameters of `store`.
+    pub fn load_state(&mut self, store: &ParamStore, bytes: &[u8]) -> anyhow::Result<()> {
+        let (tensors, meta) = super::io::read_all(bytes)?;
+        let step = meta.get("step").and_then(|s| s.parse().ok());
+        self.t = step.ok_or_else(|| anyhow::anyhow!("optimiser state without a step count"))?;
+        self.moments = vec![None; store.len()];
+        for (id, p) in store.iter() {
+            let m = tensors.get(&format!("{}.exp_avg", p.name));
+            let v = tensors.get(&format!("{}.exp_avg_sq", p.name));
+            if let (Some(m), Some(v)) = (m, v) {
+                anyhow::ensure!(
+                    m.len() == p.value.len() && v.len() == p.value.len(),
+                    "optimiser state of `{}` has the wrong size",
+                    p.name
+                );
+                self.moments[id.index()] = Some((m.clone(), v.clone()));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,190 @@
+//! The base autoregressive model (PAPER.md §3, Eq. 5, Tables A4, A16) with residual-stream
+//! access: run the lower blocks to get e_l, apply any per-timestep function, run the upper blocks.
+//!
+//! The network is the core's causal pre-norm transformer with T5 relative-position attention
+//! biases. Its input at step t is built by [`InputSpec`] (observation, optionally the previous
+//! action); its head gives 4 action logits and, when λ = `base.obs_weight` > 0, G² logits of the
+//! agent's next cell: within an episode the layout is static, so p(o_{t+1} | o_{1:t}) is exactly a
+//! categorical over where the agent will be (PAPER.md open question 6, our choice).
+
+pub mod policy;
+pub mod stage;
+pub mod train;
+
+use crate::config::{BaseConfig, EnvConfig};
+use crate::data::batch::{InputSpec, SeqBatch};
+use crate::env::grid_pinpad::ACTIONS;
+use crate::tensor::reference::{Transformer, TransformerConfig};
+use crate::tensor::{ParamStore, Tape, Unary, Var};
+use anyhow::{Context, Result};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::path::Path;
+
+/// Name of the weights file in a base job's folder.
+pub const WEIGHTS: &str = "base.safetensors";
+
+/// The base model: network, parameters, and the input layout it was trained on.
+pub struct BaseModel {
+    pub net: Transformer,
+    pub store: ParamStore,
+    pub input: InputSpec,
+    pub cfg: BaseConfig,
+}
+
+/// The scalar parts of the loss of one batch.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LossParts {
+    /// −ln p(a_t | ·) per real step.
+    pub action_nll: f32,
+    /// −ln p(o_{t+1} | ·) per real step (0 when λ = 0).
+    pub obs_nll: f32,
+    /// Fraction of real steps whose arg-max action is the expert's.
+    pub action_acc: f32,
+}
+
+impl BaseModel {
+    /// A freshly initialised model (seeded by `cfg.seed`).
+    pub fn new(env: &EnvConfig, cfg: &BaseConfig) -> Result<BaseModel> {
+        let input = InputSpec::new(env, cfg.obs, cfg.prev_action);
+        let next_cells = if cfg.obs_weight > 0.0 {
+            input.grid.cells()
+        } else {
+            0
+        };
+        let tcfg = TransformerConfig {
+            obs: input.dim(),
+            d: cfg.width,
+            layers: cfg.layers,
+            heads: cfg.heads,
+            mlp_mult: cfg.mlp / cfg.width,
+            classes: ACTIONS + next_cells,
+            max_len: env.max_steps,
+            rel_buckets: cfg.rel_buckets,
+            abs_pos: cfg.abs_pos,
+            init_scale: cfg.init_scale as f32,
+            act: Unary::Relu,
+        };
+        let mut store = ParamStore::new();
+        let mut rng = ChaCha8Rng::seed_from_u64(crate::seed::derive(cfg.seed, &[0xBA5E]));
+        let net = Transformer::new(&mut store, tcfg, &mut rng)?;
+        Ok(BaseModel {
+            net,
+            store,
+            input,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// Number of blocks L; residual layers are 0 (the embedding) ..= L.
+    pub fn layers(&self) -> usize {
+        self.cfg.layers
+    }
+
+    /// Residual width n_e.
+    pub fn width(&self) -> usize {
+        self.cfg.width
+    }
+
+    /// The inputs of a batch as a tape leaf `[B, T, input]`.
+    pub fn inputs(&self, t: &mut Tape, batch: &SeqBatch) -> Var {
+        t.input(&batch.inputs, [batch.batch, batch.steps, batch.input_dim])
+    }
+
+    /// Logits `[B, T, classes]`, with `intervene` applied to the residual stream e_l after block
+    /// `layer` (layer 0: after the embedding) before the upper blocks see it.
+    pub fn forward_with(
+        &self,
+        t: &mut Tape,
+        x: Var,
+        layer: usize,
+        intervene: impl FnOnce(&mut Tape, Var) -> Var,
+    ) -> Var {
+        assert!(
+            layer <= self.layers(),
+            "layer {layer} of a {}-block model",
+            self.layers()
+        );
+        let e = self.net.embed(t, x);
+        let e = self.net.blocks(t, e, 0, layer);
+        let e = intervene(t, e);
+        let e = self.net.blocks(t, e, layer, self.layers());
+        self.net.head(t, e)
+    }
+
+    /// Logits of the unmodified model.
+    pub fn forward(&self, t: &mut Tape, x: Var) -> Var {
+        self.forward_with(t, x, 0, |_, e| e)
+    }
+
+    /// The residual streams e_0 … e_L, each `[B, T, width]`.
+    pub fn residuals(&self, t: &mut Tape, x: Var) -> Vec<Var> {
+        let mut e = self.net.embed(t, x);
+        let mut out = vec![e];
+        for l in 0..self.layers() {
+            e = self.net.blocks(t, e, l, l + 1);
+            out.push(e);
+        }
+        out
+    }
+
+    /// Eq. 5 on a batch: the scalar loss −ln p(a_t|·) − λ ln p(o_{t+1}|·) averaged over real
+    /// steps, and its parts as numbers.
+    pub fn loss(&self, t: &mut Tape, logits: Var, batch: &SeqBatch) -> (Var, LossParts) {
+        let classes = t.shape(logits).last();
+        let actions = t.slice(logits, 2, 0, ACTIONS);
+        let targets: Vec<u32> = batch.actions.iter().map(|&a| a as u32).collect();
+        let nll = t.cross_entropy(actions, &targets, Some(&batch.mask));
+        let action_acc = accuracy(t.value(actions), &batch.actions, &batch.mask, ACTIONS);
+        let mut parts = LossParts {
+            action_nll: t.value(nll)[0],
+            action_acc,
+            obs_nll: 0.0,
+        };
+        if classes == ACTIONS {
+            return (nll, parts);
+        }
+        let cells = t.slice(logits, 2, ACTIONS, classes - ACTIONS);
+        let next: Vec<u32> = batch.next_cells.iter().map(|&c| c as u32).collect();
+        let obs = t.cross_entropy(cells, &next, Some(&batch.mask));
+        parts.obs_nll = t.value(obs)[0];
+        let weighted = t.scale(obs, self.cfg.obs_weight as f32);
+        (t.add(nll, weighted), parts)
+    }
+
+    /// Saves the weights as safetensors.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        crate::tensor::io::save(&self.store, path)
+            .with_context(|| format!("saving the base model to {}", path.display()))
+    }
+
+    /// Loads weights saved by [`BaseModel::save`] into a model of the same configuration.
+    pub fn load(env: &EnvConfig, cfg: &BaseConfig, path: &Path) -> Result<BaseModel> {
+        let mut m = BaseModel::new(env, cfg)?;
+        crate::tensor::io::load(&mut m.store, path)
+            .with_context(|| format!("loading the base model from {}", path.display()))?;
+        Ok(m)
+    }
+}
+
+/// Fraction of masked rows of `logits [N, classes]` whose arg max is the target.
+pub fn accuracy(logits: &[f32], targets: &[usize], mask: &[f32], classes: usize) -> f32 {
+    let (mut hit, mut n) = (0.0, 0.0);
+    for ((row, &y), &m) in logits.chunks(classes).zip(targets).zip(mask) {
+        if m > 0.0 {
+            hit += (argmax(row) == y) as u8 as f32;
+            n += 1.0;
+        }
+    }
+    if n > 0.0 { hit / n } else { 0.0 }
+}
+
+/// Index of the largest element (the first on ties).
+pub fn argmax(row: &[f32]) -> usize {
+    row.iter()
+        .enumerate()
+        .fold((0, f32::NEG_INFINITY), |(bi, bv), (i, &v)| {
+            if v > bv { (i, v) } else { (bi, bv) }
+        })
+        .0
+}

@@ -1,0 +1,103 @@
+//! The base model as a policy in the environment: tape-free incremental stepping for a batch of
+//! episodes, with an optional intervention on the residual stream at one layer (a supervised
+//! controller, later a metacontroller).
+
+use super::{BaseModel, argmax};
+use crate::env::grid_pinpad::{ACTIONS, GridPinpad};
+use crate::eval::Policy;
+use crate::tensor::reference::StepState;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Something that rewrites e_l, the residual stream after block `layer`, at every rollout step.
+pub trait Intervention {
+    /// The layer it reads and writes.
+    fn layer(&self) -> usize;
+    /// Called before a batch of fresh episodes.
+    fn reset(&mut self, batch: usize);
+    /// Rewrites `e [batch, width]` in place; `env` gives the true state (for privileged
+    /// interventions such as ground-truth-switched controllers).
+    fn apply(&mut self, env: &GridPinpad, e: &mut [f32], width: usize);
+}
+
+/// Actions sampled from the base model (or its arg max), step by step.
+pub struct ModelPolicy<'a> {
+    model: &'a BaseModel,
+    intervention: Option<&'a mut dyn Intervention>,
+    state: Option<StepState>,
+    e: Vec<f32>,
+    logits: Vec<f32>,
+    rng: ChaCha8Rng,
+    greedy: bool,
+}
+
+impl<'a> ModelPolicy<'a> {
+    /// The model as a policy; `greedy` takes the arg max instead of sampling.
+    pub fn new(model: &'a BaseModel, greedy: bool, seed: u64) -> Self {
+        ModelPolicy {
+            model,
+            intervention: None,
+            state: None,
+            e: Vec::new(),
+            logits: Vec::new(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            greedy,
+        }
+    }
+
+    /// The same policy with `intervention` applied at its layer.
+    pub fn with_intervention(mut self, intervention: &'a mut dyn Intervention) -> Self {
+        self.intervention = Some(intervention);
+        self
+    }
+}
+
+impl Policy for ModelPolicy<'_> {
+    fn reset(&mut self, batch: usize) {
+        self.state = Some(self.model.net.begin(batch));
+        self.e = vec![0.0; batch * self.model.width()];
+        self.logits = vec![0.0; batch * self.model.net.cfg.classes];
+        if let Some(i) = self.intervention.as_deref_mut() {
+            i.reset(batch);
+        }
+    }
+
+    fn act(&mut self, env: &GridPinpad, inputs: &[f32], active: &[bool], out: &mut [usize]) {
+        let (m, store) = (self.model, &self.model.store);
+        let st = self.state.as_mut().expect("reset before act");
+        let layers = m.layers();
+        let split = self.intervention.as_ref().map_or(layers, |i| i.layer());
+        m.net.step_embed(store, st, inputs, &mut self.e);
+        m.net.step_blocks(store, st, &mut self.e, 0, split);
+        if let Some(i) = self.intervention.as_deref_mut() {
+            i.apply(env, &mut self.e, m.width());
+        }
+        m.net.step_blocks(store, st, &mut self.e, split, layers);
+        m.net.step_head(store, st, &self.e, &mut self.logits);
+        let classes = m.net.cfg.classes;
+        for (i, a) in out.iter_mut().enumerate() {
+            if active[i] {
+                let row = &self.logits[i * classes..i * classes + ACTIONS];
+                *a = if self.greedy {
+                    argmax(row)
+                } else {
+                    sample(row, &mut self.rng)
+                };
+            }
+        }
+    }
+}
+
+/// Samples an index from softmax(`logits`).
+pub fn sample(logits: &[f32], rng: &mut impl Rng) -> usize {
+    let max = logits.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let w: Vec<f32> = logits.iter().map(|&v| (v - max).exp()).collect();
+    let mut u = rng.random::<f32>() * w.iter().sum::<f32>();
+    for (i, &wi) in w.iter().enumerate() {
+        u -= wi;
+        if u <= 0.0 {
+            return i;
+        }
+    }
+    w.len() - 1
+}

@@ -1,0 +1,187 @@
+//! The base model: residual-stream access equivalences, checkpoints, and a named NaN error.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tempo::config::{Config, ObsEncoding, Preset};
+use tempo::data::batch::{SeqBatch, split};
+use tempo::data::{self, Kind};
+use tempo::model::BaseModel;
+use tempo::tensor::Tape;
+
+fn config() -> Config {
+    let mut c = Config::preset(Preset::Ci);
+    c.data.episodes_per_task = 3;
+    c.base.layers = 3;
+    c.base.width = 16;
+    c.base.mlp = 32;
+    c.base.heads = 2;
+    c.base.obs_weight = 0.01;
+    c
+}
+
+/// A fixed random linear map of the residual stream, as a stand-in for any controller.
+fn random_map(width: usize, seed: u64) -> Vec<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..width * width)
+        .map(|_| rng.random_range(-0.3..0.3))
+        .collect()
+}
+
+fn apply_map(m: &[f32], e: &mut [f32], width: usize) {
+    for row in e.chunks_mut(width) {
+        let old = row.to_vec();
+        for (i, r) in row.iter_mut().enumerate() {
+            *r += (0..width).map(|j| m[i * width + j] * old[j]).sum::<f32>();
+        }
+    }
+}
+
+#[test]
+fn incremental_stepping_equals_the_full_forward_at_every_split() {
+    for obs in [ObsEncoding::Paper, ObsEncoding::Egocentric] {
+        let mut cfg = config();
+        cfg.base.obs = obs;
+        let d = data::generate(&cfg, Kind::DStar).unwrap();
+        let model = BaseModel::new(&cfg.env, &cfg.base).unwrap();
+        let idx: Vec<usize> = (0..5).collect();
+        let batch = SeqBatch::new(&d, &idx, &model.input);
+        let (b, s, w) = (batch.batch, batch.steps, model.width());
+        let classes = model.net.cfg.classes;
+        let map = random_map(w, 1);
+        for layer in 0..=model.layers() {
+            let mut t = Tape::new(&model.store);
+            t.set_grad_enabled(false);
+            let x = model.inputs(&mut t, &batch);
+            let logits = model.forward_with(&mut t, x, layer, |t, e| {
+                let mut v = t.value(e).to_vec();
+                apply_map(&map, &mut v, w);
+                t.input(&v, [b, s, w])
+            });
+            let full = t.value(logits).to_vec();
+            let mut st = model.net.begin(b);
+            let mut e = vec![0.0; b * w];
+            let mut out = vec![0.0; b * classes];
+            let dim = batch.input_dim;
+            let mut worst = 0.0f32;
+            for step in 0..s {
+                let x: Vec<f32> = (0..b)
+                    .flat_map(|i| {
+                        batch.inputs[(i * s + step) * dim..(i * s + step + 1) * dim].to_vec()
+                    })
+                    .collect();
+                model.net.step_embed(&model.store, &st, &x, &mut e);
+                model
+                    .net
+                    .step_blocks(&model.store, &mut st, &mut e, 0, layer);
+                apply_map(&map, &mut e, w);
+                model
+                    .net
+                    .step_blocks(&model.store, &mut st, &mut e, layer, model.layers());
+                model.net.step_head(&model.store, &mut st, &e, &mut out);
+                for i in 0..b {
+                    let f = &full[(i * s + step) * classes..(i * s + step + 1) * classes];
+                    for (a, c) in f.iter().zip(&out[i * classes..(i + 1) * classes]) {
+                        worst = worst.max((a - c).abs());
+                    }
+                }
+            }
+            assert!(
+                worst <= 1e-4,
+                "{obs:?} split at layer {layer}: max |Δ| = {worst}"
+            );
+        }
+    }
+}
+
+#[test]
+fn an_identity_intervention_leaves_the_outputs_unchanged() {
+    let cfg = config();
+    let d = data::generate(&cfg, Kind::DStar).unwrap();
+    let model = BaseModel::new(&cfg.env, &cfg.base).unwrap();
+    let batch = SeqBatch::new(&d, &[0, 1, 2], &model.input);
+    let run = |layer: Option<usize>| {
+        let mut t = Tape::new(&model.store);
+        let x = model.inputs(&mut t, &batch);
+        let y = match layer {
+            Some(l) => model.forward_with(&mut t, x, l, |t, e| {
+                let zero = t.input(&vec![0.0; t.shape(e).numel()], t.shape(e));
+                t.add(e, zero)
+            }),
+            None => model.forward(&mut t, x),
+        };
+        t.value(y).to_vec()
+    };
+    let plain = run(None);
+    for l in 0..=model.layers() {
+        assert_eq!(run(Some(l)), plain, "layer {l}");
+    }
+}
+
+#[test]
+fn saved_weights_reload_to_identical_outputs() {
+    let cfg = config();
+    let d = data::generate(&cfg, Kind::DStar).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = tempo::model::train::train(&small_training(&cfg, 3), &d, dir.path()).unwrap();
+    let path = dir.path().join("m.safetensors");
+    model.save(&path).unwrap();
+    let back = BaseModel::load(&cfg.env, &cfg.base, &path).unwrap();
+    let batch = SeqBatch::new(&d, &[4, 5], &model.input);
+    let out = |m: &BaseModel| {
+        let mut t = Tape::new(&m.store);
+        let x = m.inputs(&mut t, &batch);
+        let y = m.forward(&mut t, x);
+        t.value(y).to_vec()
+    };
+    assert_eq!(out(&model), out(&back));
+    // A model of another shape refuses the file, naming the parameter.
+    let mut other = cfg.base.clone();
+    other.width = 32;
+    other.mlp = 64;
+    let err = BaseModel::load(&cfg.env, &other, &path).err().unwrap();
+    assert!(format!("{err:#}").contains("shape"), "{err:#}");
+}
+
+fn small_training(cfg: &Config, steps: usize) -> Config {
+    let mut c = cfg.clone();
+    c.base.steps = steps;
+    c.base.eval_every = 2;
+    c.base.batch = 8;
+    c.base.val_fraction = 0.1;
+    c
+}
+
+#[test]
+fn training_resumes_from_its_checkpoint_exactly() {
+    let cfg = config();
+    let d = data::generate(&cfg, Kind::D).unwrap();
+    let straight = tempfile::tempdir().unwrap();
+    let (a, _) = tempo::model::train::train(&small_training(&cfg, 6), &d, straight.path()).unwrap();
+    let resumed = tempfile::tempdir().unwrap();
+    tempo::model::train::train(&small_training(&cfg, 4), &d, resumed.path()).unwrap();
+    let (b, s) = tempo::model::train::train(&small_training(&cfg, 6), &d, resumed.path()).unwrap();
+    assert_eq!(s.steps, 6);
+    // Identical checkpoints: same weights (the best model) after 6 steps either way.
+    let bytes =
+        |p: &std::path::Path| std::fs::read(p.join("checkpoint/weights.safetensors")).unwrap();
+    assert_eq!(bytes(straight.path()), bytes(resumed.path()));
+    let w = |m: &BaseModel| tempo::tensor::io::to_bytes(&m.store).unwrap();
+    assert_eq!(w(&a), w(&b));
+    let lines = std::fs::read_to_string(resumed.path().join("metrics.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 3, "validations at steps 2, 4, 6");
+}
+
+#[test]
+fn a_nan_loss_stops_training_naming_the_step() {
+    let cfg = config();
+    let d = data::generate(&cfg, Kind::D).unwrap();
+    let mut model = BaseModel::new(&cfg.env, &cfg.base).unwrap();
+    let id = model.store.id("head.bias").unwrap();
+    model.store.value_mut(id)[0] = f32::NAN;
+    let dir = tempfile::tempdir().unwrap();
+    let mut m2 = model;
+    m2.cfg = small_training(&cfg, 5).base;
+    let err = tempo::model::train::fit(&mut m2, &d, dir.path()).unwrap_err();
+    let msg = err.to_string();
+    assert!(msg.contains("step 0") && msg.contains("NaN"), "{msg}");
+}
