@@ -14,6 +14,7 @@ pub mod env;
 pub mod eval;
 pub mod expert;
 pub mod model;
+pub mod probe;
 pub mod progress;
 pub mod seed;
 pub mod tensor;

@@ -33,6 +33,11 @@ enum Command {
     /// Pretrain the base model on D and measure it in the environment.
     #[command(subcommand)]
     Base(BaseCmd),
+    /// Linear probes of the subgoal from every layer of a trained base model (Fig. 3).
+    Probe(LaterStageArgs),
+    /// Supervised per-subgoal controllers at chosen layers, switched in ground-truth order on the
+    /// post-training task (Fig. 4).
+    Control(LaterStageArgs),
     /// Look at the environment.
     #[command(subcommand)]
     Env(EnvCmd),
@@ -75,6 +80,22 @@ enum BaseCmd {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+/// Arguments of the stages that read a trained base model and D*.
+#[derive(clap::Args)]
+struct LaterStageArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Folder written by `tempo base train` (its config must match --preset/--set).
+    #[arg(long)]
+    base: PathBuf,
+    /// Folder written by `tempo data`.
+    #[arg(long)]
+    data: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Subcommand)]
@@ -127,6 +148,15 @@ fn main() -> Result<()> {
             std::fs::create_dir_all(&out)?;
             std::fs::write(out.join("config.toml"), resolved.to_toml())?;
             let r = tempo::model::stage::run_stage(&resolved, &data, &out)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+        }
+        Command::Probe(a) => {
+            let r = tempo::probe::run_stage(&a.config.resolve()?, &a.base, &a.data, &a.out)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+        }
+        Command::Control(a) => {
+            let r =
+                tempo::probe::control::run_stage(&a.config.resolve()?, &a.base, &a.data, &a.out)?;
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Env(EnvCmd::Show {

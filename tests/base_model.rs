@@ -185,3 +185,45 @@ fn a_nan_loss_stops_training_naming_the_step() {
     let msg = err.to_string();
     assert!(msg.contains("step 0") && msg.contains("NaN"), "{msg}");
 }
+
+#[test]
+fn controller_training_moves_only_the_controllers() {
+    let mut cfg = config();
+    cfg.control.steps = 3;
+    cfg.control.batch = 4;
+    let d = data::generate(&cfg, Kind::DStar).unwrap();
+    let base = BaseModel::new(&cfg.env, &cfg.base).unwrap();
+    let mut model = base.clone();
+    let ctrl = tempo::probe::control::SubgoalControllers::attach(&mut model, 1, 4, 0).unwrap();
+    // With up = 0 the controlled model is the base model.
+    let batch = SeqBatch::new(&d, &[0, 1], &model.input);
+    let out = |m: &BaseModel, controlled: bool| {
+        let mut t = Tape::new(&m.store);
+        let x = m.inputs(&mut t, &batch);
+        let y = if controlled {
+            m.forward_with(&mut t, x, 1, |t, e| ctrl.apply(t, e, &batch.subgoals))
+        } else {
+            m.forward(&mut t, x)
+        };
+        t.value(y).to_vec()
+    };
+    assert_eq!(out(&model, true), out(&base, false));
+    let before = model.store.clone();
+    tempo::probe::control::train(&cfg, &mut model, &ctrl, &d).unwrap();
+    let mut moved = 0;
+    for ((_, a), (_, b)) in before.iter().zip(model.store.iter()) {
+        if a.name.starts_with("control.") {
+            moved += (a.value != b.value) as usize;
+        } else {
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&a.value),
+                bits(&b.value),
+                "frozen `{}` changed",
+                a.name
+            );
+        }
+    }
+    assert!(moved >= 4, "the controllers learn ({moved} tensors moved)");
+    assert_ne!(out(&model, true), out(&base, false));
+}

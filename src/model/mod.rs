@@ -25,6 +25,7 @@ use std::path::Path;
 pub const WEIGHTS: &str = "base.safetensors";
 
 /// The base model: network, parameters, and the input layout it was trained on.
+#[derive(Clone)]
 pub struct BaseModel {
     pub net: Transformer,
     pub store: ParamStore,

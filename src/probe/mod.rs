@@ -1,0 +1,155 @@
+//! Linear probes of the ground-truth subgoal from the residual stream (PAPER.md §4.1, Fig. 3,
+//! App. C.2, Table A6): for every layer l = 0..L, p(g_t | e_{t,l}) = softmax(W_l e_{t,l} + b_l)
+//! trained by cross-entropy on one split of D* and scored on held-out trajectories.
+
+pub mod control;
+
+use crate::config::Config;
+use crate::data::Dataset;
+use crate::data::batch::{SeqBatch, split};
+use crate::model::{BaseModel, accuracy};
+use crate::tensor::{AdamW, Init, ParamStore, Tape};
+use anyhow::Result;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+/// Subgoal classes on the grid: the colour pairs 0-1, 2-3, 4-5, 6-7 (PAPER.md open question 17).
+pub const SUBGOALS: usize = 4;
+
+/// Probe accuracy at one layer.
+#[derive(Clone, Debug, Serialize)]
+pub struct LayerProbe {
+    pub layer: usize,
+    pub train_acc: f32,
+    pub val_acc: f32,
+}
+
+/// What the probe stage reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct ProbeReport {
+    pub layers: Vec<LayerProbe>,
+    /// 1 / number of subgoals.
+    pub chance: f32,
+    /// Accuracy of always guessing the most frequent held-out subgoal.
+    pub majority: f32,
+    pub train_steps: usize,
+    pub val_steps: usize,
+}
+
+/// Residual streams e_0..e_L of every step of `indices`, as `[layer][step × width]`, with the
+/// subgoal label of each step.
+pub fn residual_features(
+    model: &BaseModel,
+    data: &Dataset,
+    indices: &[usize],
+) -> (Vec<Vec<f32>>, Vec<usize>) {
+    let w = model.width();
+    let mut feats = vec![Vec::new(); model.layers() + 1];
+    let mut labels = Vec::new();
+    for chunk in indices.chunks(64) {
+        let batch = SeqBatch::new(data, chunk, &model.input);
+        let mut t = Tape::new(&model.store);
+        t.set_grad_enabled(false);
+        let x = model.inputs(&mut t, &batch);
+        let es = model.residuals(&mut t, x);
+        for (pos, &m) in batch.mask.iter().enumerate() {
+            if m > 0.0 {
+                labels.push(batch.subgoals[pos] as usize);
+                for (l, &e) in es.iter().enumerate() {
+                    feats[l].extend_from_slice(&t.value(e)[pos * w..(pos + 1) * w]);
+                }
+            }
+        }
+    }
+    (feats, labels)
+}
+
+/// Trains and scores one probe per layer on D* (`data`).
+pub fn run(config: &Config, model: &BaseModel, data: &Dataset) -> Result<ProbeReport> {
+    let p = &config.probe;
+    let (train_idx, val_idx) = split(data.trajectories.len(), p.val_fraction, p.seed);
+    let (train_x, train_y) = residual_features(model, data, &train_idx);
+    let (val_x, val_y) = residual_features(model, data, &val_idx);
+    let w = model.width();
+    let pb = crate::progress::bar((p.steps * (model.layers() + 1)) as u64, "probe");
+    let mut layers = Vec::new();
+    for l in 0..=model.layers() {
+        let mut store = ParamStore::new();
+        let mut rng = ChaCha8Rng::seed_from_u64(crate::seed::derive(p.seed, &[l as u64]));
+        let wt = store.add("probe.weight", [SUBGOALS, w], Init::fan_in(1.0), &mut rng)?;
+        let bias = store.add("probe.bias", [SUBGOALS], Init::Constant(0.0), &mut rng)?;
+        let mut adam = AdamW::new(p.lr as f32, p.weight_decay as f32);
+        let n = train_y.len();
+        let mut xb = vec![0.0; p.batch * w];
+        let mut yb = vec![0u32; p.batch];
+        for _ in 0..p.steps {
+            for i in 0..p.batch {
+                let r = rng.random_range(0..n);
+                xb[i * w..(i + 1) * w].copy_from_slice(&train_x[l][r * w..(r + 1) * w]);
+                yb[i] = train_y[r] as u32;
+            }
+            let grads = {
+                let mut t = Tape::new(&store);
+                let x = t.input(&xb, [p.batch, w]);
+                let (wv, bv) = (t.param(wt), t.param(bias));
+                let logits = t.linear(x, wv, Some(bv));
+                let loss = t.cross_entropy(logits, &yb, None);
+                t.backward(loss)?
+            };
+            adam.step(&mut store, &grads);
+            pb.inc(1);
+        }
+        let score = |x: &[f32], y: &[usize]| {
+            let mut t = Tape::new(&store);
+            t.set_grad_enabled(false);
+            let xv = t.input(x, [y.len(), w]);
+            let (wv, bv) = (t.param(wt), t.param(bias));
+            let logits = t.linear(xv, wv, Some(bv));
+            accuracy(t.value(logits), y, &vec![1.0; y.len()], SUBGOALS)
+        };
+        layers.push(LayerProbe {
+            layer: l,
+            train_acc: score(&train_x[l], &train_y),
+            val_acc: score(&val_x[l], &val_y),
+        });
+    }
+    pb.finish_and_clear();
+    let mut counts = [0usize; SUBGOALS];
+    val_y.iter().for_each(|&g| counts[g] += 1);
+    Ok(ProbeReport {
+        layers,
+        chance: 1.0 / SUBGOALS as f32,
+        majority: *counts.iter().max().unwrap_or(&0) as f32 / val_y.len().max(1) as f32,
+        train_steps: train_y.len(),
+        val_steps: val_y.len(),
+    })
+}
+
+/// Loads the base model of a base job's folder for the later stages.
+pub fn load_base(config: &Config, base_dir: &std::path::Path) -> Result<BaseModel> {
+    BaseModel::load(
+        &config.env,
+        &config.base,
+        &base_dir.join(crate::model::WEIGHTS),
+    )
+}
+
+/// The `probe` stage: probes of the base in `base_dir` on `data_dir/Dstar.mcap`, written to
+/// `out/summary.json`.
+pub fn run_stage(
+    config: &Config,
+    base_dir: &std::path::Path,
+    data_dir: &std::path::Path,
+    out: &std::path::Path,
+) -> Result<ProbeReport> {
+    let model = load_base(config, base_dir)?;
+    let data = crate::data::read_mcap(&data_dir.join(crate::data::Kind::DStar.file_name()))?;
+    let report = run(config, &model, &data)?;
+    std::fs::create_dir_all(out)?;
+    std::fs::write(
+        out.join("summary.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
+    Ok(report)
+}
