@@ -227,3 +227,34 @@ fn controller_training_moves_only_the_controllers() {
     assert!(moved >= 4, "the controllers learn ({moved} tensors moved)");
     assert_ne!(out(&model, true), out(&base, false));
 }
+
+#[test]
+fn probes_find_linearly_encoded_labels_and_not_random_ones() {
+    use tempo::probe::LinearProbe;
+    let mut p = Config::preset(Preset::Ci).probe;
+    p.steps = 300;
+    p.batch = 64;
+    p.lr = 0.05;
+    let (n, w) = (800, 8);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let y: Vec<usize> = (0..n).map(|_| rng.random_range(0..4)).collect();
+    // Feature k carries [label == k] plus noise; the rest is noise.
+    let x: Vec<f32> = (0..n)
+        .flat_map(|i| {
+            (0..w)
+                .map(|k| (y[i] == k) as u8 as f32 + 0.2 * rng.random_range(-1.0..1.0))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let (tr, te) = (n * 3 / 4, n / 4);
+    let probe = LinearProbe::fit(&x[..tr * w], &y[..tr], w, &p, 1).unwrap();
+    let acc = probe.accuracy(&x[tr * w..], &y[tr..]);
+    assert!(acc > 0.95, "{acc}");
+    let shuffled: Vec<usize> = (0..n).map(|_| rng.random_range(0..4)).collect();
+    let probe = LinearProbe::fit(&x[..tr * w], &shuffled[..tr], w, &p, 1).unwrap();
+    let acc = probe.accuracy(&x[tr * w..], &shuffled[tr..]);
+    assert!(
+        acc < 0.4,
+        "labels unrelated to the features stay near chance: {acc} on {te}"
+    );
+}

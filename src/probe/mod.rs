@@ -72,47 +72,22 @@ pub fn run(config: &Config, model: &BaseModel, data: &Dataset) -> Result<ProbeRe
     let (train_x, train_y) = residual_features(model, data, &train_idx);
     let (val_x, val_y) = residual_features(model, data, &val_idx);
     let w = model.width();
-    let pb = crate::progress::bar((p.steps * (model.layers() + 1)) as u64, "probe");
+    let pb = crate::progress::bar((model.layers() + 1) as u64, "probe");
     let mut layers = Vec::new();
     for l in 0..=model.layers() {
-        let mut store = ParamStore::new();
-        let mut rng = ChaCha8Rng::seed_from_u64(crate::seed::derive(p.seed, &[l as u64]));
-        let wt = store.add("probe.weight", [SUBGOALS, w], Init::fan_in(1.0), &mut rng)?;
-        let bias = store.add("probe.bias", [SUBGOALS], Init::Constant(0.0), &mut rng)?;
-        let mut adam = AdamW::new(p.lr as f32, p.weight_decay as f32);
-        let n = train_y.len();
-        let mut xb = vec![0.0; p.batch * w];
-        let mut yb = vec![0u32; p.batch];
-        for _ in 0..p.steps {
-            for i in 0..p.batch {
-                let r = rng.random_range(0..n);
-                xb[i * w..(i + 1) * w].copy_from_slice(&train_x[l][r * w..(r + 1) * w]);
-                yb[i] = train_y[r] as u32;
-            }
-            let grads = {
-                let mut t = Tape::new(&store);
-                let x = t.input(&xb, [p.batch, w]);
-                let (wv, bv) = (t.param(wt), t.param(bias));
-                let logits = t.linear(x, wv, Some(bv));
-                let loss = t.cross_entropy(logits, &yb, None);
-                t.backward(loss)?
-            };
-            adam.step(&mut store, &grads);
-            pb.inc(1);
-        }
-        let score = |x: &[f32], y: &[usize]| {
-            let mut t = Tape::new(&store);
-            t.set_grad_enabled(false);
-            let xv = t.input(x, [y.len(), w]);
-            let (wv, bv) = (t.param(wt), t.param(bias));
-            let logits = t.linear(xv, wv, Some(bv));
-            accuracy(t.value(logits), y, &vec![1.0; y.len()], SUBGOALS)
-        };
+        let probe = LinearProbe::fit(
+            &train_x[l],
+            &train_y,
+            w,
+            p,
+            crate::seed::derive(p.seed, &[l as u64]),
+        )?;
         layers.push(LayerProbe {
             layer: l,
-            train_acc: score(&train_x[l], &train_y),
-            val_acc: score(&val_x[l], &val_y),
+            train_acc: probe.accuracy(&train_x[l], &train_y),
+            val_acc: probe.accuracy(&val_x[l], &val_y),
         });
+        pb.inc(1);
     }
     pb.finish_and_clear();
     let mut counts = [0usize; SUBGOALS];
@@ -124,6 +99,70 @@ pub fn run(config: &Config, model: &BaseModel, data: &Dataset) -> Result<ProbeRe
         train_steps: train_y.len(),
         val_steps: val_y.len(),
     })
+}
+
+/// A softmax-regression classifier of the subgoal from `width` features (Eqs. 6–7).
+pub struct LinearProbe {
+    store: ParamStore,
+    weight: crate::tensor::ParamId,
+    bias: crate::tensor::ParamId,
+    width: usize,
+}
+
+impl LinearProbe {
+    /// Fits by AdamW on minibatches of rows of `x [N, width]` with labels `y`.
+    pub fn fit(
+        x: &[f32],
+        y: &[usize],
+        width: usize,
+        p: &crate::config::ProbeConfig,
+        seed: u64,
+    ) -> Result<Self> {
+        let mut store = ParamStore::new();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let weight = store.add(
+            "probe.weight",
+            [SUBGOALS, width],
+            Init::fan_in(1.0),
+            &mut rng,
+        )?;
+        let bias = store.add("probe.bias", [SUBGOALS], Init::Constant(0.0), &mut rng)?;
+        let mut adam = AdamW::new(p.lr as f32, p.weight_decay as f32);
+        let mut xb = vec![0.0; p.batch * width];
+        let mut yb = vec![0u32; p.batch];
+        for _ in 0..p.steps {
+            for i in 0..p.batch {
+                let r = rng.random_range(0..y.len());
+                xb[i * width..(i + 1) * width].copy_from_slice(&x[r * width..(r + 1) * width]);
+                yb[i] = y[r] as u32;
+            }
+            let grads = {
+                let mut t = Tape::new(&store);
+                let xv = t.input(&xb, [p.batch, width]);
+                let (wv, bv) = (t.param(weight), t.param(bias));
+                let logits = t.linear(xv, wv, Some(bv));
+                let loss = t.cross_entropy(logits, &yb, None);
+                t.backward(loss)?
+            };
+            adam.step(&mut store, &grads);
+        }
+        Ok(LinearProbe {
+            store,
+            weight,
+            bias,
+            width,
+        })
+    }
+
+    /// Fraction of rows of `x` classified as their label.
+    pub fn accuracy(&self, x: &[f32], y: &[usize]) -> f32 {
+        let mut t = Tape::new(&self.store);
+        t.set_grad_enabled(false);
+        let xv = t.input(x, [y.len(), self.width]);
+        let (wv, bv) = (t.param(self.weight), t.param(self.bias));
+        let logits = t.linear(xv, wv, Some(bv));
+        accuracy(t.value(logits), y, &vec![1.0; y.len()], SUBGOALS)
+    }
 }
 
 /// Loads the base model of a base job's folder for the later stages.
