@@ -6,6 +6,7 @@
 //! [`env`] and [`expert`] make demonstrations, [`data`] stores them as MCAP, [`tensor`] is the
 //! differentiable core every model is built on, [`eval`] scores policies in the environment.
 
+pub mod analysis;
 pub mod bench;
 pub mod cli;
 pub mod config;
@@ -13,6 +14,7 @@ pub mod data;
 pub mod env;
 pub mod eval;
 pub mod expert;
+pub mod meta;
 pub mod model;
 pub mod probe;
 pub mod progress;

@@ -38,6 +38,10 @@ enum Command {
     /// Supervised per-subgoal controllers at chosen layers, switched in ground-truth order on the
     /// post-training task (Fig. 4).
     Control(LaterStageArgs),
+    /// Train the metacontroller on D* through the base (frozen or co-trained) and measure its
+    /// switching: rate, distortion, switches, boundary F1, code reuse (§5, Fig. 6–7).
+    #[command(subcommand)]
+    Meta(MetaCmd),
     /// Look at the environment.
     #[command(subcommand)]
     Env(EnvCmd),
@@ -80,6 +84,12 @@ enum BaseCmd {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+#[derive(Subcommand)]
+enum MetaCmd {
+    /// Train and measure; writes summary.json, metrics.jsonl, meta.safetensors, traces.mcap.
+    Train(LaterStageArgs),
 }
 
 /// Arguments of the stages that read a trained base model and D*.
@@ -157,6 +167,10 @@ fn main() -> Result<()> {
         Command::Control(a) => {
             let r =
                 tempo::probe::control::run_stage(&a.config.resolve()?, &a.base, &a.data, &a.out)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+        }
+        Command::Meta(MetaCmd::Train(a)) => {
+            let r = tempo::meta::stage::run_stage(&a.config.resolve()?, &a.base, &a.data, &a.out)?;
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Env(EnvCmd::Show {

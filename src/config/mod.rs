@@ -28,6 +28,8 @@ pub struct Config {
     pub probe: ProbeConfig,
     /// Supervised per-subgoal controllers (PAPER.md §4.2).
     pub control: ControlConfig,
+    /// The metacontroller (PAPER.md §5).
+    pub meta: MetaConfig,
 }
 
 /// How an observation is laid out for the model.
@@ -153,6 +155,60 @@ pub struct ControlConfig {
     pub weight_decay: f64,
     /// Episodes of the post-training task per evaluation.
     pub eval_episodes: usize,
+    pub seed: u64,
+}
+
+/// Whether the metacontroller trains through a frozen pretrained base or co-trains it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BaseMode {
+    /// θ frozen (the paper's method).
+    Frozen,
+    /// θ and φ trained jointly on Eq. 3 (App. C.4.2): the grid starts θ from scratch.
+    Cotrain,
+}
+
+/// The metacontroller and its self-supervised training (Eqs. 3, 11–18, Table A9).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MetaConfig {
+    /// α: weight of Σ_t KL(N(μ_t, Σ_t) ‖ N(0, I)), not weighted by β (App. E.1).
+    pub kl_weight: f64,
+    /// Controlled layer l (after block l).
+    pub layer: usize,
+    /// `frozen` or `cotrain`.
+    pub base: BaseMode,
+    /// β ≡ 1 in training and use (App. C.4.1).
+    pub forced_switch: bool,
+    /// Gumbel-sigmoid switch in training (App. C.6, grid rate–distortion sweep).
+    pub gumbel: bool,
+    /// Temperature of the Gumbel-sigmoid.
+    pub gumbel_temperature: f64,
+    /// n_z: latent code size.
+    pub n_z: usize,
+    /// Hidden size of the controller encoder MLP.
+    pub encoder_hidden: usize,
+    /// Hidden size of the decoder hypernetwork.
+    pub decoder_hidden: usize,
+    /// Hidden size of the switching unit's MLP (not given in the paper).
+    pub switch_hidden: usize,
+    /// n_h: history GRU size.
+    pub n_h: usize,
+    /// n_s: sequence embedding size.
+    pub n_s: usize,
+    /// Rank of the controller U = up(z) · down(z).
+    pub rank: usize,
+    pub steps: usize,
+    /// Trajectories per batch.
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Fraction of D* held out for the metrics.
+    pub val_fraction: f64,
+    /// Switch-boundary matching tolerance in steps (for precision/recall/F1).
+    pub tolerance: usize,
+    /// Trajectories written as β/z traces.
+    pub trace_trajectories: usize,
     pub seed: u64,
 }
 
@@ -309,6 +365,15 @@ impl Config {
             ("control.rank", self.control.rank),
             ("control.steps", self.control.steps),
             ("control.batch", self.control.batch),
+            ("meta.n_z", self.meta.n_z),
+            ("meta.encoder_hidden", self.meta.encoder_hidden),
+            ("meta.decoder_hidden", self.meta.decoder_hidden),
+            ("meta.switch_hidden", self.meta.switch_hidden),
+            ("meta.n_h", self.meta.n_h),
+            ("meta.n_s", self.meta.n_s),
+            ("meta.rank", self.meta.rank),
+            ("meta.steps", self.meta.steps),
+            ("meta.batch", self.meta.batch),
         ];
         for (key, v) in positive {
             if v == 0 {
@@ -346,6 +411,36 @@ impl Config {
             if !(v > 0.0 && v < 1.0) {
                 return Err(invalid(key, format!("must be in (0, 1), got {v}")));
             }
+        }
+        if self.meta.layer > b.layers {
+            return Err(invalid(
+                "meta.layer",
+                format!(
+                    "layer {} does not exist: the base has layers 0..={}",
+                    self.meta.layer, b.layers
+                ),
+            ));
+        }
+        if !(0.0..=100.0).contains(&self.meta.kl_weight) {
+            return Err(invalid(
+                "meta.kl_weight",
+                format!("must be in [0, 100], got {}", self.meta.kl_weight),
+            ));
+        }
+        if !(self.meta.gumbel_temperature > 0.0) {
+            return Err(invalid("meta.gumbel_temperature", "must be > 0".into()));
+        }
+        if !(0.0..0.9).contains(&self.meta.val_fraction) {
+            return Err(invalid(
+                "meta.val_fraction",
+                format!("must be in [0, 0.9), got {}", self.meta.val_fraction),
+            ));
+        }
+        if !(self.meta.lr > 0.0 && self.meta.lr < 1.0) {
+            return Err(invalid(
+                "meta.lr",
+                format!("must be in (0, 1), got {}", self.meta.lr),
+            ));
         }
         if let Some(&l) = self.control.layers.iter().find(|&&l| l > b.layers) {
             return Err(invalid(

@@ -4,7 +4,10 @@
 //! environment rules and scales budgets to a 2-core machine; `ci` is the smallest setting at which
 //! the paper's claims still hold. Departures from the paper are named in the comments.
 
-use super::{BaseConfig, Config, ControlConfig, DataConfig, EnvConfig, ObsEncoding, ProbeConfig};
+use super::{
+    BaseConfig, BaseMode, Config, ControlConfig, DataConfig, EnvConfig, MetaConfig, ObsEncoding,
+    ProbeConfig,
+};
 use serde::{Deserialize, Serialize};
 
 /// A named starting point for a configuration.
@@ -109,6 +112,29 @@ fn paper() -> Config {
             eval_episodes: 1000,
             seed: 0,
         },
+        meta: MetaConfig {
+            kl_weight: 0.1,          // Table A9: α searched over [0, 0.05, 0.1, 0.17, 0.3, 0.5, 1]
+            layer: 3,                // Table A9: L/2 of 6
+            base: BaseMode::Frozen,  // §5: the base is frozen
+            forced_switch: false,    // App. C.4.1 ablation off
+            gumbel: false,           // App. C.6 uses it only for the grid rate–distortion sweep
+            gumbel_temperature: 1.0, // not given
+            n_z: 8,                  // Table A9
+            encoder_hidden: 64,      // Table A9
+            decoder_hidden: 32,      // Table A9
+            switch_hidden: 32,       // not given (open question 3)
+            n_h: 32,                 // Table A9: GRU n_h
+            n_s: 32,                 // Table A9: sequence embedding n_s
+            rank: 16,                // Table A9: low-rank (16) linear controller
+            steps: 64_000,           // Table A9
+            batch: 512,              // Table A9
+            lr: 1e-3,                // Table A9
+            weight_decay: 0.03,      // Table A9
+            val_fraction: 0.1,       // tempo's own: held-out D* for the metrics
+            tolerance: 2,            // tempo's own: boundary matching within ±2 steps
+            trace_trajectories: 8,
+            seed: 0,
+        },
     }
 }
 
@@ -137,6 +163,9 @@ fn cpu() -> Config {
     c.control.steps = 2000;
     c.control.batch = 64;
     c.control.eval_episodes = 500;
+    c.meta.layer = 2; // L/2 of 4
+    c.meta.steps = 3000;
+    c.meta.batch = 64;
     c
 }
 
@@ -153,5 +182,6 @@ fn ci() -> Config {
     c.probe.steps = 500;
     c.control.steps = 500;
     c.control.eval_episodes = 200;
+    c.meta.steps = 600;
     c
 }

@@ -265,3 +265,34 @@ fn parse_metadata(m: &BTreeMap<String, String>) -> Result<(DatasetMeta, usize)> 
     };
     Ok((meta, num("episodes")? as usize))
 }
+
+/// Writes JSON messages on one topic (`rows`: log time in ns and the message) as an MCAP file
+/// Foxglove opens, never overwriting; used for β/z traces of trained models.
+pub fn write_json_trace(path: &Path, topic: &str, rows: &[(u64, serde_json::Value)]) -> Result<()> {
+    ensure!(
+        !path.exists(),
+        "{} already exists: refusing to overwrite it",
+        path.display()
+    );
+    let partial = path.with_extension("mcap.partial");
+    let file = std::fs::File::create(&partial)
+        .with_context(|| format!("cannot create {}", partial.display()))?;
+    let mut out = mcap::WriteOptions::new()
+        .library(concat!("tempo ", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::new(file))?;
+    let channel = out.add_channel(0, topic, "json", &BTreeMap::new())?;
+    for (i, (time, value)) in rows.iter().enumerate() {
+        let header = MessageHeader {
+            channel_id: channel,
+            sequence: i as u32,
+            log_time: *time,
+            publish_time: *time,
+        };
+        out.write_to_known_channel(&header, value.to_string().as_bytes())?;
+    }
+    out.finish()?;
+    drop(out);
+    std::fs::rename(&partial, path)
+        .with_context(|| format!("cannot move {} into place", partial.display()))?;
+    Ok(())
+}

@@ -1,0 +1,364 @@
+//! The metacontroller (PAPER.md §5; App. D.2, Eqs. 11–18, Tables A9–A10): a generative stochastic
+//! recurrent hypernetwork that reads the residual stream e_{1:T,l} of the base model and writes
+//! ê_{t,l} = e_{t,l} + U_t e_{t,l} (Eq. 11).
+//!
+//! Per step t (all on the tape, batched over trajectories):
+//! * s = f_emb(e_{1:T}): a GRU over the whole sequence whose state at the last real step is the
+//!   non-causal sequence embedding (n_s; Eq. 13). One layer, final-state pooling: our answer to
+//!   PAPER.md open question 2 (`meta.n_s` sets its size).
+//! * h_t = GRU(e_t, h_{t−1}) (n_h; Eq. 12), the causal history.
+//! * (μ_t, log σ²_t) = f_enc(e_t, h_{t−1}, s): a one-hidden-layer MLP (Eq. 15); z̃_t = μ_t + σ_t ⊙ ε
+//!   (reparameterised, Eq. 14).
+//! * β_t = σ(f_switch(e_t, h_{t−1}, z_{t−1})) (Eq. 16), an MLP (open question 3); with
+//!   `meta.gumbel` the logit gets logistic noise and a temperature (Gumbel-sigmoid, App. C.6);
+//!   with `meta.forced_switch` β ≡ 1 (App. C.4.1).
+//! * z_t = β_t z̃_t + (1 − β_t) z_{t−1}, z_0 = 0 (Eq. 17; open question 5).
+//! * U_t = up(z_t) · down(z_t) from a one-hidden-layer hypernetwork (Eq. 18), rank `meta.rank`;
+//!   the `up` head starts at zero, so training starts at the unmodified base model.
+
+pub mod stage;
+
+use crate::config::MetaConfig;
+use crate::tensor::{GruWeights, Init, ParamError, ParamId, ParamStore, Tape, Var};
+use rand::Rng;
+
+#[derive(Clone, Copy, Debug)]
+struct Lin {
+    w: ParamId,
+    b: ParamId,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Gru {
+    wih: ParamId,
+    whh: ParamId,
+    bih: ParamId,
+    bhh: ParamId,
+}
+
+/// The metacontroller's parameters (names under `meta.`, in the base model's store).
+#[derive(Clone, Debug)]
+pub struct Metacontroller {
+    pub cfg: MetaConfig,
+    /// Residual width n_e.
+    pub width: usize,
+    embedder: Gru,
+    history: Gru,
+    enc_hidden: Lin,
+    enc_out: Lin,
+    switch_hidden: Lin,
+    switch_out: Lin,
+    dec_hidden: Lin,
+    dec_up: Lin,
+    dec_down: Lin,
+}
+
+/// What one forward pass over a batch produces, on the tape.
+pub struct MetaOutput {
+    /// The controlled residual stream ê `[B, T, d]`.
+    pub e_hat: Var,
+    /// Posterior means and log-variances `[B, T, n_z]`.
+    pub mu: Var,
+    pub logvar: Var,
+    /// Switch values `[B, T, 1]`.
+    pub beta: Var,
+    /// Integrated codes `[B, T, n_z]`.
+    pub z: Var,
+}
+
+/// The noise of one forward pass: ε for z̃ and, with the Gumbel switch, logistic noise.
+pub struct Noise {
+    /// `[B, T, n_z]` standard normal (zeros: the posterior mean).
+    pub eps: Vec<f32>,
+    /// `[B, T]` logistic noise for the Gumbel-sigmoid (zeros: none).
+    pub logistic: Vec<f32>,
+}
+
+impl Noise {
+    /// Seeded noise for a `b × t` batch; `gumbel` draws the logistic part.
+    pub fn draw(b: usize, t: usize, n_z: usize, gumbel: bool, rng: &mut impl Rng) -> Noise {
+        let eps = (0..b * t * n_z)
+            .map(|_| crate::tensor::params::normal(rng))
+            .collect();
+        let logistic = (0..b * t)
+            .map(|_| {
+                if gumbel {
+                    let u: f32 = rng.random_range(1e-6..1.0 - 1e-6);
+                    u.ln() - (1.0 - u).ln()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        Noise { eps, logistic }
+    }
+
+    /// No noise: z̃ = μ and a deterministic switch (for evaluation).
+    pub fn none(b: usize, t: usize, n_z: usize) -> Noise {
+        Noise {
+            eps: vec![0.0; b * t * n_z],
+            logistic: vec![0.0; b * t],
+        }
+    }
+}
+
+fn lin(
+    s: &mut ParamStore,
+    name: &str,
+    [out, inp]: [usize; 2],
+    init: Init,
+    rng: &mut impl Rng,
+) -> Result<Lin, ParamError> {
+    Ok(Lin {
+        w: s.add(&format!("{name}.weight"), [out, inp], init, rng)?,
+        b: s.add(&format!("{name}.bias"), [out], Init::Constant(0.0), rng)?,
+    })
+}
+
+fn gru(
+    s: &mut ParamStore,
+    name: &str,
+    inp: usize,
+    hidden: usize,
+    rng: &mut impl Rng,
+) -> Result<Gru, ParamError> {
+    let k = 1.0 / (hidden as f32).sqrt(); // PyTorch's GRU initialisation
+    Ok(Gru {
+        wih: s.add(
+            &format!("{name}.weight_ih"),
+            [3 * hidden, inp],
+            Init::Uniform(-k, k),
+            rng,
+        )?,
+        whh: s.add(
+            &format!("{name}.weight_hh"),
+            [3 * hidden, hidden],
+            Init::Uniform(-k, k),
+            rng,
+        )?,
+        bih: s.add(
+            &format!("{name}.bias_ih"),
+            [3 * hidden],
+            Init::Uniform(-k, k),
+            rng,
+        )?,
+        bhh: s.add(
+            &format!("{name}.bias_hh"),
+            [3 * hidden],
+            Init::Uniform(-k, k),
+            rng,
+        )?,
+    })
+}
+
+/// Temporal integration (Eq. 17): z_t = β_t z̃_t + (1 − β_t) z_{t−1}, computed as
+/// z_{t−1} + β_t (z̃_t − z_{t−1}) for `beta [B, 1]` and codes `[B, n_z]`; `ones [n_z, 1]` (a constant
+/// input of ones) broadcasts β over the code.
+pub fn integrate(t: &mut Tape, beta: Var, z_tilde: Var, z_prev: Var, ones: Var) -> Var {
+    let wide = t.linear(beta, ones, None);
+    let diff = t.sub(z_tilde, z_prev);
+    let step = t.mul(wide, diff);
+    t.add(z_prev, step)
+}
+
+impl Metacontroller {
+    /// Registers the metacontroller's parameters in `store` for a residual of width `width`.
+    pub fn new(
+        store: &mut ParamStore,
+        cfg: &MetaConfig,
+        width: usize,
+        rng: &mut impl Rng,
+    ) -> Result<Self, ParamError> {
+        let (d, c) = (width, cfg);
+        let he = Init::fan_in(1.0);
+        Ok(Metacontroller {
+            embedder: gru(store, "meta.embedder", d, c.n_s, rng)?,
+            history: gru(store, "meta.history", d, c.n_h, rng)?,
+            enc_hidden: lin(
+                store,
+                "meta.encoder.hidden",
+                [c.encoder_hidden, d + c.n_h + c.n_s],
+                he,
+                rng,
+            )?,
+            enc_out: lin(
+                store,
+                "meta.encoder.out",
+                [2 * c.n_z, c.encoder_hidden],
+                Init::fan_in(0.1),
+                rng,
+            )?,
+            switch_hidden: lin(
+                store,
+                "meta.switch.hidden",
+                [c.switch_hidden, d + c.n_h + c.n_z],
+                he,
+                rng,
+            )?,
+            switch_out: lin(
+                store,
+                "meta.switch.out",
+                [1, c.switch_hidden],
+                Init::fan_in(0.1),
+                rng,
+            )?,
+            dec_hidden: lin(
+                store,
+                "meta.decoder.hidden",
+                [c.decoder_hidden, c.n_z],
+                he,
+                rng,
+            )?,
+            dec_up: lin(
+                store,
+                "meta.decoder.up",
+                [d * c.rank, c.decoder_hidden],
+                Init::Constant(0.0),
+                rng,
+            )?,
+            dec_down: lin(
+                store,
+                "meta.decoder.down",
+                [c.rank * d, c.decoder_hidden],
+                Init::fan_in(1.0),
+                rng,
+            )?,
+            cfg: cfg.clone(),
+            width,
+        })
+    }
+
+    fn linear(t: &mut Tape, x: Var, l: Lin) -> Var {
+        let (w, b) = (t.param(l.w), t.param(l.b));
+        t.linear(x, w, Some(b))
+    }
+
+    fn mlp(t: &mut Tape, x: Var, hidden: Lin, out: Lin) -> Var {
+        let h = Self::linear(t, x, hidden);
+        let h = t.relu(h);
+        Self::linear(t, h, out)
+    }
+
+    fn gru_weights(t: &mut Tape, g: Gru) -> GruWeights {
+        GruWeights {
+            wih: t.param(g.wih),
+            whh: t.param(g.whh),
+            bih: t.param(g.bih),
+            bhh: t.param(g.bhh),
+        }
+    }
+
+    /// The metacontroller over `e [B, T, d]`; `last[b]` is the last real step of trajectory b.
+    pub fn forward(&self, t: &mut Tape, e: Var, last: &[usize], noise: &Noise) -> MetaOutput {
+        let c = &self.cfg;
+        let s = t.shape(e);
+        let (b, steps, d) = (s.dim(0), s.dim(1), s.dim(2));
+        // s = the embedder's state at each trajectory's last real step, broadcast over time.
+        let emb_w = Self::gru_weights(t, self.embedder);
+        let emb = t.gru(e, None, emb_w);
+        let mut select = vec![0.0; b * steps];
+        for (i, &l) in last.iter().enumerate() {
+            select[i * steps + l] = 1.0;
+        }
+        let select = t.input(&select, [b, 1, steps]);
+        let seq = t.bmm(select, emb, false, false);
+        let ones = t.input(&vec![1.0; b * steps], [b, steps, 1]);
+        let seq = t.bmm(ones, seq, false, false);
+        // h_{t−1}: the history GRU's states shifted by one step, zeros first.
+        let hist_w = Self::gru_weights(t, self.history);
+        let h = t.gru(e, None, hist_w);
+        let zeros_h = t.input(&vec![0.0; b * c.n_h], [b, 1, c.n_h]);
+        let h_prev = if steps > 1 {
+            let head = t.slice(h, 1, 0, steps - 1);
+            t.concat(&[zeros_h, head], 1)
+        } else {
+            zeros_h
+        };
+        // Encoder → μ, log σ², and z̃ = μ + σ ⊙ ε.
+        let enc_in = t.concat(&[e, h_prev, seq], 2);
+        let enc = Self::mlp(t, enc_in, self.enc_hidden, self.enc_out);
+        let mu = t.slice(enc, 2, 0, c.n_z);
+        let logvar = t.slice(enc, 2, c.n_z, c.n_z);
+        let half = t.scale(logvar, 0.5);
+        let std = t.exp(half);
+        let eps = t.input(&noise.eps, [b, steps, c.n_z]);
+        let noise_z = t.mul(std, eps);
+        let z_tilde = t.add(mu, noise_z);
+        // Switching and temporal integration, step by step (β_t depends on z_{t−1}).
+        let spread = t.input(&vec![1.0; c.n_z], [c.n_z, 1]);
+        let mut z_prev = t.input(&vec![0.0; b * c.n_z], [b, c.n_z]);
+        let (mut zs, mut betas) = (Vec::with_capacity(steps), Vec::with_capacity(steps));
+        for step in 0..steps {
+            let zt = t.slice(z_tilde, 1, step, 1);
+            let zt = t.reshape(zt, [b, c.n_z]);
+            let beta = if c.forced_switch {
+                t.input(&vec![1.0; b], [b, 1])
+            } else {
+                let et = t.slice(e, 1, step, 1);
+                let et = t.reshape(et, [b, d]);
+                let ht = t.slice(h_prev, 1, step, 1);
+                let ht = t.reshape(ht, [b, c.n_h]);
+                let sw_in = t.concat(&[et, ht, z_prev], 1);
+                let mut logit = Self::mlp(t, sw_in, self.switch_hidden, self.switch_out);
+                if c.gumbel {
+                    let g: Vec<f32> = (0..b).map(|i| noise.logistic[i * steps + step]).collect();
+                    let g = t.input(&g, [b, 1]);
+                    logit = t.add(logit, g);
+                    logit = t.scale(logit, 1.0 / c.gumbel_temperature as f32);
+                }
+                t.sigmoid(logit)
+            };
+            // β ≡ 1 under forced switching: z_t = z̃_t exactly.
+            let z = if c.forced_switch {
+                zt
+            } else {
+                integrate(t, beta, zt, z_prev, spread)
+            };
+            zs.push(t.reshape(z, [b, 1, c.n_z]));
+            betas.push(t.reshape(beta, [b, 1, 1]));
+            z_prev = z;
+        }
+        let z = t.concat(&zs, 1);
+        let beta = t.concat(&betas, 1);
+        let e_hat = self.control(t, e, z);
+        MetaOutput {
+            e_hat,
+            mu,
+            logvar,
+            beta,
+            z,
+        }
+    }
+
+    /// ê = e + up(z) · (down(z) · e) for `e [B, T, d]` and codes `z [B, T, n_z]`.
+    pub fn control(&self, t: &mut Tape, e: Var, z: Var) -> Var {
+        let s = t.shape(e);
+        let (n, d, r) = (s.dim(0) * s.dim(1), self.width, self.cfg.rank);
+        let h = Self::linear(t, z, self.dec_hidden);
+        let h = t.relu(h);
+        let up = Self::linear(t, h, self.dec_up);
+        let up = t.reshape(up, [n, d, r]);
+        let down = Self::linear(t, h, self.dec_down);
+        let down = t.reshape(down, [n, r, d]);
+        let col = t.reshape(e, [n, d, 1]);
+        let y = t.bmm(down, col, false, false);
+        let u = t.bmm(up, y, false, false);
+        let u = t.reshape(u, s.clone());
+        t.add(e, u)
+    }
+
+    /// The dense controller matrix U = up(z) · down(z) `[d, d]` of one code (for checks and analysis).
+    pub fn dense_u(&self, store: &ParamStore, z: &[f32]) -> Vec<f32> {
+        let mut t = Tape::new(store);
+        t.set_grad_enabled(false);
+        let zv = t.input(z, [1, self.cfg.n_z]);
+        let h = Self::linear(&mut t, zv, self.dec_hidden);
+        let h = t.relu(h);
+        let up = Self::linear(&mut t, h, self.dec_up);
+        let down = Self::linear(&mut t, h, self.dec_down);
+        let up = t.reshape(up, [1, self.width, self.cfg.rank]);
+        let down = t.reshape(down, [1, self.cfg.rank, self.width]);
+        let u = t.bmm(up, down, false, false);
+        t.value(u).to_vec()
+    }
+}

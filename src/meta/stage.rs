@@ -1,0 +1,325 @@
+//! Training the metacontroller on D* (Eq. 3 / Eq. 9) and measuring what it discovered: the `meta`
+//! stage.
+//!
+//! Loss per batch: the action NLL plus α times the KL of every step's posterior to N(0, I), both
+//! averaged over real steps; the KL is not weighted by β (App. E.1). λ = 0 (Table A9), so no
+//! observation term. Metrics on held-out D* trajectories, with the switch thresholded at 0.5 and
+//! without sampling noise (z̃ = μ): distortion (action NLL per step), rate (KL per step and per
+//! trajectory), switches per trajectory (β_t > 0.5 at any t, so a single initial switch counts
+//! one), the fraction of β in [0.1, 0.9], boundary precision/recall/F1 against ground-truth subgoal
+//! changes (t ≥ 1, ± `meta.tolerance` steps), and the accuracy of a nearest-centroid classifier
+//! of the subgoal from the code active at the end of each ground-truth segment.
+
+use super::{MetaOutput, Metacontroller, Noise};
+use crate::analysis::boundaries::{BoundaryCounts, nearest_centroid_accuracy};
+use crate::config::{BaseMode, Config};
+use crate::data::Dataset;
+use crate::data::batch::{Sampler, SeqBatch, split};
+use crate::model::BaseModel;
+use crate::model::train::append_jsonl;
+use crate::probe::SUBGOALS;
+use crate::tensor::{AdamW, Tape, Var};
+use anyhow::{Result, bail};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::path::Path;
+
+/// The base model with a metacontroller attached at `meta.layer`.
+#[derive(Clone)]
+pub struct MetaModel {
+    pub base: BaseModel,
+    pub meta: Metacontroller,
+}
+
+/// The scalar parts of one batch's loss.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct MetaParts {
+    pub nll: f32,
+    pub kl: f32,
+}
+
+impl MetaModel {
+    /// Attaches a fresh metacontroller to `base`. Frozen mode freezes every base parameter;
+    /// co-training leaves them trainable.
+    pub fn new(config: &Config, mut base: BaseModel) -> Result<MetaModel> {
+        let frozen = config.meta.base == BaseMode::Frozen;
+        let ids: Vec<_> = base.store.iter().map(|(id, _)| id).collect();
+        for id in ids {
+            base.store.set_frozen(id, frozen);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(crate::seed::derive(config.meta.seed, &[0x3E7A]));
+        let width = base.width();
+        let meta = Metacontroller::new(&mut base.store, &config.meta, width, &mut rng)?;
+        Ok(MetaModel { base, meta })
+    }
+
+    /// Logits through the controlled model and the metacontroller's outputs.
+    pub fn forward(&self, t: &mut Tape, batch: &SeqBatch, noise: &Noise) -> (Var, MetaOutput) {
+        let last: Vec<usize> = (0..batch.batch)
+            .map(|i| {
+                batch.mask[i * batch.steps..(i + 1) * batch.steps]
+                    .iter()
+                    .filter(|&&m| m > 0.0)
+                    .count()
+                    .max(1)
+                    - 1
+            })
+            .collect();
+        let x = self.base.inputs(t, batch);
+        let mut out = None;
+        let logits = self.base.forward_with(t, x, self.meta.cfg.layer, |t, e| {
+            let o = self.meta.forward(t, e, &last, noise);
+            let e_hat = o.e_hat;
+            out = Some(o);
+            e_hat
+        });
+        (logits, out.expect("the intervention ran"))
+    }
+
+    /// Eq. 3 per real step: NLL + α KL.
+    pub fn loss(
+        &self,
+        t: &mut Tape,
+        batch: &SeqBatch,
+        noise: &Noise,
+    ) -> (Var, MetaParts, MetaOutput) {
+        let (logits, out) = self.forward(t, batch, noise);
+        let (nll, parts) = self.base.loss(t, logits, batch);
+        let kl = t.kl_std_normal(out.mu, out.logvar);
+        let mask = t.input(&batch.mask, [batch.batch, batch.steps]);
+        let kl = t.mul(kl, mask);
+        let kl = t.sum(kl);
+        let kl = t.scale(kl, 1.0 / batch.real_steps().max(1) as f32);
+        let parts = MetaParts {
+            nll: parts.action_nll,
+            kl: t.value(kl)[0],
+        };
+        let weighted = t.scale(kl, self.meta.cfg.kl_weight as f32);
+        (t.add(nll, weighted), parts, out)
+    }
+}
+
+/// Self-supervised training on the trajectories `train` of D*; one metrics line per 100 steps.
+pub fn train(
+    config: &Config,
+    model: &mut MetaModel,
+    data: &Dataset,
+    train: Vec<usize>,
+    log: Option<&Path>,
+) -> Result<MetaParts> {
+    let c = &config.meta;
+    let mut adam = AdamW::new(c.lr as f32, c.weight_decay as f32);
+    let mut sampler = Sampler::new(train, crate::seed::derive(c.seed, &[1]));
+    let mut rng = ChaCha8Rng::seed_from_u64(crate::seed::derive(c.seed, &[2]));
+    let pb = crate::progress::bar(c.steps as u64, "meta");
+    let mut last = MetaParts::default();
+    for step in 0..c.steps {
+        let batch = SeqBatch::new(data, &sampler.next_indices(c.batch), &model.base.input);
+        let noise = Noise::draw(batch.batch, batch.steps, c.n_z, c.gumbel, &mut rng);
+        let grads = {
+            let mut t = Tape::new(&model.base.store);
+            let (loss, parts, _) = model.loss(&mut t, &batch, &noise);
+            let v = t.value(loss)[0];
+            if !v.is_finite() {
+                bail!(
+                    "metacontroller training diverged: the loss is {v} at step {step}; lower meta.lr"
+                );
+            }
+            last = parts;
+            t.backward(loss)?
+        };
+        adam.step(&mut model.base.store, &grads);
+        pb.inc(1);
+        pb.set_message(format!("nll {:.3} kl {:.3}", last.nll, last.kl));
+        if let Some(path) = log.filter(|_| (step + 1) % 100 == 0) {
+            append_jsonl(
+                path,
+                &serde_json::json!({"step": step + 1, "nll": last.nll, "kl": last.kl}),
+            )?;
+        }
+    }
+    pb.finish_and_clear();
+    Ok(last)
+}
+
+/// What the metacontroller discovered, measured on held-out trajectories.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct MetaMetrics {
+    pub trajectories: usize,
+    /// Action NLL per step.
+    pub distortion: f64,
+    /// KL per step.
+    pub rate: f64,
+    /// KL per trajectory.
+    pub rate_per_trajectory: f64,
+    /// Steps with β > 0.5 per trajectory (an initial switch counts).
+    pub switches_per_trajectory: f64,
+    /// True subgoal changes per trajectory.
+    pub true_switches_per_trajectory: f64,
+    /// Fraction of β values in [0.1, 0.9] (quasi-binary when small).
+    pub beta_ambiguous: f64,
+    pub boundaries: BoundaryCounts,
+    pub precision: f64,
+    pub recall: f64,
+    pub f1: f64,
+    /// Nearest-centroid accuracy of the subgoal from the code at the end of each true segment.
+    pub code_accuracy: f64,
+}
+
+/// One trajectory's evaluation record: β and z per real step, with labels.
+pub struct Trace {
+    pub index: usize,
+    pub beta: Vec<f32>,
+    pub z: Vec<Vec<f32>>,
+    pub actions: Vec<usize>,
+    pub subgoals: Vec<u8>,
+    pub switches: Vec<bool>,
+}
+
+/// Measures `model` on the trajectories `indices` of D*, returning the metrics and per-trajectory
+/// traces.
+pub fn evaluate(
+    config: &Config,
+    model: &MetaModel,
+    data: &Dataset,
+    indices: &[usize],
+) -> (MetaMetrics, Vec<Trace>) {
+    let c = &config.meta;
+    let mut m = MetaMetrics::default();
+    let (mut nll_sum, mut kl_sum, mut steps, mut ambiguous) = (0.0, 0.0, 0usize, 0usize);
+    let mut traces = Vec::new();
+    for chunk in indices.chunks(64) {
+        let batch = SeqBatch::new(data, chunk, &model.base.input);
+        let mut t = Tape::new(&model.base.store);
+        t.set_grad_enabled(false);
+        let noise = Noise::none(batch.batch, batch.steps, c.n_z);
+        let (_, parts, out) = model.loss(&mut t, &batch, &noise);
+        let n = batch.real_steps();
+        nll_sum += parts.nll as f64 * n as f64;
+        kl_sum += parts.kl as f64 * n as f64;
+        steps += n;
+        let (beta, z) = (t.value(out.beta), t.value(out.z));
+        for (row, &index) in chunk.iter().enumerate() {
+            let len = data.trajectories[index].len();
+            let at = |s: usize| row * batch.steps + s;
+            let b: Vec<f32> = (0..len).map(|s| beta[at(s)]).collect();
+            ambiguous += b.iter().filter(|&&v| (0.1..=0.9).contains(&v)).count();
+            traces.push(Trace {
+                index,
+                z: (0..len)
+                    .map(|s| z[at(s) * c.n_z..(at(s) + 1) * c.n_z].to_vec())
+                    .collect(),
+                beta: b,
+                actions: (0..len).map(|s| batch.actions[at(s)]).collect(),
+                subgoals: (0..len).map(|s| batch.subgoals[at(s)]).collect(),
+                switches: (0..len).map(|s| batch.switches[at(s)]).collect(),
+            });
+        }
+    }
+    let mut codes = Vec::new();
+    let mut switches = 0;
+    for tr in &traces {
+        let predicted: Vec<usize> = (1..tr.beta.len()).filter(|&s| tr.beta[s] > 0.5).collect();
+        let truth: Vec<usize> = (1..tr.switches.len()).filter(|&s| tr.switches[s]).collect();
+        switches += tr.beta.iter().filter(|&&b| b > 0.5).count();
+        m.true_switches_per_trajectory += truth.len() as f64;
+        m.boundaries.add(&predicted, &truth, c.tolerance);
+        // The code at the last step of each true segment.
+        for s in 0..tr.subgoals.len() {
+            if s + 1 == tr.subgoals.len() || tr.switches[s + 1] {
+                codes.push((tr.z[s].clone(), tr.subgoals[s]));
+            }
+        }
+    }
+    let n = traces.len().max(1) as f64;
+    let (fit, score) = codes.split_at(codes.len() / 2);
+    m.trajectories = traces.len();
+    m.distortion = nll_sum / steps.max(1) as f64;
+    m.rate = kl_sum / steps.max(1) as f64;
+    m.rate_per_trajectory = kl_sum / n;
+    m.switches_per_trajectory = switches as f64 / n;
+    m.true_switches_per_trajectory /= n;
+    m.beta_ambiguous = ambiguous as f64 / steps.max(1) as f64;
+    m.precision = m.boundaries.precision();
+    m.recall = m.boundaries.recall();
+    m.f1 = m.boundaries.f1();
+    m.code_accuracy = nearest_centroid_accuracy(fit, score, SUBGOALS);
+    (m, traces)
+}
+
+/// What the meta stage reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct MetaReport {
+    pub final_train: MetaParts,
+    pub metrics: MetaMetrics,
+    pub seconds: f64,
+}
+
+/// The `meta` stage: loads the base of `base_dir` (co-training on the grid starts from a fresh
+/// base instead, App. C.4.2), trains on `data_dir/Dstar.mcap`, and writes `summary.json`,
+/// `metrics.jsonl`, `meta.safetensors` and `traces.mcap` into `out`.
+pub fn run_stage(
+    config: &Config,
+    base_dir: &Path,
+    data_dir: &Path,
+    out: &Path,
+) -> Result<MetaReport> {
+    let start = std::time::Instant::now();
+    let base = match config.meta.base {
+        BaseMode::Frozen => crate::probe::load_base(config, base_dir)?,
+        BaseMode::Cotrain => BaseModel::new(&config.env, &config.base)?,
+    };
+    let data = crate::data::read_mcap(&data_dir.join(crate::data::Kind::DStar.file_name()))?;
+    let mut model = MetaModel::new(config, base)?;
+    let (train_idx, val_idx) = split(
+        data.trajectories.len(),
+        config.meta.val_fraction,
+        config.meta.seed,
+    );
+    std::fs::create_dir_all(out)?;
+    let final_train = train(
+        config,
+        &mut model,
+        &data,
+        train_idx,
+        Some(&out.join("metrics.jsonl")),
+    )?;
+    let (metrics, traces) = evaluate(config, &model, &data, &val_idx);
+    crate::tensor::io::save(&model.base.store, &out.join("meta.safetensors"))?;
+    write_traces(
+        &out.join("traces.mcap"),
+        &traces[..traces.len().min(config.meta.trace_trajectories)],
+    )?;
+    let report = MetaReport {
+        final_train,
+        metrics,
+        seconds: start.elapsed().as_secs_f64(),
+    };
+    std::fs::write(
+        out.join("summary.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
+    Ok(report)
+}
+
+/// β, z, actions and ground-truth subgoals per step as a JSON MCAP channel `/meta`
+/// (trajectories one after another on a 10 Hz clock).
+pub fn write_traces(path: &Path, traces: &[Trace]) -> Result<()> {
+    let mut rows = Vec::new();
+    let mut time = 0u64;
+    for tr in traces {
+        for s in 0..tr.beta.len() {
+            rows.push((
+                time,
+                serde_json::json!({
+                    "trajectory": tr.index, "t": s, "beta": tr.beta[s], "z": tr.z[s],
+                    "action": tr.actions[s], "subgoal": tr.subgoals[s], "switch": tr.switches[s],
+                }),
+            ));
+            time += 100_000_000;
+        }
+        time += 1_000_000_000;
+    }
+    crate::data::mcap_io::write_json_trace(path, "/meta", &rows)
+}

@@ -1,0 +1,260 @@
+//! The metacontroller: Eq. 17, the KL, the low-rank controller, start at the base model, the
+//! ablation switches, and what training may and may not change.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tempo::config::{BaseMode, Config, Preset};
+use tempo::data::batch::SeqBatch;
+use tempo::data::{self, Dataset, Kind};
+use tempo::meta::stage::{MetaModel, train};
+use tempo::meta::{Noise, integrate};
+use tempo::model::BaseModel;
+use tempo::tensor::Tape;
+
+fn config() -> Config {
+    let mut c = Config::preset(Preset::Ci);
+    c.data.star_episodes_per_task = 2;
+    c.base.layers = 2;
+    c.base.width = 16;
+    c.base.mlp = 32;
+    c.base.heads = 2;
+    c.meta.layer = 1;
+    c.meta.rank = 4;
+    c.meta.steps = 3;
+    c.meta.batch = 4;
+    c.meta.n_z = 3;
+    c.meta.encoder_hidden = 8;
+    c.meta.decoder_hidden = 8;
+    c.meta.switch_hidden = 8;
+    c.meta.n_h = 6;
+    c.meta.n_s = 5;
+    c
+}
+
+fn setup(c: &Config) -> (Dataset, MetaModel, BaseModel) {
+    let d = data::generate(c, Kind::DStar).unwrap();
+    let base = BaseModel::new(&c.env, &c.base).unwrap();
+    (d, MetaModel::new(c, base.clone()).unwrap(), base)
+}
+
+fn logits(model: &BaseModel, batch: &SeqBatch) -> Vec<f32> {
+    let mut t = Tape::new(&model.store);
+    let x = model.inputs(&mut t, batch);
+    let y = model.forward(&mut t, x);
+    t.value(y).to_vec()
+}
+
+#[test]
+fn integration_takes_the_proposal_at_beta_one_and_holds_at_zero() {
+    let mut t = Tape::without_params();
+    let zt = t.input(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], [2, 3]);
+    let zp = t.input(&[-1.0, -2.0, -3.0, 0.5, 0.5, 0.5], [2, 3]);
+    let ones = t.input(&[1.0; 3], [3, 1]);
+    let beta = t.input(&[1.0, 0.0], [2, 1]);
+    let z = integrate(&mut t, beta, zt, zp, ones);
+    assert_eq!(t.value(z), &[1.0, 2.0, 3.0, 0.5, 0.5, 0.5]);
+    let beta = t.input(&[0.25, 0.5], [2, 1]);
+    let z = integrate(&mut t, beta, zt, zp, ones);
+    assert_eq!(t.value(z), &[-0.5, -1.0, -1.5, 2.25, 2.75, 3.25]);
+}
+
+#[test]
+fn closed_form_kl_matches_a_monte_carlo_estimate() {
+    let mu = [0.3f32, -1.2, 0.8];
+    let logvar = [-0.5f32, 0.4, -1.5];
+    let mut t = Tape::without_params();
+    let (m, lv) = (t.input(&mu, [1, 3]), t.input(&logvar, [1, 3]));
+    let kl = t.kl_std_normal(m, lv);
+    let closed = t.value(kl)[0] as f64;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let n = 200_000;
+    let mut z = Vec::with_capacity(n * 3);
+    for _ in 0..n {
+        for j in 0..3 {
+            z.push(mu[j] + (0.5 * logvar[j]).exp() * tempo::tensor::params::normal(&mut rng));
+        }
+    }
+    let zv = t.input(&z, [n, 3]);
+    let mus = t.input(&mu.repeat(n), [n, 3]);
+    let lv_row = t.input(&logvar, [3]);
+    let lq = t.gaussian_loglik(zv, mus, lv_row);
+    let zero = t.input(&vec![0.0; n * 3], [n, 3]);
+    let unit = t.input(&[0.0; 3], [3]);
+    let lp = t.gaussian_loglik(zv, zero, unit);
+    let mc: f64 = t
+        .value(lq)
+        .iter()
+        .zip(t.value(lp))
+        .map(|(&q, &p)| (q - p) as f64)
+        .sum::<f64>()
+        / n as f64;
+    assert!(
+        (mc - closed).abs() < 0.02,
+        "Monte Carlo {mc} vs closed form {closed}"
+    );
+}
+
+#[test]
+fn a_fresh_metacontroller_leaves_the_base_model_unchanged() {
+    let c = config();
+    let (d, model, base) = setup(&c);
+    let batch = SeqBatch::new(&d, &[0, 1, 2], &model.base.input);
+    let mut t = Tape::new(&model.base.store);
+    let noise = Noise::draw(
+        batch.batch,
+        batch.steps,
+        c.meta.n_z,
+        false,
+        &mut ChaCha8Rng::seed_from_u64(1),
+    );
+    let (y, _) = model.forward(&mut t, &batch, &noise);
+    assert_eq!(
+        t.value(y),
+        logits(&base, &batch),
+        "the decoder's up head starts at zero"
+    );
+}
+
+#[test]
+fn the_low_rank_controller_equals_its_dense_matrix() {
+    let c = config();
+    let (_, mut model, _) = setup(&c);
+    // Give the up head some weight so U is not zero.
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for name in ["meta.decoder.up.weight", "meta.decoder.up.bias"] {
+        let id = model.base.store.id(name).unwrap();
+        for v in model.base.store.value_mut(id) {
+            *v = 0.3 * tempo::tensor::params::normal(&mut rng);
+        }
+    }
+    let (n, w, nz) = (5, model.meta.width, c.meta.n_z);
+    let e: Vec<f32> = (0..n * w)
+        .map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.1)
+        .collect();
+    let z: Vec<f32> = (0..n * nz)
+        .map(|i| ((i * 5 % 7) as f32 - 3.0) * 0.3)
+        .collect();
+    let mut t = Tape::new(&model.base.store);
+    let (ev, zv) = (t.input(&e, [1, n, w]), t.input(&z, [1, n, nz]));
+    let e_hat = model.meta.control(&mut t, ev, zv);
+    let got = t.value(e_hat).to_vec();
+    for s in 0..n {
+        let u = model
+            .meta
+            .dense_u(&model.base.store, &z[s * nz..(s + 1) * nz]);
+        assert!(u.iter().any(|&x| x != 0.0));
+        for i in 0..w {
+            let want = e[s * w + i] + (0..w).map(|j| u[i * w + j] * e[s * w + j]).sum::<f32>();
+            assert!((got[s * w + i] - want).abs() < 1e-5, "step {s}, row {i}");
+        }
+    }
+}
+
+#[test]
+fn forced_switching_switches_every_step() {
+    let mut c = config();
+    c.meta.forced_switch = true;
+    let (d, model, _) = setup(&c);
+    let batch = SeqBatch::new(&d, &[0, 1], &model.base.input);
+    let mut t = Tape::new(&model.base.store);
+    let (_, out) = model.forward(
+        &mut t,
+        &batch,
+        &Noise::none(batch.batch, batch.steps, c.meta.n_z),
+    );
+    assert!(t.value(out.beta).iter().all(|&b| b == 1.0));
+    assert_eq!(
+        t.value(out.z),
+        t.value(out.mu),
+        "β ≡ 1 and no noise: z_t = z̃_t = μ_t"
+    );
+    let (m, _) = tempo::meta::stage::evaluate(&c, &model, &d, &[0, 1, 2, 3]);
+    let mean_len = (0..4).map(|i| d.trajectories[i].len()).sum::<usize>() as f64 / 4.0;
+    assert_eq!(m.switches_per_trajectory, mean_len);
+}
+
+#[test]
+fn frozen_training_changes_only_the_metacontroller() {
+    let c = config();
+    let (d, mut model, _) = setup(&c);
+    let before = model.base.store.clone();
+    // The metacontroller gets a non-zero gradient through the frozen upper block.
+    let batch = SeqBatch::new(&d, &[0, 1, 2, 3], &model.base.input);
+    let mut t = Tape::new(&model.base.store);
+    let (loss, _, _) = model.loss(
+        &mut t,
+        &batch,
+        &Noise::none(batch.batch, batch.steps, c.meta.n_z),
+    );
+    let grads = t.backward(loss).unwrap();
+    let up = model.base.store.id("meta.decoder.up.weight").unwrap();
+    assert!(grads.get(up).unwrap().iter().any(|&g| g != 0.0));
+    for (id, p) in model.base.store.iter() {
+        if !p.name.starts_with("meta.") {
+            assert!(
+                grads.get(id).is_none(),
+                "frozen `{}` has a gradient",
+                p.name
+            );
+        }
+    }
+    drop(t);
+    train(
+        &c,
+        &mut model,
+        &d,
+        (0..d.trajectories.len()).collect(),
+        None,
+    )
+    .unwrap();
+    let mut changed = 0;
+    for ((_, a), (_, b)) in before.iter().zip(model.base.store.iter()) {
+        if a.name.starts_with("meta.") {
+            changed += (a.value != b.value) as usize;
+        } else {
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&a.value),
+                bits(&b.value),
+                "frozen `{}` changed",
+                a.name
+            );
+        }
+    }
+    assert!(changed > 5, "{changed} metacontroller tensors changed");
+}
+
+#[test]
+fn cotraining_updates_the_base() {
+    let mut c = config();
+    c.meta.base = BaseMode::Cotrain;
+    let (d, mut model, _) = setup(&c);
+    let id = model.base.store.id("blocks.0.attn.qkv.weight").unwrap();
+    let before = model.base.store.value(id).to_vec();
+    train(
+        &c,
+        &mut model,
+        &d,
+        (0..d.trajectories.len()).collect(),
+        None,
+    )
+    .unwrap();
+    assert_ne!(model.base.store.value(id), &before[..]);
+}
+
+#[test]
+fn a_nan_loss_stops_meta_training_naming_the_step() {
+    let c = config();
+    let (d, mut model, _) = setup(&c);
+    let id = model.base.store.id("meta.encoder.out.bias").unwrap();
+    model.base.store.value_mut(id)[0] = f32::NAN;
+    let err = train(
+        &c,
+        &mut model,
+        &d,
+        (0..d.trajectories.len()).collect(),
+        None,
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("step 0"), "{err}");
+}
