@@ -9,12 +9,8 @@ use super::ops::attention::causal_softmax_row;
 pub use super::ops::linear::linear_forward;
 pub use super::ops::norm::layer_norm_forward;
 pub use super::ops::recurrent::{gru_step, scan_step};
-use super::tape::Unary;
+pub use super::ops::elementwise::unary_inplace;
 
-/// Applies `f` to every element of `x` in place.
-pub fn unary_inplace(x: &mut [f32], f: Unary) {
-    x.iter_mut().for_each(|v| *v = f.apply(*v));
-}
 
 /// Keys and values of one attention layer for `B` sequences, `[B, H, capacity, dh]` each.
 #[derive(Clone, Debug)]

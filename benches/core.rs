@@ -1,0 +1,208 @@
+//! Benchmark of the differentiable core on the issue-3 model: observation 32 → Linear → learned
+//! positions → 4 pre-LN blocks (4-head causal attention, 4× ReLU MLP) → LN → Linear to 4 classes,
+//! cross-entropy at all 2048 positions of a 32×64 batch, AdamW.
+//!
+//! Modes: `train` (the full step), `forward` (no-grad forward), `controller` (a rank-16 linear
+//! controller after block 2, every model weight frozen, gradients through the frozen upper
+//! blocks), `infer` (one incremental time step for B=256 sequences with KV caches).
+//!
+//! `cargo bench --bench core` runs every configuration once; `cargo bench --bench core --
+//! --mode train --d 64 --threads 1 --seconds 3` runs one and prints one JSON line (the form
+//! `benches/compare.py` interleaves with `benches/core_torch.py`).
+
+use std::time::Instant;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tempo::tensor::reference::{LowRankController, Transformer, TransformerConfig};
+use tempo::tensor::{AdamW, ParamStore, Tape, Unary, params::normal};
+
+const OBS: usize = 32;
+const LAYERS: usize = 4;
+const HEADS: usize = 4;
+const CLASSES: usize = 4;
+const BATCH: usize = 32;
+const SEQ: usize = 64;
+const INFER_BATCH: usize = 256;
+const CTRL_LAYER: usize = 2;
+const CTRL_RANK: usize = 16;
+
+struct Args {
+    mode: String,
+    d: usize,
+    threads: usize,
+    seconds: f64,
+}
+
+fn parse() -> Option<Args> {
+    let argv: Vec<String> = std::env::args().collect();
+    let get = |k: &str| {
+        argv.iter()
+            .position(|a| a == k)
+            .and_then(|i| argv.get(i + 1))
+            .cloned()
+    };
+    let mode = get("--mode")?;
+    Some(Args {
+        mode,
+        d: get("--d").map_or(64, |v| v.parse().expect("--d")),
+        threads: get("--threads").map_or(1, |v| v.parse().expect("--threads")),
+        seconds: get("--seconds").map_or(3.0, |v| v.parse().expect("--seconds")),
+    })
+}
+
+/// Forward GEMM FLOPs per token of the model (attention counted over the full T×T, as PyTorch's
+/// fused kernel computes it); training is three times this.
+fn fwd_flops_per_token(d: usize, layers: usize, t: usize) -> f64 {
+    let per_layer = 24 * d * d + 4 * t * d;
+    (2 * OBS * d + layers * per_layer + 2 * d * CLASSES) as f64
+}
+
+/// Peak resident memory of this process in MiB (VmHWM).
+fn peak_rss_mib() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    s.lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|kb| kb.parse::<f64>().ok())
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+fn randn(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
+    (0..n).map(|_| normal(rng)).collect()
+}
+
+/// Runs `step` for warm-up, then for about `seconds`; returns steps per second.
+fn time(seconds: f64, mut step: impl FnMut()) -> f64 {
+    for _ in 0..3 {
+        step();
+    }
+    let start = Instant::now();
+    let mut n = 0;
+    while n < 5 || start.elapsed().as_secs_f64() < seconds {
+        step();
+        n += 1;
+    }
+    n as f64 / start.elapsed().as_secs_f64()
+}
+
+fn run(a: &Args) -> String {
+    let cfg = TransformerConfig {
+        obs: OBS,
+        d: a.d,
+        layers: LAYERS,
+        heads: HEADS,
+        mlp_mult: 4,
+        classes: CLASSES,
+        max_len: SEQ,
+        rel_buckets: 0,
+        act: Unary::Relu,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut store = ParamStore::new();
+    let model = Transformer::new(&mut store, cfg, &mut rng).expect("model");
+    let x = randn(BATCH * SEQ * OBS, &mut rng);
+    let y: Vec<u32> = (0..BATCH * SEQ).map(|i| (i * 7 % CLASSES) as u32).collect();
+    let tokens = (BATCH * SEQ) as f64;
+    let fwd = fwd_flops_per_token(a.d, LAYERS, SEQ) * tokens;
+    let (steps_per_s, flops) = match a.mode.as_str() {
+        "train" => {
+            let mut opt = AdamW::new(3e-4, 0.03);
+            let sps = time(a.seconds, || {
+                let mut t = Tape::new(&store);
+                let obs = t.input(&x, [BATCH, SEQ, OBS]);
+                let logits = model.forward(&mut t, obs);
+                let loss = t.cross_entropy(logits, &y, None);
+                let g = t.backward(loss).expect("backward");
+                drop(t);
+                opt.step(&mut store, &g);
+            });
+            (sps, 3.0 * fwd)
+        }
+        "forward" => {
+            let sps = time(a.seconds, || {
+                let mut t = Tape::new(&store);
+                t.set_grad_enabled(false);
+                let obs = t.input(&x, [BATCH, SEQ, OBS]);
+                let logits = model.forward(&mut t, obs);
+                std::hint::black_box(t.cross_entropy(logits, &y, None));
+            });
+            (sps, fwd)
+        }
+        "controller" => {
+            store.set_frozen_prefix("", true);
+            let ctrl =
+                LowRankController::new(&mut store, a.d, CTRL_RANK, &mut rng).expect("controller");
+            let mut opt = AdamW::new(1e-3, 0.03);
+            let sps = time(a.seconds, || {
+                let mut t = Tape::new(&store);
+                let obs = t.input(&x, [BATCH, SEQ, OBS]);
+                let e = model.embed(&mut t, obs);
+                let e = model.blocks(&mut t, e, 0, CTRL_LAYER);
+                let e = ctrl.apply(&mut t, e);
+                let e = model.blocks(&mut t, e, CTRL_LAYER, LAYERS);
+                let logits = model.head(&mut t, e);
+                let loss = t.cross_entropy(logits, &y, None);
+                let g = t.backward(loss).expect("backward");
+                drop(t);
+                opt.step(&mut store, &g);
+            });
+            // Forward, plus input gradients through the upper blocks and head (≈ their forward
+            // cost), plus the controller's forward and backward.
+            let upper = (LAYERS - CTRL_LAYER) as f64 * (24 * a.d * a.d + 4 * SEQ * a.d) as f64
+                + (2 * a.d * CLASSES) as f64;
+            let ctrl_f = (4 * a.d * CTRL_RANK) as f64;
+            (sps, fwd + tokens * (upper + 3.0 * ctrl_f))
+        }
+        "infer" => {
+            let obs = randn(INFER_BATCH * OBS, &mut rng);
+            let mut st = model.begin(INFER_BATCH);
+            let mut logits = vec![0.0; INFER_BATCH * CLASSES];
+            let sps = time(a.seconds, || {
+                if st.len() == SEQ {
+                    st.reset();
+                }
+                model.step(&store, &mut st, &obs, &mut logits);
+            });
+            // Average context over an episode of SEQ steps is (SEQ + 1) / 2.
+            let per = (2 * OBS * a.d
+                + LAYERS * (24 * a.d * a.d + 2 * (SEQ + 1) * a.d)
+                + 2 * a.d * CLASSES) as f64;
+            (sps, per * INFER_BATCH as f64)
+        }
+        m => panic!("unknown --mode {m} (train | forward | controller | infer)"),
+    };
+    format!(
+        "{{\"impl\": \"tempo\", \"mode\": \"{}\", \"d\": {}, \"threads\": {}, \"steps_per_s\": {:.3}, \"gflops\": {:.2}, \"peak_rss_mib\": {:.1}}}",
+        a.mode,
+        a.d,
+        a.threads,
+        steps_per_s,
+        steps_per_s * flops / 1e9,
+        peak_rss_mib()
+    )
+}
+
+fn main() {
+    let configs: Vec<Args> = match parse() {
+        Some(a) => vec![a],
+        None => ["train", "forward", "controller", "infer"]
+            .iter()
+            .flat_map(|m| {
+                [(64, 1), (64, 2), (128, 1), (128, 2)].map(|(d, t)| Args {
+                    mode: m.to_string(),
+                    d,
+                    threads: t,
+                    seconds: 2.0,
+                })
+            })
+            .collect(),
+    };
+    for a in configs {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(a.threads)
+            .build()
+            .expect("thread pool");
+        println!("{}", pool.install(|| run(&a)));
+    }
+}

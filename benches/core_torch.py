@@ -1,0 +1,167 @@
+"""PyTorch (eager, CPU) version of benches/core.rs: the same model, steps and JSON output.
+
+Model: observation 32 -> Linear -> learned positions -> 4 pre-LN blocks (4-head causal attention
+via scaled_dot_product_attention, 4x ReLU MLP) -> LN -> Linear to 4 classes; cross-entropy at all
+2048 positions of a 32x64 batch; AdamW. Modes: train, forward (no_grad), controller (rank-16
+linear controller after block 2, model frozen, gradients through the frozen upper blocks), infer
+(one incremental step for B=256 sequences with a KV cache, inference_mode).
+
+Usage: python3 benches/core_torch.py --mode train --d 64 --threads 1 --seconds 3
+(torch is not a project dependency: install it into a cache folder and put it on PYTHONPATH.)
+"""
+
+import argparse
+import json
+import resource
+import time
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+OBS, LAYERS, HEADS, CLASSES, BATCH, SEQ = 32, 4, 4, 4, 32, 64
+INFER_BATCH, CTRL_LAYER, CTRL_RANK = 256, 2, 16
+
+
+class Block(nn.Module):
+    def __init__(self, d):
+        super().__init__()
+        self.ln1 = nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.out = nn.Linear(d, d)
+        self.ln2 = nn.LayerNorm(d)
+        self.fc1 = nn.Linear(d, 4 * d)
+        self.fc2 = nn.Linear(4 * d, d)
+
+    def forward(self, e):
+        b, t, d = e.shape
+        q, k, v = self.qkv(self.ln1(e)).view(b, t, 3, HEADS, d // HEADS).permute(2, 0, 3, 1, 4)
+        a = F.scaled_dot_product_attention(q, k, v, is_causal=True)
+        e = e + self.out(a.transpose(1, 2).reshape(b, t, d))
+        return e + self.fc2(F.relu(self.fc1(self.ln2(e))))
+
+
+class Model(nn.Module):
+    def __init__(self, d):
+        super().__init__()
+        self.embed = nn.Linear(OBS, d)
+        self.pos = nn.Parameter(0.02 * torch.randn(SEQ, d))
+        self.blocks = nn.ModuleList([Block(d) for _ in range(LAYERS)])
+        self.ln_f = nn.LayerNorm(d)
+        self.head = nn.Linear(d, CLASSES)
+
+    def embed_pos(self, x):
+        return self.embed(x) + self.pos[: x.shape[1]]
+
+    def forward(self, x):
+        e = self.embed_pos(x)
+        for blk in self.blocks:
+            e = blk(e)
+        return self.head(self.ln_f(e))
+
+    @torch.inference_mode()
+    def step(self, obs, t, kc, vc):
+        """One time step for B sequences: obs [B, OBS] -> logits [B, CLASSES]; caches [L, B, H, T, dh]."""
+        b, d = obs.shape[0], self.pos.shape[1]
+        e = self.embed(obs) + self.pos[t]
+        for li, blk in enumerate(self.blocks):
+            q, k, v = blk.qkv(blk.ln1(e)).view(b, 3, HEADS, d // HEADS).unbind(1)
+            kc[li, :, :, t] = k
+            vc[li, :, :, t] = v
+            s = torch.einsum("bhd,bhtd->bht", q, kc[li, :, :, : t + 1]) / (d // HEADS) ** 0.5
+            a = torch.einsum("bht,bhtd->bhd", s.softmax(-1), vc[li, :, :, : t + 1])
+            e = e + blk.out(a.reshape(b, d))
+            e = e + blk.fc2(F.relu(blk.fc1(blk.ln2(e))))
+        return self.head(self.ln_f(e))
+
+
+def fwd_flops_per_token(d, t):
+    return 2 * OBS * d + LAYERS * (24 * d * d + 4 * t * d) + 2 * d * CLASSES
+
+
+def timed(seconds, step):
+    for _ in range(3):
+        step()
+    start, n = time.perf_counter(), 0
+    while n < 5 or time.perf_counter() - start < seconds:
+        step()
+        n += 1
+    return n / (time.perf_counter() - start)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--mode", required=True)
+    p.add_argument("--d", type=int, default=64)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--seconds", type=float, default=3.0)
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    d = a.d
+    model = Model(d)
+    x = torch.randn(BATCH, SEQ, OBS)
+    y = (torch.arange(BATCH * SEQ) * 7 % CLASSES).view(BATCH, SEQ)
+    tokens = BATCH * SEQ
+    fwd = fwd_flops_per_token(d, SEQ) * tokens
+    if a.mode == "train":
+        opt = torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=0.03)
+
+        def step():
+            loss = F.cross_entropy(model(x).reshape(-1, CLASSES), y.reshape(-1))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+        sps, flops = timed(a.seconds, step), 3 * fwd
+    elif a.mode == "forward":
+
+        def step():
+            with torch.no_grad():
+                F.cross_entropy(model(x).reshape(-1, CLASSES), y.reshape(-1))
+
+        sps, flops = timed(a.seconds, step), fwd
+    elif a.mode == "controller":
+        model.requires_grad_(False)
+        down = nn.Linear(d, CTRL_RANK, bias=False)
+        up = nn.Linear(CTRL_RANK, d, bias=False)
+        opt = torch.optim.AdamW(list(down.parameters()) + list(up.parameters()), lr=1e-3, weight_decay=0.03)
+
+        def step():
+            e = model.embed_pos(x)
+            for blk in model.blocks[:CTRL_LAYER]:
+                e = blk(e)
+            e = e + up(down(e))
+            for blk in model.blocks[CTRL_LAYER:]:
+                e = blk(e)
+            loss = F.cross_entropy(model.head(model.ln_f(e)).reshape(-1, CLASSES), y.reshape(-1))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+        upper = (LAYERS - CTRL_LAYER) * (24 * d * d + 4 * SEQ * d) + 2 * d * CLASSES
+        sps, flops = timed(a.seconds, step), fwd + tokens * (upper + 3 * 4 * d * CTRL_RANK)
+    elif a.mode == "infer":
+        obs = torch.randn(INFER_BATCH, OBS)
+        kc = torch.zeros(LAYERS, INFER_BATCH, HEADS, SEQ, d // HEADS)
+        vc = torch.zeros_like(kc)
+        state = {"t": 0}
+
+        def step():
+            if state["t"] == SEQ:
+                state["t"] = 0
+            model.step(obs, state["t"], kc, vc)
+            state["t"] += 1
+
+        per = 2 * OBS * d + LAYERS * (24 * d * d + 2 * (SEQ + 1) * d) + 2 * d * CLASSES
+        sps, flops = timed(a.seconds, step), per * INFER_BATCH
+    else:
+        raise SystemExit(f"unknown --mode {a.mode}")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"impl": "torch", "mode": a.mode, "d": d, "threads": a.threads,
+                      "steps_per_s": round(sps, 3), "gflops": round(sps * flops / 1e9, 2),
+                      "peak_rss_mib": round(peak, 1)}))
+
+
+if __name__ == "__main__":
+    main()
