@@ -6,11 +6,10 @@
 use rayon::prelude::*;
 
 use super::ops::attention::causal_softmax_row;
+pub use super::ops::elementwise::unary_inplace;
 pub use super::ops::linear::linear_forward;
 pub use super::ops::norm::layer_norm_forward;
 pub use super::ops::recurrent::{gru_step, scan_step};
-pub use super::ops::elementwise::unary_inplace;
-
 
 /// Keys and values of one attention layer for `B` sequences, `[B, H, capacity, dh]` each.
 #[derive(Clone, Debug)]

@@ -17,13 +17,34 @@ const GELU_K: f32 = 0.044_715;
 macro_rules! per_unary {
     ($u:expr, $f:ident => $body:expr) => {
         match $u {
-            Unary::Relu => { const $f: Unary = Unary::Relu; $body }
-            Unary::Gelu => { const $f: Unary = Unary::Gelu; $body }
-            Unary::Sigmoid => { const $f: Unary = Unary::Sigmoid; $body }
-            Unary::Tanh => { const $f: Unary = Unary::Tanh; $body }
-            Unary::Softplus => { const $f: Unary = Unary::Softplus; $body }
-            Unary::Exp => { const $f: Unary = Unary::Exp; $body }
-            Unary::Sqrt => { const $f: Unary = Unary::Sqrt; $body }
+            Unary::Relu => {
+                const $f: Unary = Unary::Relu;
+                $body
+            }
+            Unary::Gelu => {
+                const $f: Unary = Unary::Gelu;
+                $body
+            }
+            Unary::Sigmoid => {
+                const $f: Unary = Unary::Sigmoid;
+                $body
+            }
+            Unary::Tanh => {
+                const $f: Unary = Unary::Tanh;
+                $body
+            }
+            Unary::Softplus => {
+                const $f: Unary = Unary::Softplus;
+                $body
+            }
+            Unary::Exp => {
+                const $f: Unary = Unary::Exp;
+                $body
+            }
+            Unary::Sqrt => {
+                const $f: Unary = Unary::Sqrt;
+                $body
+            }
         }
     };
 }
