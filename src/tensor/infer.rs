@@ -91,7 +91,7 @@ impl KvCache {
                 let base = (bi * heads + h) * cap * dh;
                 let row = &mut sc[h * cap..h * cap + t + 1];
                 for (j, s) in row.iter_mut().enumerate() {
-                    *s = scale * dot(q, &k[base + j * dh..base + (j + 1) * dh]);
+                    *s = scale * super::vecmath::dot(q, &k[base + j * dh..base + (j + 1) * dh]);
                 }
                 let hb = bias.map(|(tab, bk)| (&tab[h * nb..(h + 1) * nb], bk));
                 causal_softmax_row(row, t, hb);
@@ -117,22 +117,4 @@ impl KvCache {
                 .for_each(|(bi, (ob, s))| task(bi, ob, s));
         }
     }
-}
-
-/// Dot product with eight independent accumulators (so it vectorises).
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    for (x, y) in ca.zip(cb) {
-        for k in 0..8 {
-            acc[k] += x[k] * y[k];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
 }

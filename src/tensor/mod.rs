@@ -18,6 +18,7 @@ pub mod pool;
 pub mod reference;
 pub mod shape;
 pub mod tape;
+pub mod vecmath;
 
 pub use ops::attention::{RelBias, t5_bucket, t5_buckets};
 pub use ops::recurrent::{GruRefs, GruWeights};

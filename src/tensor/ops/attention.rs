@@ -19,6 +19,7 @@ use crate::tensor::gemm::{SharedMut, gemm_with, view};
 use crate::tensor::pool::Buf;
 use crate::tensor::shape::Shape;
 use crate::tensor::tape::{Op, Slots, Tape, Vals, Var};
+use crate::tensor::vecmath;
 
 /// T5's bucket of the causal distance `n = i − j ≥ 0`: exact below `num_buckets / 2`, then
 /// logarithmic up to `max_distance`, clamped to the last bucket.
@@ -76,14 +77,11 @@ pub fn causal_softmax_row(row: &mut [f32], i: usize, bias: Option<(&[f32], &[u32
             *s += table[bk[i - j] as usize];
         }
     }
-    let max = row[..=i].iter().fold(f32::NEG_INFINITY, |m, &s| m.max(s));
-    let mut sum = 0.0;
-    for s in row[..=i].iter_mut() {
-        *s = (*s - max).exp();
-        sum += *s;
-    }
-    let inv = 1.0 / sum;
-    row[..=i].iter_mut().for_each(|s| *s *= inv);
+    let live = &mut row[..=i];
+    let max = vecmath::max(live);
+    live.iter_mut().for_each(|s| *s = vecmath::exp(*s - max));
+    let inv = 1.0 / vecmath::sum(live);
+    live.iter_mut().for_each(|s| *s *= inv);
     row[i + 1..].fill(0.0);
 }
 
@@ -230,7 +228,7 @@ pub(crate) fn attention_backward(
         );
         for i in 0..t {
             let (pr, dr) = (&p[i * t..(i + 1) * t], &mut dsm[i * t..(i + 1) * t]);
-            let dot: f32 = pr[..=i].iter().zip(&dr[..=i]).map(|(a, b)| a * b).sum();
+            let dot = vecmath::dot(&pr[..=i], &dr[..=i]);
             for j in 0..=i {
                 dr[j] = pr[j] * (dr[j] - dot);
             }

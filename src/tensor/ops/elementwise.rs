@@ -8,6 +8,7 @@
 use crate::tensor::gemm::{add_col_sums, par_chunks};
 use crate::tensor::pool::Buf;
 use crate::tensor::tape::{Op, Slots, Tape, Unary, Vals, Var};
+use crate::tensor::vecmath::broadcast_runs;
 
 const GELU_C: f32 = 0.797_884_6; // √(2/π)
 const GELU_K: f32 = 0.044_715;
@@ -119,9 +120,12 @@ impl Tape<'_> {
         let (av, bv) = (vals.get(a), vals.get(b));
         let mut y = Buf::scratch(av.len());
         par_chunks(&mut y, |o, c| {
-            for (j, y) in c.iter_mut().enumerate() {
-                *y = av[o + j] + bv[(o + j) % bv.len()];
-            }
+            broadcast_runs(o, c.len(), bv.len(), |i, k, n| {
+                let (y, a, b) = (&mut c[i..i + n], &av[o + i..o + i + n], &bv[k..k + n]);
+                for j in 0..n {
+                    y[j] = a[j] + b[j];
+                }
+            });
         });
         self.push(y, self.shape(a), &[a, b], Op::Add { a, b })
     }
@@ -133,9 +137,12 @@ impl Tape<'_> {
         let (av, bv) = (vals.get(a), vals.get(b));
         let mut y = Buf::scratch(av.len());
         par_chunks(&mut y, |o, c| {
-            for (j, y) in c.iter_mut().enumerate() {
-                *y = av[o + j] * bv[(o + j) % bv.len()];
-            }
+            broadcast_runs(o, c.len(), bv.len(), |i, k, n| {
+                let (y, a, b) = (&mut c[i..i + n], &av[o + i..o + i + n], &bv[k..k + n]);
+                for j in 0..n {
+                    y[j] = a[j] * b[j];
+                }
+            });
         });
         self.push(y, self.shape(a), &[a, b], Op::Mul { a, b })
     }
@@ -225,9 +232,12 @@ pub(crate) fn mul_backward(g: &[f32], a: Var, b: Var, v: &Vals, s: &mut Slots) {
     let mut da = s.take(a);
     if let Some(da) = da.as_deref_mut() {
         par_chunks(da, |o, c| {
-            for (j, d) in c.iter_mut().enumerate() {
-                *d += g[o + j] * bv[(o + j) % bv.len()];
-            }
+            broadcast_runs(o, c.len(), bv.len(), |i, k, n| {
+                let (d, g, b) = (&mut c[i..i + n], &g[o + i..o + i + n], &bv[k..k + n]);
+                for j in 0..n {
+                    d[j] += g[j] * b[j];
+                }
+            });
         });
     }
     s.put(a, da);

@@ -9,6 +9,7 @@ use rayon::prelude::*;
 
 use crate::tensor::pool::Buf;
 use crate::tensor::tape::{Op, Slots, Tape, Vals, Var};
+use crate::tensor::vecmath;
 
 /// Rows per parallel block.
 const BLOCK: usize = 64;
@@ -25,8 +26,8 @@ pub fn layer_norm_forward(
     let d = gamma.len();
     let row = |r: usize, yr: &mut [f32]| -> (f32, f32) {
         let xr = &x[r * d..(r + 1) * d];
-        let mean = xr.iter().sum::<f32>() / d as f32;
-        let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+        let mean = vecmath::sum(xr) / d as f32;
+        let var = vecmath::sq_dev(xr, mean) / d as f32;
         let rstd = 1.0 / (var + eps).sqrt();
         for j in 0..d {
             yr[j] = (xr[j] - mean) * rstd * gamma[j] + beta[j];

@@ -1,0 +1,129 @@
+//! Reductions and `exp` written so that LLVM vectorises them: eight independent accumulators
+//! instead of one sequential f32 chain, and an inlined polynomial `exp` instead of a libm call
+//! per element (the attention softmax spent most of its time in scalar `expf`).
+
+/// Σ x, with eight partial sums.
+#[inline]
+pub fn sum(x: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let c = x.chunks_exact(8);
+    let tail: f32 = c.remainder().iter().sum();
+    for v in c {
+        for k in 0..8 {
+            acc[k] += v[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// Σ a ⊙ b, with eight partial sums.
+#[inline]
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// Σ (x − m)², with eight partial sums.
+#[inline]
+pub fn sq_dev(x: &[f32], m: f32) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let c = x.chunks_exact(8);
+    let tail: f32 = c.remainder().iter().map(|v| (v - m) * (v - m)).sum();
+    for v in c {
+        for k in 0..8 {
+            acc[k] += (v[k] - m) * (v[k] - m);
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// Splits the element range `o..o + len` of a tensor into runs that stay inside one repeat of a
+/// broadcast operand of length `nb`: calls `f(offset in the range, offset in the operand, run)`,
+/// so elementwise loops over a broadcast operand are plain slice zips (no per-element `%`).
+#[inline]
+pub fn broadcast_runs(o: usize, len: usize, nb: usize, mut f: impl FnMut(usize, usize, usize)) {
+    let mut done = 0;
+    while done < len {
+        let k = (o + done) % nb;
+        let run = (nb - k).min(len - done);
+        f(done, k, run);
+        done += run;
+    }
+}
+
+/// max x (−∞ for an empty slice).
+#[inline]
+pub fn max(x: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; 8];
+    let c = x.chunks_exact(8);
+    let tail = c
+        .remainder()
+        .iter()
+        .fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    for v in c {
+        for k in 0..8 {
+            acc[k] = if v[k] > acc[k] { v[k] } else { acc[k] };
+        }
+    }
+    acc.iter().fold(tail, |m, &v| m.max(v))
+}
+
+/// eˣ to about 1 ulp for x in [−87, 88] (clamped outside): `2^k · p(r)` with
+/// `k = round(x / ln 2)`, `r = x − k ln 2` (two-part ln 2), `p` the degree-6 Taylor polynomial
+/// (|r| ≤ ln 2 / 2, truncation error < 1.2e-7 relative).
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let x = x.clamp(-87.0, 88.0);
+    let k = (x * LOG2E).round_ties_even();
+    let r = x - k * LN2_HI - k * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    p * f32::from_bits(((k as i32 + 127) as u32) << 23)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn exp_matches_libm() {
+        let mut worst = 0.0f32;
+        for i in -8700..=8800 {
+            let x = i as f32 * 0.01;
+            let (a, b) = (super::exp(x), x.exp());
+            worst = worst.max((a - b).abs() / b);
+        }
+        assert!(worst < 5e-7, "relative error {worst}");
+    }
+
+    #[test]
+    fn reductions_match_sequential_sums() {
+        let x: Vec<f32> = (0..37).map(|i| (i as f32 * 0.37).sin()).collect();
+        let y: Vec<f32> = (0..37).map(|i| (i as f32 * 0.11).cos()).collect();
+        assert!((super::sum(&x) - x.iter().sum::<f32>()).abs() < 1e-5);
+        assert!(
+            (super::dot(&x, &y) - x.iter().zip(&y).map(|(a, b)| a * b).sum::<f32>()).abs() < 1e-5
+        );
+        assert_eq!(
+            super::max(&x),
+            x.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v))
+        );
+    }
+}
