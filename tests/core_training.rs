@@ -235,12 +235,11 @@ fn adamw_matches_a_hand_computed_step() {
             let vh = v[j] / (1.0 - 0.999f64.powi(step));
             expect[j] -= lr * mh / (vh.sqrt() + eps);
         }
-        for j in 0..2 {
+        for (j, &want) in expect.iter().enumerate() {
             let got = f64::from(store.value(id)[j]);
             assert!(
-                (got - expect[j]).abs() < 1e-6,
-                "step {step} elem {j}: {got} vs {}",
-                expect[j]
+                (got - want).abs() < 1e-6,
+                "step {step} elem {j}: {got} vs {want}"
             );
         }
     }

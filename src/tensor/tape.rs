@@ -240,7 +240,8 @@ impl<'p> Tape<'p> {
     }
 
     /// The parameter `id` as a value; it requires a gradient unless frozen (or grad mode is off).
-    /// Repeated calls return the same [`Var`].
+    /// Repeated calls return the same [`Var`] (whether it requires a gradient is fixed at the
+    /// first call).
     pub fn param(&mut self, id: ParamId) -> Var {
         let store = self
             .params

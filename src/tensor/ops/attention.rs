@@ -137,7 +137,7 @@ impl Tape<'_> {
     pub fn attention(&mut self, qkv: Var, heads: usize, bias: Option<RelBias>) -> Var {
         let s = self.shape(qkv);
         assert!(
-            s.rank() == 3 && s.dim(2) % (3 * heads) == 0,
+            s.rank() == 3 && s.dim(2).is_multiple_of(3 * heads),
             "attention: qkv {s:?} with {heads} heads"
         );
         let dims = AttnDims {
