@@ -96,6 +96,8 @@ fn run(a: &Args) -> String {
         classes: CLASSES,
         max_len: SEQ,
         rel_buckets: 0,
+        abs_pos: true, // the benchmark model: learned positions
+        init_scale: 0.1,
         act: Unary::Relu,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(0);

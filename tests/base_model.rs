@@ -3,7 +3,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tempo::config::{Config, ObsEncoding, Preset};
-use tempo::data::batch::{SeqBatch, split};
+use tempo::data::batch::SeqBatch;
 use tempo::data::{self, Kind};
 use tempo::model::BaseModel;
 use tempo::tensor::Tape;

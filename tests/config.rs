@@ -57,11 +57,16 @@ fn unknown_key_is_named() {
         msg.contains("env.gird") && msg.contains("env.grid"),
         "{msg}"
     );
+    let msg = set(&["meta.kl_wieght=0.1"]).unwrap_err().to_string();
     assert!(
-        set(&["meta.kl_weight=0.1"])
+        msg.contains("meta.kl_wieght") && msg.contains("meta.kl_weight"),
+        "{msg}"
+    );
+    assert!(
+        set(&["nosuch.key=1"])
             .unwrap_err()
             .to_string()
-            .contains("meta.kl_weight")
+            .contains("nosuch.key")
     );
     assert!(
         set(&["env.grid.x=1"])
