@@ -1,5 +1,7 @@
 //! The base model: residual-stream access equivalences, checkpoints, and a named NaN error.
 
+mod common;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tempo::config::{Config, ObsEncoding, Preset};
@@ -210,20 +212,7 @@ fn controller_training_moves_only_the_controllers() {
     assert_eq!(out(&model, true), out(&base, false));
     let before = model.store.clone();
     tempo::probe::control::train(&cfg, &mut model, &ctrl, &d).unwrap();
-    let mut moved = 0;
-    for ((_, a), (_, b)) in before.iter().zip(model.store.iter()) {
-        if a.name.starts_with("control.") {
-            moved += (a.value != b.value) as usize;
-        } else {
-            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            assert_eq!(
-                bits(&a.value),
-                bits(&b.value),
-                "frozen `{}` changed",
-                a.name
-            );
-        }
-    }
+    let moved = common::changed_only_under(&before, &model.store, "control.");
     assert!(moved >= 4, "the controllers learn ({moved} tensors moved)");
     assert_ne!(out(&model, true), out(&base, false));
 }

@@ -1,6 +1,8 @@
 //! The metacontroller: Eq. 17, the KL, the low-rank controller, start at the base model, the
 //! ablation switches, and what training may and may not change.
 
+mod common;
+
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tempo::config::{BaseMode, Config, Preset};
@@ -207,20 +209,7 @@ fn frozen_training_changes_only_the_metacontroller() {
         None,
     )
     .unwrap();
-    let mut changed = 0;
-    for ((_, a), (_, b)) in before.iter().zip(model.base.store.iter()) {
-        if a.name.starts_with("meta.") {
-            changed += (a.value != b.value) as usize;
-        } else {
-            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            assert_eq!(
-                bits(&a.value),
-                bits(&b.value),
-                "frozen `{}` changed",
-                a.name
-            );
-        }
-    }
+    let changed = common::changed_only_under(&before, &model.base.store, "meta.");
     assert!(changed > 5, "{changed} metacontroller tensors changed");
 }
 

@@ -28,6 +28,15 @@ const TRACE_SCHEMA: &str = r#"{"title":"tempo.TraceStep","type":"object","proper
 /// Writes `dataset` to `path` (never overwriting an existing file), with per-step JSON traces of
 /// its first `trace_episodes` episodes. The file appears only once complete.
 pub fn write_mcap(path: &Path, dataset: &Dataset, trace_episodes: usize) -> Result<()> {
+    write_atomically(path, |w| write_to(w, dataset, trace_episodes))
+}
+
+/// Runs `write` on a `.partial` file beside `path` and renames it into place when it succeeds;
+/// refuses to overwrite an existing `path`.
+fn write_atomically(
+    path: &Path,
+    write: impl FnOnce(BufWriter<std::fs::File>) -> Result<()>,
+) -> Result<()> {
     ensure!(
         !path.exists(),
         "{} already exists: refusing to overwrite it",
@@ -36,8 +45,7 @@ pub fn write_mcap(path: &Path, dataset: &Dataset, trace_episodes: usize) -> Resu
     let partial = path.with_extension("mcap.partial");
     let file = std::fs::File::create(&partial)
         .with_context(|| format!("cannot create {}", partial.display()))?;
-    write_to(BufWriter::new(file), dataset, trace_episodes)
-        .with_context(|| format!("writing {}", partial.display()))?;
+    write(BufWriter::new(file)).with_context(|| format!("writing {}", partial.display()))?;
     std::fs::rename(&partial, path)
         .with_context(|| format!("cannot move {} into place", partial.display()))?;
     Ok(())
@@ -269,30 +277,21 @@ fn parse_metadata(m: &BTreeMap<String, String>) -> Result<(DatasetMeta, usize)> 
 /// Writes JSON messages on one topic (`rows`: log time in ns and the message) as an MCAP file
 /// Foxglove opens, never overwriting; used for β/z traces of trained models.
 pub fn write_json_trace(path: &Path, topic: &str, rows: &[(u64, serde_json::Value)]) -> Result<()> {
-    ensure!(
-        !path.exists(),
-        "{} already exists: refusing to overwrite it",
-        path.display()
-    );
-    let partial = path.with_extension("mcap.partial");
-    let file = std::fs::File::create(&partial)
-        .with_context(|| format!("cannot create {}", partial.display()))?;
-    let mut out = mcap::WriteOptions::new()
-        .library(concat!("tempo ", env!("CARGO_PKG_VERSION")))
-        .create(BufWriter::new(file))?;
-    let channel = out.add_channel(0, topic, "json", &BTreeMap::new())?;
-    for (i, (time, value)) in rows.iter().enumerate() {
-        let header = MessageHeader {
-            channel_id: channel,
-            sequence: i as u32,
-            log_time: *time,
-            publish_time: *time,
-        };
-        out.write_to_known_channel(&header, value.to_string().as_bytes())?;
-    }
-    out.finish()?;
-    drop(out);
-    std::fs::rename(&partial, path)
-        .with_context(|| format!("cannot move {} into place", partial.display()))?;
-    Ok(())
+    write_atomically(path, |w| {
+        let mut out = mcap::WriteOptions::new()
+            .library(concat!("tempo ", env!("CARGO_PKG_VERSION")))
+            .create(w)?;
+        let channel = out.add_channel(0, topic, "json", &BTreeMap::new())?;
+        for (i, (time, value)) in rows.iter().enumerate() {
+            let header = MessageHeader {
+                channel_id: channel,
+                sequence: i as u32,
+                log_time: *time,
+                publish_time: *time,
+            };
+            out.write_to_known_channel(&header, value.to_string().as_bytes())?;
+        }
+        out.finish()?;
+        Ok(())
+    })
 }

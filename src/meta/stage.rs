@@ -296,10 +296,7 @@ pub fn run_stage(
         metrics,
         seconds: start.elapsed().as_secs_f64(),
     };
-    std::fs::write(
-        out.join("summary.json"),
-        serde_json::to_string_pretty(&report)?,
-    )?;
+    crate::probe::write_summary(out, &report)?;
     Ok(report)
 }
 

@@ -66,9 +66,6 @@ pub fn run_stage(config: &Config, data_dir: &Path, run_dir: &Path) -> Result<Bas
         post,
         rollout_steps_per_s: steps / start.elapsed().as_secs_f64(),
     };
-    std::fs::write(
-        run_dir.join("summary.json"),
-        serde_json::to_string_pretty(&report)?,
-    )?;
+    crate::probe::write_summary(run_dir, &report)?;
     Ok(report)
 }

@@ -236,13 +236,8 @@ pub fn run_stage(
     data_dir: &std::path::Path,
     out: &std::path::Path,
 ) -> Result<ControlReport> {
-    let model = super::load_base(config, base_dir)?;
-    let data = crate::data::read_mcap(&data_dir.join(crate::data::Kind::DStar.file_name()))?;
+    let (model, data) = super::load_inputs(config, base_dir, data_dir)?;
     let report = run(config, &model, &data)?;
-    std::fs::create_dir_all(out)?;
-    std::fs::write(
-        out.join("summary.json"),
-        serde_json::to_string_pretty(&report)?,
-    )?;
+    super::write_summary(out, &report)?;
     Ok(report)
 }

@@ -165,12 +165,32 @@ impl LinearProbe {
     }
 }
 
+/// The inputs of the stages after `base`: the trained base model of `base_dir` and D* of `data_dir`.
+pub fn load_inputs(
+    config: &Config,
+    base_dir: &std::path::Path,
+    data_dir: &std::path::Path,
+) -> Result<(BaseModel, Dataset)> {
+    let model = load_base(config, base_dir)?;
+    let data = crate::data::read_mcap(&data_dir.join(crate::data::Kind::DStar.file_name()))?;
+    Ok((model, data))
+}
+
 /// Loads the base model of a base job's folder for the later stages.
 pub fn load_base(config: &Config, base_dir: &std::path::Path) -> Result<BaseModel> {
     BaseModel::load(
         &config.env,
         &config.base,
         &base_dir.join(crate::model::WEIGHTS),
+    )
+}
+
+/// Writes a stage's report as `out/summary.json` (creating `out`).
+pub fn write_summary(out: &std::path::Path, report: &impl Serialize) -> Result<()> {
+    std::fs::create_dir_all(out)?;
+    crate::model::train::atomic_write(
+        &out.join("summary.json"),
+        serde_json::to_string_pretty(report)?.as_bytes(),
     )
 }
 
@@ -182,13 +202,8 @@ pub fn run_stage(
     data_dir: &std::path::Path,
     out: &std::path::Path,
 ) -> Result<ProbeReport> {
-    let model = load_base(config, base_dir)?;
-    let data = crate::data::read_mcap(&data_dir.join(crate::data::Kind::DStar.file_name()))?;
+    let (model, data) = load_inputs(config, base_dir, data_dir)?;
     let report = run(config, &model, &data)?;
-    std::fs::create_dir_all(out)?;
-    std::fs::write(
-        out.join("summary.json"),
-        serde_json::to_string_pretty(&report)?,
-    )?;
+    write_summary(out, &report)?;
     Ok(report)
 }
