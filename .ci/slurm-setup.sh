@@ -62,6 +62,8 @@ SlurmctldLogFile=/var/log/slurm/slurmctld.log
 SlurmdLogFile=/var/log/slurm/slurmd.log
 JobAcctGatherType=jobacct_gather/none
 AccountingStorageType=accounting_storage/none
+# Without a default, a job that does not ask for memory gets the whole node.
+DefMemPerCPU=1024
 InactiveLimit=0
 KillWait=5
 MinJobAge=300

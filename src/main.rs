@@ -18,6 +18,16 @@ enum Command {
     /// Show the resolved configuration or list its keys.
     #[command(subcommand)]
     Config(ConfigCmd),
+    /// Show a sweep's runs and jobs (and how many are done) without running anything.
+    Plan(tempo::sweep::PlanArgs),
+    /// Run a sweep's unfinished jobs on this machine (resumes where it stopped).
+    Run(tempo::sweep::RunArgs),
+    /// Where every job of a sweep's store stands.
+    Status(tempo::sweep::StatusArgs),
+    /// Run a sweep on Slurm: one sbatch array per DAG level and stage.
+    Submit(tempo::sweep::SubmitArgs),
+    /// Run one job of a store (what each Slurm array task calls).
+    Worker(tempo::sweep::WorkerArgs),
 }
 
 #[derive(Subcommand)]
@@ -38,6 +48,11 @@ fn main() -> Result<()> {
                 println!("{key} = {}", config.get(&key)?);
             }
         }
+        Command::Plan(args) => args.run()?,
+        Command::Run(args) => args.run()?,
+        Command::Status(args) => args.run()?,
+        Command::Submit(args) => args.run()?,
+        Command::Worker(args) => args.run()?,
     }
     Ok(())
 }

@@ -1,0 +1,346 @@
+//! The sweep subcommands (`plan`, `run`, `status`, `submit`, `worker`): argument structs and the
+//! glue from them to the library, so `main.rs` stays a thin dispatcher.
+
+use super::exec::{Executor, Outcome};
+use super::local::{LocalOptions, Report, run_local};
+use super::plan::{Only, Plan, describe, plan};
+use super::slurm::{SubmitOptions, submit, wait};
+use super::spec::SweepSpec;
+use super::stage::Registry;
+use super::store::{JobState, Store};
+use anyhow::{Context, Result, bail};
+use indicatif::ProgressBar;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+/// Which sweep, and where its results go.
+#[derive(clap::Args, Clone, Debug)]
+pub struct SweepArgs {
+    /// The sweep file, e.g. sweeps/quick.toml.
+    pub sweep: PathBuf,
+    /// Folder holding one store per sweep (the store is RESULTS/NAME).
+    #[arg(long, default_value = "results")]
+    pub results: PathBuf,
+    /// Keep only runs where a config key or label (`ablation`, `seed`) has this value (repeatable).
+    #[arg(long, value_name = "KEY=VALUE")]
+    pub only: Vec<Only>,
+}
+
+/// `tempo plan`: show runs and jobs without running anything.
+#[derive(clap::Args, Clone, Debug)]
+pub struct PlanArgs {
+    #[command(flatten)]
+    pub sweep: SweepArgs,
+    /// Print every run, not just the first 50.
+    #[arg(long)]
+    pub all: bool,
+}
+
+/// `tempo run`: run the sweep's unfinished jobs on this machine.
+#[derive(clap::Args, Clone, Debug)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub sweep: SweepArgs,
+    /// Jobs at once; each gets cores/jobs compute threads.
+    #[arg(long, short = 'j', default_value_t = 1)]
+    pub jobs: usize,
+    /// Cores to use (default: all this machine has).
+    #[arg(long)]
+    pub cores: Option<usize>,
+    /// Extra attempts for a failing job.
+    #[arg(long, default_value_t = 0)]
+    pub retries: usize,
+}
+
+/// `tempo status`: where every job of a store stands.
+#[derive(clap::Args, Clone, Debug)]
+pub struct StatusArgs {
+    /// The store, e.g. results/quick.
+    pub store: PathBuf,
+}
+
+/// `tempo submit`: run the sweep on Slurm.
+#[derive(clap::Args, Clone, Debug)]
+pub struct SubmitArgs {
+    #[command(flatten)]
+    pub sweep: SweepArgs,
+    /// Extra attempts inside each array task.
+    #[arg(long, default_value_t = 0)]
+    pub retries: usize,
+    /// Write the sbatch scripts but do not submit them.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// Wait until every submitted array has left the queue, then print the status.
+    #[arg(long)]
+    pub wait: bool,
+}
+
+/// `tempo worker`: run one job of a store (what each Slurm array task calls).
+#[derive(clap::Args, Clone, Debug)]
+pub struct WorkerArgs {
+    /// The store, e.g. results/quick.
+    #[arg(long)]
+    pub store: PathBuf,
+    /// The job's id (`STAGE-HASH`), as listed in the store's plan.
+    #[arg(long)]
+    pub job: String,
+    /// Compute threads.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Extra attempts for a failing job.
+    #[arg(long, default_value_t = 0)]
+    pub retries: usize,
+}
+
+struct Loaded {
+    spec: SweepSpec,
+    registry: Registry,
+    plan: Plan,
+    store_path: PathBuf,
+}
+
+fn load(args: &SweepArgs) -> Result<Loaded> {
+    let spec = SweepSpec::load(&args.sweep)?;
+    let registry = Registry::for_spec(&spec);
+    let plan = plan(&spec, &registry, &args.only)?;
+    let store_path = Store::path_for(&args.results, &spec.name);
+    Ok(Loaded {
+        spec,
+        registry,
+        plan,
+        store_path,
+    })
+}
+
+impl PlanArgs {
+    /// Prints the runs and per-stage job counts, and how many are done.
+    pub fn run(&self) -> Result<()> {
+        let l = load(&self.sweep)?;
+        // Read-only: the store is only looked at, never created.
+        let done = |id: &str| l.store_path.join("jobs").join(id).is_dir();
+        println!(
+            "sweep {} (preset {}): {} runs, store {}",
+            l.spec.name,
+            l.spec.preset,
+            l.plan.runs.len(),
+            l.store_path.display()
+        );
+        let shown = if self.all { usize::MAX } else { 50 };
+        for run in l.plan.runs.iter().take(shown) {
+            println!("  run {:>4}: {}", run.index, describe(&run.labels));
+        }
+        if l.plan.runs.len() > shown {
+            println!("  … {} more (--all lists them)", l.plan.runs.len() - shown);
+        }
+        println!("{:<10} {:>7} {:>7}", "stage", "jobs", "done");
+        for (stage, n) in l.plan.stage_counts() {
+            let d = l
+                .plan
+                .jobs
+                .iter()
+                .filter(|j| j.stage == stage && done(&j.id))
+                .count();
+            println!("{stage:<10} {n:>7} {d:>7}");
+        }
+        let total_done = l.plan.jobs.iter().filter(|j| done(&j.id)).count();
+        println!(
+            "{} jobs, {} done, {} to run",
+            l.plan.jobs.len(),
+            total_done,
+            l.plan.jobs.len() - total_done
+        );
+        Ok(())
+    }
+}
+
+/// Ctrl-C once: finish running jobs and stop; twice: exit at once (the next run resumes).
+fn stop_flag() -> Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let presses = AtomicUsize::new(0);
+    let flag = stop.clone();
+    ctrlc::set_handler(move || {
+        if presses.fetch_add(1, Ordering::SeqCst) > 0 {
+            eprintln!("stopped; unfinished jobs will run next time");
+            std::process::exit(130);
+        }
+        eprintln!("stopping after the running jobs (Ctrl-C again to stop now)");
+        flag.store(true, Ordering::SeqCst);
+    })
+    .context("cannot install the Ctrl-C handler")?;
+    Ok(stop)
+}
+
+impl RunArgs {
+    /// Runs the sweep locally, then writes the index; fails if any job failed.
+    pub fn run(&self) -> Result<()> {
+        let l = load(&self.sweep)?;
+        let store = Store::open(&l.store_path)?;
+        store.save_plan(&l.plan, &l.spec.source)?;
+        let stop = stop_flag()?;
+        let cores = self
+            .cores
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        let report = if std::io::stderr().is_terminal() {
+            Report::Bars
+        } else {
+            Report::Lines
+        };
+        let opts = LocalOptions {
+            jobs: self.jobs,
+            cores,
+            retries: self.retries,
+            report,
+        };
+        let s = run_local(&l.plan, &store, &l.registry, &opts, &stop)?;
+        store.write_index(&l.plan)?;
+        println!(
+            "{}: ran {}, already done {}, failed {}, skipped {}, not started {} ({:.1}s); index: {}",
+            l.spec.name,
+            s.ran.len(),
+            s.already_done,
+            s.failed.len(),
+            s.skipped.len(),
+            s.stopped,
+            s.seconds,
+            store.root().join("index.csv").display()
+        );
+        for (id, e) in &s.failed {
+            println!("  failed {id}: {e}");
+        }
+        if !s.failed.is_empty() {
+            bail!(
+                "{} jobs failed ({} skipped); `tempo run` again retries them",
+                s.failed.len(),
+                s.skipped.len()
+            );
+        }
+        if s.stopped > 0 {
+            bail!("stopped with {} jobs not started", s.stopped);
+        }
+        Ok(())
+    }
+}
+
+impl StatusArgs {
+    /// Prints per-stage counts by state and the failed jobs' errors.
+    pub fn run(&self) -> Result<()> {
+        print!("{}", status_text(&self.store)?);
+        Ok(())
+    }
+}
+
+/// The text `tempo status` prints for a store.
+pub fn status_text(root: &Path) -> Result<String> {
+    if !root.join("plan.json").is_file() {
+        bail!("{} is not a sweep store (no plan.json)", root.display());
+    }
+    let store = Store::open(root)?;
+    let plan = store.load_plan()?;
+    let states = store.states(&plan)?;
+    let labels = ["done", "running", "failed", "skipped", "pending"];
+    let mut out = format!(
+        "sweep {}: {} runs, {} jobs\n{:<10}{}\n",
+        plan.name,
+        plan.runs.len(),
+        plan.jobs.len(),
+        "stage",
+        labels.map(|l| format!("{l:>9}")).join("")
+    );
+    for (stage, _) in plan.stage_counts() {
+        let counts = labels.map(|l| {
+            let n = plan
+                .jobs
+                .iter()
+                .zip(&states)
+                .filter(|(j, s)| j.stage == stage && s.label() == l)
+                .count();
+            format!("{n:>9}")
+        });
+        out += &format!("{stage:<10}{}\n", counts.join(""));
+    }
+    let totals = labels.map(|l| {
+        let n = states.iter().filter(|s| s.label() == l).count();
+        format!("{n:>9}")
+    });
+    out += &format!("{:<10}{}\n", "total", totals.join(""));
+    for (job, state) in plan.jobs.iter().zip(&states) {
+        if let JobState::Failed(e) = state {
+            out += &format!("failed {}: {}\n", job.id, e.lines().next().unwrap_or(""));
+        }
+    }
+    Ok(out)
+}
+
+impl SubmitArgs {
+    /// Writes and submits the sbatch arrays; with `--wait`, waits and prints the status.
+    pub fn run(&self) -> Result<()> {
+        let l = load(&self.sweep)?;
+        let store = Store::open(&l.store_path)?;
+        store.save_plan(&l.plan, &l.spec.source)?;
+        let opts = SubmitOptions {
+            retries: self.retries,
+            dry_run: self.dry_run,
+            tempo: std::env::current_exe().context("cannot locate the tempo binary")?,
+        };
+        let arrays = submit(&l.plan, &store, &l.spec.slurm, &opts)?;
+        if arrays.is_empty() {
+            println!("nothing to submit: all {} jobs are done", l.plan.jobs.len());
+        }
+        for a in &arrays {
+            println!(
+                "level {} {}: {} tasks, {}{}",
+                a.level,
+                a.stage,
+                a.jobs.len(),
+                a.script.display(),
+                a.slurm_id
+                    .as_ref()
+                    .map_or(String::new(), |id| format!(", slurm job {id}"))
+            );
+        }
+        if self.wait && !self.dry_run {
+            wait(&arrays)?;
+            store.write_index(&l.plan)?;
+            print!("{}", status_text(store.root())?);
+        }
+        Ok(())
+    }
+}
+
+impl WorkerArgs {
+    /// Runs one job of the store's plan; exits non-zero if it failed.
+    pub fn run(&self) -> Result<()> {
+        let store = Store::open(&self.store)?;
+        let plan = store.load_plan()?;
+        let job = plan.job(&self.job).with_context(|| {
+            format!(
+                "job {} is not in {}",
+                self.job,
+                self.store.join("plan.json").display()
+            )
+        })?;
+        let sweep_file = self.store.join("sweep.toml");
+        let spec = SweepSpec::parse(&sweep_file, store.sweep_source()?)?;
+        let registry = Registry::for_spec(&spec);
+        let stop = stop_flag()?;
+        let exec = Executor {
+            store: &store,
+            registry: &registry,
+            retries: self.retries,
+            stop: &stop,
+        };
+        let lock = store.lock(&job.id)?;
+        let outcome = exec.run(job, &lock, self.threads.max(1), &ProgressBar::hidden())?;
+        drop(lock);
+        store.write_index(&plan)?;
+        match outcome {
+            Outcome::Done { seconds } => println!("{}: done in {seconds:.2}s", job.id),
+            Outcome::AlreadyDone => println!("{}: already done", job.id),
+            Outcome::Skipped(why) => println!("{}: skipped: {why}", job.id),
+            Outcome::Failed(e) => bail!("{e}"),
+        }
+        Ok(())
+    }
+}

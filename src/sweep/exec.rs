@@ -1,0 +1,142 @@
+//! Running one job ("execute" in the data flow), shared by the local scheduler and `tempo worker`.
+//!
+//! The job runs under its store lock, in a rayon pool of its thread budget, writing into a work
+//! folder that is renamed into `jobs/` only when the stage returns Ok. Errors and panics are
+//! caught, retried up to the retry budget, and the last one is kept in `tmp/failed/ID/`.
+
+use super::plan::Job;
+use super::stage::{JobContext, Registry};
+use super::store::{JobLock, Store};
+use anyhow::{Result, anyhow};
+use indicatif::ProgressBar;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::sync::Mutex;
+use std::sync::atomic::AtomicBool;
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+/// How an attempt to run a job ended.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Outcome {
+    /// Ran and stored, in this many seconds.
+    Done { seconds: f64 },
+    /// Already in the store (another process finished it).
+    AlreadyDone,
+    /// Failed on every attempt; the last error.
+    Failed(String),
+    /// Not run: an upstream job is not done (it failed, or was skipped itself).
+    Skipped(String),
+}
+
+/// Everything one execution needs besides the job itself.
+pub struct Executor<'a> {
+    /// Where results go.
+    pub store: &'a Store,
+    /// Where stages are looked up.
+    pub registry: &'a Registry,
+    /// Extra attempts after a failure.
+    pub retries: usize,
+    /// Set by Ctrl-C; stages may poll it.
+    pub stop: &'a AtomicBool,
+}
+
+impl Executor<'_> {
+    /// Runs `job` while holding its lock (taken by the caller), unless it is already done.
+    pub fn run(
+        &self,
+        job: &Job,
+        lock: &JobLock,
+        threads: usize,
+        progress: &ProgressBar,
+    ) -> Result<Outcome> {
+        if self.store.is_done(&job.id) {
+            return Ok(Outcome::AlreadyDone);
+        }
+        let stage = self
+            .registry
+            .get(&job.stage)
+            .ok_or_else(|| anyhow!("job {}: no stage `{}` in this build", job.id, job.stage))?;
+        let mut upstream = BTreeMap::new();
+        for (s, id) in &job.upstream {
+            if !self.store.is_done(id) {
+                return Ok(Outcome::Skipped(format!("upstream job {id} is not done")));
+            }
+            upstream.insert(s.clone(), self.store.job_dir(id));
+        }
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(move |i| format!("job-{i}"))
+            .build()?;
+        let mut last_error = String::new();
+        for attempt in 0..=self.retries {
+            let work = self.store.work_dir(&job.id, lock)?;
+            let ctx = JobContext {
+                id: &job.id,
+                config: &job.config,
+                dir: &work,
+                upstream: &upstream,
+                threads,
+                progress,
+                log: Mutex::new(File::create(work.join("log.txt"))?),
+                stop: self.stop,
+            };
+            ctx.log(format!(
+                "job {} attempt {} of {}, {threads} threads",
+                job.id,
+                attempt + 1,
+                self.retries + 1
+            ));
+            let started = Instant::now();
+            let started_unix = SystemTime::now().duration_since(UNIX_EPOCH)?.as_secs_f64();
+            let result = pool.install(|| catch_unwind(AssertUnwindSafe(|| stage.run(&ctx))));
+            let seconds = started.elapsed().as_secs_f64();
+            let error = match result {
+                Ok(Ok(metrics)) => {
+                    std::fs::write(
+                        work.join("metrics.json"),
+                        serde_json::to_string_pretty(&metrics)?,
+                    )?;
+                    self.store.describe_job(
+                        job,
+                        &work,
+                        serde_json::json!({
+                            "threads": threads,
+                            "attempt": attempt + 1,
+                            "started_unix": started_unix,
+                            "seconds": seconds,
+                            "host": hostname(),
+                        }),
+                    )?;
+                    drop(ctx);
+                    self.store.commit(&job.id, &work, lock)?;
+                    return Ok(Outcome::Done { seconds });
+                }
+                Ok(Err(e)) => format!("{e:#}"),
+                Err(panic) => format!("panicked: {}", panic_message(&*panic)),
+            };
+            ctx.log(format!("attempt {} failed: {error}", attempt + 1));
+            drop(ctx);
+            last_error = format!("job {} (attempt {}): {error}", job.id, attempt + 1);
+            self.store
+                .record_failure(&job.id, &work, &last_error, lock)?;
+        }
+        Ok(Outcome::Failed(last_error))
+    }
+}
+
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    if let Some(s) = payload.downcast_ref::<&str>() {
+        s.to_string()
+    } else if let Some(s) = payload.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "(no message)".into()
+    }
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default()
+}

@@ -1,0 +1,377 @@
+//! The local scheduler ("schedule" in the data flow): a pool of `--jobs k` workers that runs
+//! ready jobs in dependency order on this machine.
+//!
+//! Each job gets `cores / k` compute threads, so k jobs never use more than the cores. A failing
+//! or panicking job is recorded and its dependents skipped; everything else goes on. A job
+//! another process holds the lock of (a second `tempo run`, a Slurm worker) is waited for, not
+//! run twice. Ctrl-C stops dispatching and lets running jobs finish; the next `tempo run` resumes.
+
+use super::exec::{Executor, Outcome};
+use super::plan::Plan;
+use super::stage::Registry;
+use super::store::{JobLock, Store};
+use anyhow::Result;
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use std::collections::{BTreeSet, HashMap};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Mutex, mpsc};
+use std::time::{Duration, Instant};
+
+/// How `tempo run` reports progress.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Report {
+    /// Progress bars (overall and per running job) with ETA, for a terminal.
+    Bars,
+    /// One line per finished job, for logs.
+    Lines,
+    /// Nothing (benchmarks, tests).
+    Quiet,
+}
+
+/// Settings of one local run.
+#[derive(Clone, Debug)]
+pub struct LocalOptions {
+    /// Jobs at once (clamped to `cores`).
+    pub jobs: usize,
+    /// Cores to share among running jobs.
+    pub cores: usize,
+    /// Extra attempts for a failed job.
+    pub retries: usize,
+    /// Progress display.
+    pub report: Report,
+}
+
+/// What a local run did.
+#[derive(Clone, Debug, Default)]
+pub struct Summary {
+    /// Jobs this run executed successfully.
+    pub ran: Vec<String>,
+    /// Jobs found done (before the run, or finished by another process meanwhile).
+    pub already_done: usize,
+    /// Failed jobs and their errors.
+    pub failed: Vec<(String, String)>,
+    /// Jobs skipped because an upstream job failed.
+    pub skipped: Vec<String>,
+    /// Jobs not started because of Ctrl-C.
+    pub stopped: usize,
+    /// Wall time.
+    pub seconds: f64,
+}
+
+#[derive(Clone, Copy, PartialEq, Debug)]
+enum State {
+    Waiting,
+    Ready,
+    Elsewhere,
+    Running,
+    Done,
+    Failed,
+    Skipped,
+}
+
+/// How often jobs locked by other processes are checked.
+const POLL: Duration = Duration::from_millis(50);
+
+/// Runs every job of the plan that is not done yet.
+pub fn run_local(
+    plan: &Plan,
+    store: &Store,
+    registry: &Registry,
+    opts: &LocalOptions,
+    stop: &AtomicBool,
+) -> Result<Summary> {
+    let started = Instant::now();
+    let k = opts.jobs.clamp(1, opts.cores.max(1));
+    let threads = (opts.cores / k).max(1);
+    let n = plan.jobs.len();
+    let pos = plan.positions();
+    let mut dependents: Vec<Vec<usize>> = vec![Vec::new(); n];
+    let mut missing: Vec<usize> = vec![0; n];
+    let mut state = vec![State::Waiting; n];
+    let mut summary = Summary::default();
+    for (i, job) in plan.jobs.iter().enumerate() {
+        for u in job.upstream.values() {
+            dependents[pos[u.as_str()]].push(i);
+        }
+    }
+    for (i, job) in plan.jobs.iter().enumerate() {
+        if store.is_done(&job.id) {
+            state[i] = State::Done;
+            summary.already_done += 1;
+        }
+    }
+    let mut ready = BTreeSet::new();
+    for (i, job) in plan.jobs.iter().enumerate() {
+        missing[i] = job
+            .upstream
+            .values()
+            .filter(|u| state[pos[u.as_str()]] != State::Done)
+            .count();
+        if state[i] == State::Waiting && missing[i] == 0 {
+            state[i] = State::Ready;
+            ready.insert(i);
+        }
+    }
+
+    let reporter = Reporter::new(opts.report, (n - summary.already_done) as u64);
+    let exec = Executor {
+        store,
+        registry,
+        retries: opts.retries,
+        stop,
+    };
+    let (to_workers, from_coordinator) = mpsc::channel::<(usize, JobLock, ProgressBar)>();
+    let from_coordinator = Mutex::new(from_coordinator);
+    let (to_coordinator, results) = mpsc::channel::<(usize, Result<Outcome>)>();
+
+    std::thread::scope(|scope| -> Result<()> {
+        for _ in 0..k {
+            let to_coordinator = to_coordinator.clone();
+            let (exec, from_coordinator) = (&exec, &from_coordinator);
+            scope.spawn(move || {
+                loop {
+                    let next = from_coordinator
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .recv();
+                    let Ok((i, lock, bar)) = next else { break };
+                    let outcome = exec.run(&plan.jobs[i], &lock, threads, &bar);
+                    drop(lock);
+                    if to_coordinator.send((i, outcome)).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(to_coordinator);
+
+        let mut running = 0usize;
+        let mut elsewhere: Vec<usize> = Vec::new();
+        let mut last_poll = Instant::now();
+        loop {
+            let stopping = stop.load(Ordering::Relaxed);
+            while !stopping && running < k {
+                let Some(i) = ready.pop_first() else { break };
+                let id = &plan.jobs[i].id;
+                if store.is_done(id) {
+                    summary.already_done += 1;
+                    reporter.finished(id, "already done");
+                    finish(
+                        i,
+                        State::Done,
+                        &mut state,
+                        &dependents,
+                        &mut missing,
+                        &mut ready,
+                    );
+                    continue;
+                }
+                match store.try_lock(id)? {
+                    Some(lock) => {
+                        state[i] = State::Running;
+                        running += 1;
+                        let bar = reporter.start(id);
+                        to_workers
+                            .send((i, lock, bar))
+                            .expect("workers live until the channel closes");
+                    }
+                    None => {
+                        state[i] = State::Elsewhere;
+                        elsewhere.push(i);
+                    }
+                }
+            }
+            if running == 0 && (stopping || (ready.is_empty() && elsewhere.is_empty())) {
+                break;
+            }
+            match results.recv_timeout(POLL) {
+                Ok((i, outcome)) => {
+                    running -= 1;
+                    let id = plan.jobs[i].id.clone();
+                    let outcome =
+                        outcome.unwrap_or_else(|e| Outcome::Failed(format!("job {id}: {e:#}")));
+                    match outcome {
+                        Outcome::Done { seconds } => {
+                            reporter.finished(&id, &format!("done in {seconds:.2}s"));
+                            summary.ran.push(id);
+                            finish(
+                                i,
+                                State::Done,
+                                &mut state,
+                                &dependents,
+                                &mut missing,
+                                &mut ready,
+                            );
+                        }
+                        Outcome::AlreadyDone => {
+                            summary.already_done += 1;
+                            reporter.finished(&id, "already done");
+                            finish(
+                                i,
+                                State::Done,
+                                &mut state,
+                                &dependents,
+                                &mut missing,
+                                &mut ready,
+                            );
+                        }
+                        Outcome::Failed(e) | Outcome::Skipped(e) => {
+                            reporter.finished(&id, &format!("FAILED: {e}"));
+                            summary.failed.push((id, e));
+                            finish(
+                                i,
+                                State::Failed,
+                                &mut state,
+                                &dependents,
+                                &mut missing,
+                                &mut ready,
+                            );
+                        }
+                    }
+                }
+                Err(mpsc::RecvTimeoutError::Timeout) => {}
+                Err(mpsc::RecvTimeoutError::Disconnected) => break,
+            }
+            if last_poll.elapsed() >= POLL && !elsewhere.is_empty() {
+                last_poll = Instant::now();
+                let mut still = Vec::new();
+                for i in elsewhere.drain(..) {
+                    if store.is_done(&plan.jobs[i].id) {
+                        summary.already_done += 1;
+                        reporter.finished(&plan.jobs[i].id, "done elsewhere");
+                        finish(
+                            i,
+                            State::Done,
+                            &mut state,
+                            &dependents,
+                            &mut missing,
+                            &mut ready,
+                        );
+                    } else if store.try_lock(&plan.jobs[i].id)?.is_some() {
+                        // Its holder let go without finishing it (failed or died): try it here.
+                        state[i] = State::Ready;
+                        ready.insert(i);
+                    } else {
+                        still.push(i);
+                    }
+                }
+                elsewhere = still;
+            }
+        }
+        drop(to_workers);
+        Ok(())
+    })?;
+
+    for (i, s) in state.iter().enumerate() {
+        match s {
+            State::Skipped => summary.skipped.push(plan.jobs[i].id.clone()),
+            State::Ready | State::Waiting | State::Elsewhere => summary.stopped += 1,
+            _ => {}
+        }
+    }
+    reporter.done();
+    summary.seconds = started.elapsed().as_secs_f64();
+    Ok(summary)
+}
+
+/// Records a finished job: a done job may make dependents ready; a failed one skips them all.
+fn finish(
+    i: usize,
+    outcome: State,
+    state: &mut [State],
+    dependents: &[Vec<usize>],
+    missing: &mut [usize],
+    ready: &mut BTreeSet<usize>,
+) {
+    state[i] = outcome;
+    for &d in &dependents[i] {
+        if outcome == State::Done {
+            missing[d] -= 1;
+            if missing[d] == 0 && state[d] == State::Waiting {
+                state[d] = State::Ready;
+                ready.insert(d);
+            }
+        } else if state[d] == State::Waiting {
+            finish(d, State::Skipped, state, dependents, missing, ready);
+        }
+    }
+}
+
+/// Progress display: an overall bar plus one bar per running job, or plain lines.
+struct Reporter {
+    mode: Report,
+    multi: MultiProgress,
+    overall: ProgressBar,
+    bars: Mutex<HashMap<String, ProgressBar>>,
+}
+
+impl Reporter {
+    fn new(mode: Report, total: u64) -> Reporter {
+        let multi = MultiProgress::with_draw_target(match mode {
+            Report::Bars => ProgressDrawTarget::stderr(),
+            _ => ProgressDrawTarget::hidden(),
+        });
+        let overall = multi.add(ProgressBar::new(total));
+        overall.set_style(
+            ProgressStyle::with_template(
+                "{prefix:.bold} [{bar:30}] {pos}/{len} jobs  {elapsed_precise} elapsed, ETA {eta}",
+            )
+            .expect("a valid template")
+            .progress_chars("=> "),
+        );
+        overall.set_prefix("sweep");
+        Reporter {
+            mode,
+            multi,
+            overall,
+            bars: Mutex::new(HashMap::new()),
+        }
+    }
+
+    fn start(&self, id: &str) -> ProgressBar {
+        if self.mode != Report::Bars {
+            return ProgressBar::hidden();
+        }
+        let bar = self.multi.add(ProgressBar::new_spinner());
+        bar.set_style(
+            ProgressStyle::with_template(
+                "  {spinner} {prefix} [{bar:20}] {pos}/{len} {msg} ETA {eta}",
+            )
+            .expect("a valid template")
+            .progress_chars("=> "),
+        );
+        bar.set_prefix(id.to_string());
+        bar.enable_steady_tick(Duration::from_millis(200));
+        self.bars
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(id.to_string(), bar.clone());
+        bar
+    }
+
+    fn finished(&self, id: &str, what: &str) {
+        self.overall.inc(1);
+        if let Some(bar) = self
+            .bars
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(id)
+        {
+            bar.finish_and_clear();
+            self.multi.remove(&bar);
+        }
+        match self.mode {
+            Report::Bars => self.multi.println(format!("{id}: {what}")).unwrap_or(()),
+            Report::Lines => eprintln!(
+                "[{}/{}] {id}: {what}",
+                self.overall.position(),
+                self.overall.length().unwrap_or(0)
+            ),
+            Report::Quiet => {}
+        }
+    }
+
+    fn done(&self) {
+        self.overall.finish_and_clear();
+    }
+}

@@ -1,0 +1,135 @@
+//! Synthetic stages for testing the sweep framework itself, switched on by a `[selftest]` table
+//! in a sweep file (they replace the pipeline's stages for that sweep).
+//!
+//! `alpha` depends on the `env` section, `beta` on the `data` section and on `alpha`'s output.
+//! Both sleep for `sleep_ms`, may be told to fail or panic for chosen runs, and append
+//! `start ID` / `end ID` lines to an optional log, so tests can count executions per job across
+//! processes (resume after SIGKILL, concurrent `tempo run`, Slurm workers) without real models.
+
+use super::stage::{JobContext, Metrics, Registry, Stage};
+use crate::config::Config;
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// The `[selftest]` table of a sweep file.
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SelfTest {
+    /// How long every job sleeps.
+    #[serde(default)]
+    pub sleep_ms: u64,
+    /// File to append `start ID` / `end ID` lines to.
+    pub log: Option<PathBuf>,
+    /// A job panics when all keys match: `stage` (optional) and config keys.
+    #[serde(default)]
+    pub panic_when: toml::Table,
+    /// A job returns an error when all keys match (same form as `panic_when`).
+    #[serde(default)]
+    pub fail_when: toml::Table,
+}
+
+impl SelfTest {
+    /// The two synthetic stages, configured by this table.
+    pub fn registry(&self) -> Registry {
+        Registry::new(vec![
+            Box::new(Synthetic {
+                name: "alpha",
+                reads: "env",
+                upstream: None,
+                test: self.clone(),
+            }),
+            Box::new(Synthetic {
+                name: "beta",
+                reads: "data",
+                upstream: Some("alpha"),
+                test: self.clone(),
+            }),
+        ])
+    }
+}
+
+struct Synthetic {
+    name: &'static str,
+    reads: &'static str,
+    upstream: Option<&'static str>,
+    test: SelfTest,
+}
+
+impl Synthetic {
+    fn matches(&self, when: &toml::Table, config: &Config) -> bool {
+        !when.is_empty()
+            && when.iter().all(|(k, v)| {
+                if k == "stage" {
+                    v.as_str() == Some(self.name)
+                } else {
+                    config.get(k).is_ok_and(|c| &c == v)
+                }
+            })
+    }
+
+    fn log(&self, line: &str) -> Result<()> {
+        if let Some(path) = &self.test.log {
+            // One short write with O_APPEND: lines from concurrent processes never interleave.
+            let mut f = std::fs::File::options()
+                .create(true)
+                .append(true)
+                .open(path)?;
+            f.write_all(format!("{line}\n").as_bytes())?;
+        }
+        Ok(())
+    }
+}
+
+impl Stage for Synthetic {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn upstream(&self, _config: &Config) -> Vec<&'static str> {
+        self.upstream.into_iter().collect()
+    }
+
+    fn section(&self, config: &Config) -> toml::Value {
+        let mut t = toml::Table::new();
+        t.insert(
+            self.reads.into(),
+            config.get(self.reads).expect("a section of every config"),
+        );
+        t.insert(
+            "selftest".into(),
+            toml::Value::try_from(&self.test).expect("serialises"),
+        );
+        toml::Value::Table(t)
+    }
+
+    fn run(&self, ctx: &JobContext) -> Result<Metrics> {
+        self.log(&format!("start {}", ctx.id))?;
+        ctx.progress.set_length(10);
+        for _ in 0..10 {
+            std::thread::sleep(Duration::from_millis(self.test.sleep_ms / 10));
+            ctx.progress.inc(1);
+        }
+        if self.matches(&self.test.panic_when, ctx.config) {
+            panic!("selftest: {} told to panic", ctx.id);
+        }
+        if self.matches(&self.test.fail_when, ctx.config) {
+            bail!("selftest: {} told to fail", ctx.id);
+        }
+        let mut text = format!("{} {}\n", ctx.id, ctx.config.get(self.reads)?);
+        if let Some(up) = self.upstream {
+            let path = ctx.upstream_dir(up)?.join("out.txt");
+            text += &std::fs::read_to_string(&path)
+                .with_context(|| format!("cannot read {}", path.display()))?;
+        }
+        std::fs::write(ctx.dir.join("out.txt"), text)?;
+        ctx.log("wrote out.txt");
+        self.log(&format!("end {}", ctx.id))?;
+        let mut m = Metrics::new();
+        m.insert("threads".into(), ctx.threads.into());
+        m.insert("seed".into(), ctx.config.data.seed.into());
+        Ok(m)
+    }
+}

@@ -1,0 +1,602 @@
+//! Sweep files: `sweeps/NAME.toml` parsed into a [`SweepSpec`] (the first step of the data flow).
+//!
+//! A sweep names a preset, fixed overrides (`[set]`), `[grid]` axes (cartesian product), `[zip]`
+//! axes (varied together), named `[ablations.NAME]` groups, a seed list and excludes. Every key is
+//! a config key spelled as `--set` spells it, and is checked against [`Config`] while parsing, so
+//! an unknown key, a type clash or a malformed file is reported with the file, line and key
+//! before anything runs. Sections that the config does not have yet (`meta.*` before the
+//! metacontroller lands) are unknown keys like any other; they start working when the section is
+//! added to [`Config`], with no change here.
+
+use crate::config::{Config, Preset};
+use serde::Deserialize;
+use std::fmt;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use toml::de::{DeTable, DeValue, ValueDeserializer};
+use toml::{Spanned, Value};
+
+/// A sweep file, parsed and checked against the configuration's keys.
+#[derive(Clone, Debug)]
+pub struct SweepSpec {
+    /// Where it was read from (named in errors).
+    pub path: PathBuf,
+    /// The file's text, kept so the store holds the exact sweep it ran.
+    pub source: String,
+    /// The sweep's name: its store is `results/NAME/`.
+    pub name: String,
+    /// The preset every run starts from.
+    pub preset: Preset,
+    /// The stages each run must reach (their upstream stages are added); empty means every stage.
+    pub stages: Vec<Spanned<String>>,
+    /// Fixed overrides applied to every run.
+    pub set: Vec<Entry>,
+    /// Axes of the cartesian product, in file order.
+    pub grid: Vec<Axis>,
+    /// Axes varied together (all of one length).
+    pub zip: Vec<Axis>,
+    /// Named groups of overrides; each run takes exactly one group (none declared: no groups).
+    pub ablations: Vec<Ablation>,
+    /// Seeds each combination is repeated over (empty: the preset's seeds, once).
+    pub seeds: Vec<u64>,
+    /// The config keys a seed is written to; by default every key named `seed`.
+    pub seed_keys: Vec<String>,
+    /// Runs matching any of these (all keys equal) are dropped.
+    pub exclude: Vec<Vec<Entry>>,
+    /// Resources for `tempo submit`.
+    pub slurm: SlurmSpec,
+    /// Synthetic stages for testing the framework itself (see [`super::selftest`]).
+    pub selftest: Option<super::selftest::SelfTest>,
+}
+
+/// One `key = value` of a sweep file, with where it was written.
+#[derive(Clone, Debug)]
+pub struct Entry {
+    /// Dotted config key.
+    pub key: String,
+    /// The value as written.
+    pub value: Value,
+    /// Byte range of the value in the file.
+    pub span: Range<usize>,
+}
+
+/// A varied key and its values.
+#[derive(Clone, Debug)]
+pub struct Axis {
+    /// Dotted config key.
+    pub key: String,
+    /// The values it takes.
+    pub values: Vec<Value>,
+    /// Byte range of the value list in the file.
+    pub span: Range<usize>,
+}
+
+/// A named group of overrides, e.g. `[ablations.forced] meta.forced_switch = true`.
+#[derive(Clone, Debug)]
+pub struct Ablation {
+    /// The group's name (the `ablation` column of the index).
+    pub name: String,
+    /// Its overrides.
+    pub set: Vec<Entry>,
+}
+
+/// Slurm resources: defaults plus per-stage overrides (`[slurm.stages.base]`).
+#[derive(Clone, Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlurmSpec {
+    /// Resources of every stage unless overridden.
+    #[serde(flatten)]
+    pub default: Resources,
+    /// Per-stage overrides, by stage name.
+    #[serde(default)]
+    pub stages: toml::map::Map<String, Value>,
+}
+
+/// What one Slurm array task asks for.
+#[derive(Clone, Debug, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Resources {
+    /// `--partition`.
+    pub partition: Option<String>,
+    /// `--cpus-per-task`; also the job's compute threads.
+    pub cpus: Option<u32>,
+    /// `--mem`, e.g. "4G".
+    pub mem: Option<String>,
+    /// `--time`, e.g. "01:00:00".
+    pub time: Option<String>,
+    /// `--gres=gpu:N`.
+    pub gpus: Option<u32>,
+    /// Extra `#SBATCH` lines, e.g. "--account=rl".
+    #[serde(default)]
+    pub extra: Vec<String>,
+}
+
+impl Resources {
+    /// `self` with every field `over` sets replaced.
+    pub fn merged(&self, over: &Resources) -> Resources {
+        Resources {
+            partition: over.partition.clone().or_else(|| self.partition.clone()),
+            cpus: over.cpus.or(self.cpus),
+            mem: over.mem.clone().or_else(|| self.mem.clone()),
+            time: over.time.clone().or_else(|| self.time.clone()),
+            gpus: over.gpus.or(self.gpus),
+            extra: self.extra.iter().chain(&over.extra).cloned().collect(),
+        }
+    }
+}
+
+impl SlurmSpec {
+    /// The resources of one stage's array tasks.
+    pub fn for_stage(&self, stage: &str) -> Resources {
+        match self.stages.get(stage) {
+            Some(v) => self
+                .default
+                .merged(&v.clone().try_into().expect("checked when parsing")),
+            None => self.default.clone(),
+        }
+    }
+}
+
+/// A problem in a sweep file, located by file, line and key.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpecError {
+    /// The sweep file.
+    pub file: PathBuf,
+    /// 1-based line, when the problem has a place in the file.
+    pub line: Option<usize>,
+    /// The key concerned, when there is one.
+    pub key: Option<String>,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl fmt::Display for SpecError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.file.display())?;
+        if let Some(line) = self.line {
+            write!(f, ":{line}")?;
+        }
+        if let Some(key) = &self.key {
+            write!(f, ": key `{key}`")?;
+        }
+        write!(f, ": {}", self.message)
+    }
+}
+
+impl std::error::Error for SpecError {}
+
+/// Where errors point: the file and its text (to turn byte offsets into lines).
+pub(crate) struct Locator<'a> {
+    pub file: &'a Path,
+    pub source: &'a str,
+}
+
+impl Locator<'_> {
+    pub(crate) fn error(
+        &self,
+        span: Option<Range<usize>>,
+        key: Option<&str>,
+        message: impl Into<String>,
+    ) -> SpecError {
+        SpecError {
+            file: self.file.to_path_buf(),
+            line: span.map(|s| line_of(self.source, s.start)),
+            key: key.map(str::to_string),
+            message: message.into(),
+        }
+    }
+}
+
+fn line_of(source: &str, offset: usize) -> usize {
+    source.as_bytes()[..offset.min(source.len())]
+        .iter()
+        .filter(|&&b| b == b'\n')
+        .count()
+        + 1
+}
+
+const TOP_KEYS: &[&str] = &[
+    "name",
+    "preset",
+    "stages",
+    "seeds",
+    "seed_keys",
+    "set",
+    "grid",
+    "zip",
+    "ablations",
+    "exclude",
+    "slurm",
+    "selftest",
+];
+
+impl SweepSpec {
+    /// Reads and checks a sweep file.
+    pub fn load(path: &Path) -> Result<SweepSpec, SpecError> {
+        let source = std::fs::read_to_string(path).map_err(|e| SpecError {
+            file: path.to_path_buf(),
+            line: None,
+            key: None,
+            message: format!("cannot read: {e}"),
+        })?;
+        SweepSpec::parse(path, source)
+    }
+
+    /// Parses and checks sweep text; `path` is only used to name the file in errors.
+    pub fn parse(path: &Path, source: String) -> Result<SweepSpec, SpecError> {
+        let loc = Locator {
+            file: path,
+            source: &source,
+        };
+        let root = DeTable::parse(&source)
+            .map_err(|e| loc.error(e.span(), None, e.message().to_string()))?
+            .into_inner();
+        for k in root.keys() {
+            if !TOP_KEYS.contains(&k.get_ref().as_ref()) {
+                return Err(loc.error(
+                    Some(k.span()),
+                    Some(k.get_ref()),
+                    format!(
+                        "unknown sweep key (expected one of {})",
+                        TOP_KEYS.join(", ")
+                    ),
+                ));
+            }
+        }
+        let get = |k: &str| root.get(k);
+
+        let name = match get("name") {
+            Some(v) => string(&loc, "name", v)?,
+            None => path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .ok_or_else(|| loc.error(None, Some("name"), "no name and no file name"))?,
+        };
+        if name.is_empty() || name.contains(['/', '\\']) || name.starts_with('.') {
+            return Err(loc.error(
+                get("name").map(Spanned::span),
+                Some("name"),
+                format!("`{name}` cannot name a folder under results/"),
+            ));
+        }
+        let preset = match get("preset") {
+            Some(v) => string(&loc, "preset", v)?
+                .parse::<Preset>()
+                .map_err(|m| loc.error(Some(v.span()), Some("preset"), m))?,
+            None => Preset::Cpu,
+        };
+        let base = Config::preset(preset);
+        let check = |e: &Entry| -> Result<(), SpecError> {
+            let mut c = base.clone();
+            c.set_value(&e.key, e.value.clone())
+                .map_err(|err| loc.error(Some(e.span.clone()), Some(&e.key), err.to_string()))
+        };
+
+        let stages = match get("stages") {
+            Some(v) => array(&loc, "stages", v)?
+                .iter()
+                .map(|s| Ok(Spanned::new(s.span(), string(&loc, "stages", s)?)))
+                .collect::<Result<_, SpecError>>()?,
+            None => vec![],
+        };
+
+        let set = entries(&loc, get("set"), "set")?;
+        set.iter().try_for_each(check)?;
+
+        let axes = |section: &str| -> Result<Vec<Axis>, SpecError> {
+            entries(&loc, get(section), section)?
+                .into_iter()
+                .map(|e| {
+                    let values = match e.value {
+                        Value::Array(a) if !a.is_empty() => a,
+                        other => {
+                            return Err(loc.error(
+                                Some(e.span),
+                                Some(&e.key),
+                                format!(
+                                    "a {section} axis needs a non-empty list of values, got `{other}`"
+                                ),
+                            ));
+                        }
+                    };
+                    for v in &values {
+                        check(&Entry {
+                            key: e.key.clone(),
+                            value: v.clone(),
+                            span: e.span.clone(),
+                        })?;
+                    }
+                    Ok(Axis {
+                        key: e.key,
+                        values,
+                        span: e.span,
+                    })
+                })
+                .collect()
+        };
+        let grid = axes("grid")?;
+        let zip = axes("zip")?;
+        if let Some(first) = zip.first() {
+            for a in &zip[1..] {
+                if a.values.len() != first.values.len() {
+                    return Err(loc.error(
+                        Some(a.span.clone()),
+                        Some(&a.key),
+                        format!(
+                            "zip axes vary together and need equal lengths: `{}` has {}, `{}` has {}",
+                            first.key,
+                            first.values.len(),
+                            a.key,
+                            a.values.len()
+                        ),
+                    ));
+                }
+            }
+        }
+
+        let mut ablations = Vec::new();
+        if let Some(v) = get("ablations") {
+            for (name, group) in table(&loc, "ablations", v)?.iter() {
+                let label = format!("ablations.{}", name.get_ref());
+                table(&loc, &label, group)?;
+                let set = entries(&loc, Some(group), &label)?;
+                set.iter().try_for_each(check)?;
+                ablations.push(Ablation {
+                    name: name.get_ref().to_string(),
+                    set,
+                });
+            }
+        }
+
+        let seeds: Vec<u64> = match get("seeds") {
+            Some(v) => array(&loc, "seeds", v)?
+                .iter()
+                .map(|s| match deserialize::<u64>(&loc, "seeds", s) {
+                    Ok(n) => Ok(n),
+                    Err(_) => Err(loc.error(
+                        Some(s.span()),
+                        Some("seeds"),
+                        "seeds must be non-negative integers",
+                    )),
+                })
+                .collect::<Result<_, _>>()?,
+            None => vec![],
+        };
+        let seed_keys: Vec<String> = match get("seed_keys") {
+            Some(v) => array(&loc, "seed_keys", v)?
+                .iter()
+                .map(|s| {
+                    let key = string(&loc, "seed_keys", s)?;
+                    check(&Entry {
+                        key: key.clone(),
+                        value: Value::Integer(0),
+                        span: s.span(),
+                    })?;
+                    Ok(key)
+                })
+                .collect::<Result<_, SpecError>>()?,
+            None => base
+                .keys()
+                .into_iter()
+                .filter(|k| k == "seed" || k.ends_with(".seed"))
+                .collect(),
+        };
+        if !seeds.is_empty() && seed_keys.is_empty() {
+            return Err(loc.error(
+                get("seeds").map(Spanned::span),
+                Some("seeds"),
+                "the configuration has no key named `seed` to write seeds to; list them in seed_keys",
+            ));
+        }
+
+        let mut exclude = Vec::new();
+        if let Some(v) = get("exclude") {
+            for item in array(&loc, "exclude", v)?.iter() {
+                table(&loc, "exclude", item)?;
+                let filter = entries(&loc, Some(item), "exclude")?;
+                for e in &filter {
+                    if !is_label(&e.key) {
+                        check(e)?;
+                    }
+                }
+                exclude.push(filter);
+            }
+        }
+
+        let slurm = match get("slurm") {
+            Some(v) => {
+                let spec: SlurmSpec = deserialize(&loc, "slurm", v)?;
+                for (stage, over) in &spec.stages {
+                    over.clone().try_into::<Resources>().map_err(|e| {
+                        loc.error(
+                            Some(v.span()),
+                            Some(&format!("slurm.stages.{stage}")),
+                            e.message().to_string(),
+                        )
+                    })?;
+                }
+                spec
+            }
+            None => SlurmSpec::default(),
+        };
+        let selftest = get("selftest")
+            .map(|v| deserialize(&loc, "selftest", v))
+            .transpose()?;
+
+        let spec = SweepSpec {
+            path: path.to_path_buf(),
+            source: source.clone(),
+            name,
+            preset,
+            stages,
+            set,
+            grid,
+            zip,
+            ablations,
+            seeds,
+            seed_keys,
+            exclude,
+            slurm,
+            selftest,
+        };
+        spec.check_disjoint(&loc)?;
+        Ok(spec)
+    }
+
+    /// A key may be varied in one place only; otherwise which value wins would depend on order.
+    fn check_disjoint(&self, loc: &Locator) -> Result<(), SpecError> {
+        let mut owner: Vec<(&str, &str)> = Vec::new();
+        let fixed = self.set.iter().map(|e| (&e.key, &e.span, "set"));
+        let grid = self.grid.iter().map(|a| (&a.key, &a.span, "grid"));
+        let zip = self.zip.iter().map(|a| (&a.key, &a.span, "zip"));
+        let mut seen_ablation: Vec<&str> = Vec::new();
+        let abl = self
+            .ablations
+            .iter()
+            .flat_map(|g| g.set.iter().map(|e| (&e.key, &e.span, "ablations")));
+        for (key, span, place) in fixed.chain(grid).chain(zip).chain(abl) {
+            if place == "ablations" {
+                // Several groups may set the same key; that is what groups are for.
+                if seen_ablation.contains(&key.as_str()) {
+                    continue;
+                }
+                seen_ablation.push(key);
+            }
+            let seed_clash = !self.seeds.is_empty() && self.seed_keys.contains(key);
+            if let Some((_, other)) = owner.iter().find(|(k, _)| *k == key.as_str()) {
+                return Err(loc.error(
+                    Some(span.clone()),
+                    Some(key),
+                    format!("is set in both [{other}] and [{place}]; vary a key in one place"),
+                ));
+            }
+            if seed_clash {
+                return Err(loc.error(
+                    Some(span.clone()),
+                    Some(key),
+                    format!("is a seed key (seeds = […]) and also set in [{place}]"),
+                ));
+            }
+            owner.push((key, place));
+        }
+        Ok(())
+    }
+
+    /// The byte range where a config key is given a value, if the file names it.
+    pub(crate) fn span_of(&self, key: &str) -> Option<Range<usize>> {
+        let entry = |e: &Entry| (e.key == key).then(|| e.span.clone());
+        let axis = |a: &Axis| (a.key == key).then(|| a.span.clone());
+        self.set
+            .iter()
+            .find_map(entry)
+            .or_else(|| self.grid.iter().find_map(axis))
+            .or_else(|| self.zip.iter().find_map(axis))
+            .or_else(|| {
+                self.ablations
+                    .iter()
+                    .find_map(|g| g.set.iter().find_map(entry))
+            })
+    }
+
+    pub(crate) fn locator(&self) -> Locator<'_> {
+        Locator {
+            file: &self.path,
+            source: &self.source,
+        }
+    }
+}
+
+/// Exclude filters may name the run labels `ablation` and `seed` besides config keys.
+pub(crate) fn is_label(key: &str) -> bool {
+    key == "ablation" || key == "seed"
+}
+
+fn string(loc: &Locator, key: &str, v: &Spanned<DeValue>) -> Result<String, SpecError> {
+    v.get_ref().as_str().map(str::to_string).ok_or_else(|| {
+        loc.error(
+            Some(v.span()),
+            Some(key),
+            format!("expected a string, got {}", v.get_ref().type_str()),
+        )
+    })
+}
+
+fn array<'a, 'i>(
+    loc: &Locator,
+    key: &str,
+    v: &'a Spanned<DeValue<'i>>,
+) -> Result<&'a [Spanned<DeValue<'i>>], SpecError> {
+    v.get_ref().as_array().map(|a| &a[..]).ok_or_else(|| {
+        loc.error(
+            Some(v.span()),
+            Some(key),
+            format!("expected a list, got {}", v.get_ref().type_str()),
+        )
+    })
+}
+
+fn table<'a, 'i>(
+    loc: &Locator,
+    key: &str,
+    v: &'a Spanned<DeValue<'i>>,
+) -> Result<&'a DeTable<'i>, SpecError> {
+    v.get_ref().as_table().ok_or_else(|| {
+        loc.error(
+            Some(v.span()),
+            Some(key),
+            format!("expected a table, got {}", v.get_ref().type_str()),
+        )
+    })
+}
+
+fn deserialize<'de, T: Deserialize<'de>>(
+    loc: &Locator,
+    key: &str,
+    v: &Spanned<DeValue<'de>>,
+) -> Result<T, SpecError> {
+    T::deserialize(ValueDeserializer::from(v.clone())).map_err(|e| {
+        loc.error(
+            Some(e.span().unwrap_or(v.span())),
+            Some(key),
+            e.message().to_string(),
+        )
+    })
+}
+
+/// The leaves of a table as dotted keys: `[grid] meta.kl_weight = [..]` and
+/// `[grid.meta] kl_weight = [..]` both give `meta.kl_weight`.
+fn entries(
+    loc: &Locator,
+    v: Option<&Spanned<DeValue>>,
+    section: &str,
+) -> Result<Vec<Entry>, SpecError> {
+    let mut out = Vec::new();
+    if let Some(v) = v {
+        flatten(loc, table(loc, section, v)?, "", &mut out)?;
+    }
+    Ok(out)
+}
+
+fn flatten(
+    loc: &Locator,
+    t: &DeTable,
+    prefix: &str,
+    out: &mut Vec<Entry>,
+) -> Result<(), SpecError> {
+    for (k, v) in t.iter() {
+        let key = if prefix.is_empty() {
+            k.get_ref().to_string()
+        } else {
+            format!("{prefix}.{}", k.get_ref())
+        };
+        match v.get_ref() {
+            DeValue::Table(inner) => flatten(loc, inner, &key, out)?,
+            _ => out.push(Entry {
+                value: deserialize(loc, &key, v)?,
+                span: v.span(),
+                key,
+            }),
+        }
+    }
+    Ok(())
+}

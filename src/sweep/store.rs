@@ -1,0 +1,357 @@
+//! The store: `results/NAME/`, where finished jobs live ("store" in the data flow).
+//!
+//! ```text
+//! results/NAME/sweep.toml        the sweep file as last planned
+//! results/NAME/plan.json         runs and jobs of that plan (what `tempo worker` executes)
+//! results/NAME/index.csv|.jsonl  one row per run: axis values, status, headline metrics
+//! results/NAME/jobs/ID/          finished jobs: job.json, config.toml, metrics.json, log.txt, artifacts
+//! results/NAME/tmp/work/         jobs being written (renamed into jobs/ when complete)
+//! results/NAME/tmp/locks/ID.lock held while a process runs job ID
+//! results/NAME/tmp/failed/ID/    the last failed attempt of job ID: error.txt, log.txt
+//! ```
+//!
+//! A job folder appears in `jobs/` only by an atomic rename of a complete folder, so "the folder
+//! exists" is the completion marker: a killed process leaves at most a stale folder in
+//! `tmp/work/`, never a half-written result. A job runs only under its lock file's exclusive
+//! lock, which the OS drops when the holder dies, so concurrent `tempo run`s and Slurm workers
+//! on one store each job exactly once. Nothing in `jobs/` is ever overwritten or deleted.
+
+use super::plan::{Job, Plan};
+use super::stage::Metrics;
+use anyhow::{Context, Result};
+use std::collections::BTreeMap;
+use std::fs::{self, File, TryLockError};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// A sweep's result folder.
+#[derive(Clone, Debug)]
+pub struct Store {
+    root: PathBuf,
+}
+
+/// Where a job stands, as read from the store (the same for local and Slurm runs).
+#[derive(Clone, Debug, PartialEq)]
+pub enum JobState {
+    /// Its folder is in `jobs/`.
+    Done,
+    /// Some process holds its lock right now.
+    Running,
+    /// Its last attempt failed, with this error.
+    Failed(String),
+    /// An upstream job failed (or was skipped), so it cannot run.
+    Skipped(String),
+    /// Not run yet.
+    Pending,
+}
+
+impl JobState {
+    /// Short name for tables.
+    pub fn label(&self) -> &'static str {
+        match self {
+            JobState::Done => "done",
+            JobState::Running => "running",
+            JobState::Failed(_) => "failed",
+            JobState::Skipped(_) => "skipped",
+            JobState::Pending => "pending",
+        }
+    }
+}
+
+/// The exclusive right to run one job; released on drop (or when the process dies).
+pub struct JobLock {
+    _file: File,
+}
+
+impl Store {
+    /// The store at `root`, creating its folders.
+    pub fn open(root: &Path) -> Result<Store> {
+        for sub in ["jobs", "tmp/work", "tmp/locks", "tmp/failed"] {
+            fs::create_dir_all(root.join(sub))
+                .with_context(|| format!("cannot create {}", root.join(sub).display()))?;
+        }
+        Ok(Store {
+            root: root.to_path_buf(),
+        })
+    }
+
+    /// The store of a sweep under a results folder: `results/NAME`.
+    pub fn path_for(results: &Path, name: &str) -> PathBuf {
+        results.join(name)
+    }
+
+    /// The store's folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The finished folder of a job (it exists only once the job is done).
+    pub fn job_dir(&self, id: &str) -> PathBuf {
+        self.root.join("jobs").join(id)
+    }
+
+    /// Whether the job has finished.
+    pub fn is_done(&self, id: &str) -> bool {
+        self.job_dir(id).is_dir()
+    }
+
+    /// The job's metrics, once it is done.
+    pub fn metrics(&self, id: &str) -> Option<Metrics> {
+        let text = fs::read_to_string(self.job_dir(id).join("metrics.json")).ok()?;
+        serde_json::from_str(&text).ok()
+    }
+
+    /// Takes the job's lock without waiting; `None` if another process holds it.
+    pub fn try_lock(&self, id: &str) -> Result<Option<JobLock>> {
+        let file = self.lock_file(id)?;
+        match file.try_lock() {
+            Ok(()) => Ok(Some(JobLock { _file: file })),
+            Err(TryLockError::WouldBlock) => Ok(None),
+            Err(TryLockError::Error(e)) => Err(e).context(format!("cannot lock job {id}")),
+        }
+    }
+
+    /// Takes the job's lock, waiting for its holder to finish.
+    pub fn lock(&self, id: &str) -> Result<JobLock> {
+        let file = self.lock_file(id)?;
+        file.lock()
+            .with_context(|| format!("cannot lock job {id}"))?;
+        Ok(JobLock { _file: file })
+    }
+
+    fn lock_file(&self, id: &str) -> Result<File> {
+        let path = self.root.join("tmp/locks").join(format!("{id}.lock"));
+        File::options()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))
+    }
+
+    /// A fresh folder to write job `id` into; stale folders of dead attempts are removed first
+    /// (the caller holds the job's lock, so no live process owns them).
+    pub fn work_dir(&self, id: &str, _lock: &JobLock) -> Result<PathBuf> {
+        let work = self.root.join("tmp/work");
+        for entry in fs::read_dir(&work)?.flatten() {
+            let name = entry.file_name();
+            if name.to_string_lossy().starts_with(&format!("{id}.")) {
+                fs::remove_dir_all(entry.path()).ok();
+            }
+        }
+        let dir = work.join(format!("{id}.{}", std::process::id()));
+        fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        Ok(dir)
+    }
+
+    /// Moves a complete work folder into `jobs/` and clears the job's failure record.
+    pub fn commit(&self, id: &str, work: &Path, _lock: &JobLock) -> Result<()> {
+        let dest = self.job_dir(id);
+        fs::rename(work, &dest)
+            .with_context(|| format!("cannot move {} to {}", work.display(), dest.display()))?;
+        fs::remove_dir_all(self.failed_dir(id)).ok();
+        Ok(())
+    }
+
+    /// Keeps a failed attempt's folder (log, partial artifacts) with its error.
+    pub fn record_failure(
+        &self,
+        id: &str,
+        work: &Path,
+        error: &str,
+        _lock: &JobLock,
+    ) -> Result<()> {
+        fs::write(work.join("error.txt"), error)?;
+        let dest = self.failed_dir(id);
+        fs::remove_dir_all(&dest).ok();
+        fs::rename(work, &dest)
+            .with_context(|| format!("cannot move {} to {}", work.display(), dest.display()))?;
+        Ok(())
+    }
+
+    fn failed_dir(&self, id: &str) -> PathBuf {
+        self.root.join("tmp/failed").join(id)
+    }
+
+    /// The error of the job's last failed attempt, if it has not succeeded since.
+    pub fn failure(&self, id: &str) -> Option<String> {
+        fs::read_to_string(self.failed_dir(id).join("error.txt")).ok()
+    }
+
+    /// Every job's state, in plan order.
+    pub fn states(&self, plan: &Plan) -> Result<Vec<JobState>> {
+        let pos = plan.positions();
+        let mut states: Vec<JobState> = Vec::with_capacity(plan.jobs.len());
+        for job in &plan.jobs {
+            let state = if self.is_done(&job.id) {
+                JobState::Done
+            } else if self.try_lock(&job.id)?.is_none() {
+                JobState::Running
+            } else if let Some(blocker) = job.upstream.values().find(|u| {
+                matches!(
+                    states[pos[u.as_str()]],
+                    JobState::Failed(_) | JobState::Skipped(_)
+                )
+            }) {
+                JobState::Skipped(format!("upstream {blocker} did not finish"))
+            } else if let Some(e) = self.failure(&job.id) {
+                JobState::Failed(e)
+            } else {
+                JobState::Pending
+            };
+            states.push(state);
+        }
+        Ok(states)
+    }
+
+    /// Saves the sweep file and the plan, so `status` and `worker` can read them back.
+    pub fn save_plan(&self, plan: &Plan, sweep_source: &str) -> Result<()> {
+        let _guard = self.store_lock()?;
+        write_atomic(&self.root.join("sweep.toml"), sweep_source.as_bytes())?;
+        write_atomic(
+            &self.root.join("plan.json"),
+            serde_json::to_string(plan)?.as_bytes(),
+        )
+    }
+
+    /// The plan saved by the last `plan`/`run`/`submit` on this store.
+    pub fn load_plan(&self) -> Result<Plan> {
+        let path = self.root.join("plan.json");
+        let text = fs::read_to_string(&path).with_context(|| {
+            format!(
+                "cannot read {} (has this sweep been run or submitted?)",
+                path.display()
+            )
+        })?;
+        serde_json::from_str(&text).with_context(|| format!("{} is not a plan", path.display()))
+    }
+
+    /// The sweep file saved with the plan.
+    pub fn sweep_source(&self) -> Result<String> {
+        let path = self.root.join("sweep.toml");
+        fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))
+    }
+
+    /// Rewrites `index.csv` and `index.jsonl`: one row per run with its labels, status, job ids
+    /// and every scalar metric of its jobs (as `STAGE.KEY`).
+    pub fn write_index(&self, plan: &Plan) -> Result<()> {
+        let states = self.states(plan)?;
+        let pos = plan.positions();
+        let mut rows: Vec<BTreeMap<String, serde_json::Value>> = Vec::new();
+        let mut columns: Vec<String> = vec!["run".into(), "status".into()];
+        let add_column = |columns: &mut Vec<String>, c: &str| {
+            if !columns.iter().any(|x| x == c) {
+                columns.push(c.to_string());
+            }
+        };
+        for run in &plan.runs {
+            let mut row = BTreeMap::new();
+            row.insert("run".to_string(), run.index.into());
+            for (k, v) in &run.labels {
+                add_column(&mut columns, k);
+                row.insert(k.clone(), serde_json::to_value(v)?);
+            }
+            let run_states: Vec<&JobState> = run
+                .jobs
+                .values()
+                .map(|id| &states[pos[id.as_str()]])
+                .collect();
+            let status = ["failed", "skipped", "running", "pending"]
+                .into_iter()
+                .find(|s| run_states.iter().any(|st| st.label() == *s))
+                .unwrap_or("done");
+            row.insert("status".into(), status.into());
+            for (stage, id) in &run.jobs {
+                let c = format!("{stage}.job");
+                add_column(&mut columns, &c);
+                row.insert(c, id.clone().into());
+                for (k, v) in self.metrics(id).unwrap_or_default() {
+                    if v.is_number() || v.is_string() || v.is_boolean() {
+                        let c = format!("{stage}.{k}");
+                        add_column(&mut columns, &c);
+                        row.insert(c, v);
+                    }
+                }
+            }
+            rows.push(row);
+        }
+        let mut csv = columns
+            .iter()
+            .map(|c| csv_field(c))
+            .collect::<Vec<_>>()
+            .join(",");
+        csv.push('\n');
+        let mut jsonl = String::new();
+        for row in &rows {
+            let cells: Vec<String> = columns
+                .iter()
+                .map(|c| match row.get(c) {
+                    Some(serde_json::Value::String(s)) => csv_field(s),
+                    Some(v) => v.to_string(),
+                    None => String::new(),
+                })
+                .collect();
+            csv.push_str(&cells.join(","));
+            csv.push('\n');
+            let ordered: serde_json::Map<String, serde_json::Value> = columns
+                .iter()
+                .filter_map(|c| row.get(c).map(|v| (c.clone(), v.clone())))
+                .collect();
+            jsonl.push_str(&serde_json::to_string(&ordered)?);
+            jsonl.push('\n');
+        }
+        let _guard = self.store_lock()?;
+        write_atomic(&self.root.join("index.csv"), csv.as_bytes())?;
+        write_atomic(&self.root.join("index.jsonl"), jsonl.as_bytes())
+    }
+
+    /// Serialises writers of the store's shared files (plan, index).
+    fn store_lock(&self) -> Result<JobLock> {
+        let path = self.root.join(".lock");
+        let file = File::options()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        file.lock()
+            .with_context(|| format!("cannot lock {}", path.display()))?;
+        Ok(JobLock { _file: file })
+    }
+
+    /// Writes the descriptive files of a job into its work folder.
+    pub fn describe_job(&self, job: &Job, work: &Path, extra: serde_json::Value) -> Result<()> {
+        let mut desc = serde_json::json!({
+            "id": job.id,
+            "stage": job.stage,
+            "hash": job.hash,
+            "format": super::plan::FORMAT_VERSION,
+            "upstream": job.upstream,
+            "section": job.section,
+            "tempo_version": env!("CARGO_PKG_VERSION"),
+        });
+        if let (Some(d), serde_json::Value::Object(e)) = (desc.as_object_mut(), extra) {
+            d.extend(e);
+        }
+        fs::write(work.join("job.json"), serde_json::to_string_pretty(&desc)?)?;
+        fs::write(work.join("config.toml"), job.config.to_toml())?;
+        Ok(())
+    }
+}
+
+/// Writes a file by renaming a complete temporary file over it, so readers never see half.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+    let mut f = File::create(&tmp).with_context(|| format!("cannot write {}", tmp.display()))?;
+    f.write_all(bytes)?;
+    drop(f);
+    fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
