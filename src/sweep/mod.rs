@@ -9,6 +9,7 @@
 pub mod cli;
 pub mod exec;
 pub mod local;
+pub mod pipeline;
 pub mod plan;
 pub mod selftest;
 pub mod slurm;

@@ -233,7 +233,7 @@ impl Store {
     }
 
     /// Rewrites `index.csv` and `index.jsonl`: one row per run with its labels, status, job ids
-    /// and every scalar metric of its jobs (as `STAGE.KEY`).
+    /// and every scalar metric of its jobs (as `STAGE.KEY`, nested keys dotted).
     pub fn write_index(&self, plan: &Plan) -> Result<()> {
         let states = self.states(plan)?;
         let pos = plan.positions();
@@ -265,12 +265,12 @@ impl Store {
                 let c = format!("{stage}.job");
                 add_column(&mut columns, &c);
                 row.insert(c, id.clone().into());
-                for (k, v) in self.metrics(id).unwrap_or_default() {
-                    if v.is_number() || v.is_string() || v.is_boolean() {
-                        let c = format!("{stage}.{k}");
-                        add_column(&mut columns, &c);
-                        row.insert(c, v);
-                    }
+                let mut scalars = Vec::new();
+                let metrics = serde_json::Value::Object(self.metrics(id).unwrap_or_default());
+                flatten_scalars(&metrics, stage, &mut scalars);
+                for (c, v) in scalars {
+                    add_column(&mut columns, &c);
+                    row.insert(c, v);
                 }
             }
             rows.push(row);
@@ -346,6 +346,24 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     f.write_all(bytes)?;
     drop(f);
     fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Numbers, strings and booleans of a metrics tree as `PREFIX.KEY.SUBKEY` (lists are skipped:
+/// curves belong in artifacts, not in the index).
+fn flatten_scalars(
+    v: &serde_json::Value,
+    prefix: &str,
+    out: &mut Vec<(String, serde_json::Value)>,
+) {
+    match v {
+        serde_json::Value::Object(m) => {
+            for (k, x) in m {
+                flatten_scalars(x, &format!("{prefix}.{k}"), out);
+            }
+        }
+        serde_json::Value::Array(_) | serde_json::Value::Null => {}
+        scalar => out.push((prefix.to_string(), scalar.clone())),
+    }
 }
 
 fn csv_field(s: &str) -> String {

@@ -1,0 +1,187 @@
+//! Sweep files: expansion counts, filters, and errors that name the file, line and key.
+
+use std::path::Path;
+use tempo::sweep::plan::{Only, expand, plan};
+use tempo::sweep::{Registry, SpecError, SweepSpec};
+
+fn parse(text: &str) -> Result<SweepSpec, SpecError> {
+    SweepSpec::parse(Path::new("sweeps/test.toml"), text.to_string())
+}
+
+const FULL: &str = r#"
+name = "counts"
+preset = "ci"
+seeds = [0, 1]
+
+[set]
+data.star_episodes_per_task = 10
+
+[grid]
+env.grid = [6, 7]
+env.max_steps = [50, 60, 70]
+
+[zip]
+data.epsilon = [0.0, 0.1]
+data.trace_episodes = [1, 2]
+
+[ablations.a]
+data.episodes_per_task = 10
+[ablations.b]
+data.episodes_per_task = 20
+[ablations.c]
+data.episodes_per_task = 30
+
+[[exclude]]
+"env.grid" = 6
+ablation = "a"
+"#;
+
+#[test]
+fn expansion_is_grid_times_zip_times_ablations_times_seeds_minus_excludes() {
+    let spec = parse(FULL).unwrap();
+    // Without the exclude: 2 × 3 (grid) × 2 (zip) × 3 (ablations) × 2 (seeds).
+    assert_eq!(expand(&spec).unwrap().len(), 72);
+    let registry = Registry::standard();
+    let p = plan(&spec, &registry, &[]).unwrap();
+    // The exclude drops env.grid = 6 with ablation a: 3 × 2 × 1 × 2 runs.
+    assert_eq!(p.runs.len(), 72 - 12);
+    let only: Vec<Only> = vec!["seed=1".parse().unwrap()];
+    assert_eq!(plan(&spec, &registry, &only).unwrap().runs.len(), 30);
+    let only: Vec<Only> = vec![
+        "env.max_steps=60".parse().unwrap(),
+        "data.epsilon=0.1".parse().unwrap(),
+    ];
+    assert_eq!(plan(&spec, &registry, &only).unwrap().runs.len(), 10);
+
+    // Values land in the configs; the fixed override applies to every run.
+    let first = &p.runs[0];
+    assert_eq!(first.config.env.grid, 6);
+    assert_eq!(first.config.env.max_steps, 50);
+    assert_eq!(first.config.data.epsilon, 0.0);
+    assert_eq!(first.config.data.trace_episodes, 1);
+    assert_eq!(
+        first.config.data.episodes_per_task, 20,
+        "ablation a is excluded for grid 6"
+    );
+    assert!(
+        p.runs
+            .iter()
+            .all(|r| r.config.data.star_episodes_per_task == 10)
+    );
+    // Zip axes move together: epsilon 0.1 always comes with 2 trace episodes.
+    assert!(
+        p.runs
+            .iter()
+            .all(|r| (r.config.data.epsilon == 0.1) == (r.config.data.trace_episodes == 2))
+    );
+    // Seeds go to every `seed` key, and label the run.
+    let seeds: Vec<u64> = p.runs.iter().map(|r| r.config.data.seed).collect();
+    assert_eq!(seeds.iter().filter(|&&s| s == 1).count(), 30);
+    assert_eq!(first.labels.last().unwrap().0, "seed");
+    // Every run is distinct, so every data job is distinct.
+    assert_eq!(p.jobs.len(), 60);
+}
+
+#[test]
+fn empty_sweep_is_one_run_of_the_preset() {
+    let spec = parse("preset = \"ci\"\nstages = [\"data\"]\n").unwrap();
+    assert_eq!(spec.name, "test", "the name defaults to the file stem");
+    let p = plan(&spec, &Registry::standard(), &[]).unwrap();
+    assert_eq!(p.runs.len(), 1);
+    assert_eq!(
+        p.runs[0].config,
+        tempo::config::Config::preset(tempo::config::Preset::Ci)
+    );
+}
+
+fn err(text: &str) -> SpecError {
+    parse(text).expect_err("should not parse")
+}
+
+#[test]
+fn unknown_key_names_line_and_key() {
+    // `meta` does not exist yet: a key of a future section is an unknown key like any other.
+    let e = err("name = \"x\"\n\n[grid]\nmeta.kl_weight = [0, 0.05, 0.1]\n");
+    assert_eq!(e.line, Some(4));
+    assert_eq!(e.key.as_deref(), Some("meta.kl_weight"));
+    let text = e.to_string();
+    assert!(
+        text.starts_with("sweeps/test.toml:4: key `meta.kl_weight`"),
+        "{text}"
+    );
+    assert!(text.contains("unknown config key"), "{text}");
+
+    let e = err("[set]\nenv.gird = 6\n");
+    assert_eq!((e.line, e.key.as_deref()), (Some(2), Some("env.gird")));
+    assert!(
+        e.to_string().contains("env.grid"),
+        "suggests the section's keys: {e}"
+    );
+}
+
+#[test]
+fn type_errors_name_line_and_key() {
+    let e = err("[grid]\nenv.grid = [6, \"seven\"]\n");
+    assert_eq!((e.line, e.key.as_deref()), (Some(2), Some("env.grid")));
+    assert!(e.to_string().contains("expects an integer"), "{e}");
+
+    let e = err("[ablations.x]\n\ndata.epsilon = true\n");
+    assert_eq!((e.line, e.key.as_deref()), (Some(3), Some("data.epsilon")));
+
+    let e = err("[grid]\nenv.grid = 6\n");
+    assert_eq!((e.line, e.key.as_deref()), (Some(2), Some("env.grid")));
+    assert!(e.to_string().contains("list"), "{e}");
+
+    let e = err("seeds = [0, -1]\n");
+    assert_eq!((e.line, e.key.as_deref()), (Some(1), Some("seeds")));
+}
+
+#[test]
+fn malformed_files_and_structure_errors_name_the_line() {
+    let e = err("name = \"x\"\n[grid]\nenv.grid = [6, 7\n");
+    assert!(e.line.is_some_and(|l| l >= 3), "{e}");
+    assert!(e.to_string().starts_with("sweeps/test.toml:"), "{e}");
+
+    let e = err("name = \"x\"\ngird = [1]\n");
+    assert_eq!((e.line, e.key.as_deref()), (Some(2), Some("gird")));
+
+    let e = err("[zip]\nenv.grid = [6, 7]\nenv.walls = [1, 2, 3]\n");
+    assert_eq!((e.line, e.key.as_deref()), (Some(3), Some("env.walls")));
+
+    let e = err("[set]\nenv.grid = 6\n[grid]\nenv.grid = [6, 7]\n");
+    assert_eq!((e.line, e.key.as_deref()), (Some(4), Some("env.grid")));
+    assert!(e.to_string().contains("[set] and [grid]"), "{e}");
+
+    let e = err("preset = \"laptop\"\n");
+    assert_eq!((e.line, e.key.as_deref()), (Some(1), Some("preset")));
+}
+
+#[test]
+fn range_errors_of_a_combination_name_the_run_and_the_line() {
+    // Each value is fine alone; 2×2 cells cannot hold 8 colours and 4 walls.
+    let spec = parse("preset = \"ci\"\n[grid]\nenv.grid = [7, 2]\n").unwrap();
+    let e = plan(&spec, &Registry::standard(), &[]).unwrap_err();
+    assert_eq!(e.key.as_deref(), Some("env.walls"));
+    assert!(e.to_string().contains("env.grid=2"), "names the run: {e}");
+
+    let spec = parse("preset = \"ci\"\n[grid]\nenv.grid = [7]\n[set]\nenv.walls = 60\n").unwrap();
+    let e = plan(&spec, &Registry::standard(), &[]).unwrap_err();
+    assert_eq!((e.line, e.key.as_deref()), (Some(5), Some("env.walls")));
+}
+
+#[test]
+fn unknown_stage_names_the_line() {
+    let spec = parse("preset = \"ci\"\nstages = [\n  \"data\",\n  \"bsae\",\n]\n").unwrap();
+    let e = plan(&spec, &Registry::standard(), &[]).unwrap_err();
+    assert_eq!((e.line, e.key.as_deref()), (Some(4), Some("stages")));
+    assert!(e.to_string().contains("bsae"), "{e}");
+}
+
+#[test]
+fn shipped_sweeps_parse_and_plan() {
+    for file in ["sweeps/quick.toml", "sweeps/ci.toml"] {
+        let spec = SweepSpec::load(Path::new(file)).unwrap();
+        let p = plan(&spec, &Registry::for_spec(&spec), &[]).unwrap();
+        assert!(!p.jobs.is_empty(), "{file}");
+    }
+}
