@@ -1,0 +1,205 @@
+//! The real `tempo` binary on a store: resume after SIGKILL, two concurrent `tempo run`s,
+//! `plan` and `status`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+fn tempo() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_tempo"));
+    c.env("TEMPO_NO_PROGRESS", "1").env_remove("RUST_BACKTRACE");
+    c
+}
+
+/// A selftest sweep of one alpha and `seeds` beta jobs that each sleep `sleep_ms`.
+fn write_sweep(dir: &Path, seeds: usize, sleep_ms: u64) -> PathBuf {
+    let seeds: Vec<String> = (0..seeds).map(|s| s.to_string()).collect();
+    let path = dir.join("s.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "name = \"s\"\npreset = \"ci\"\nseeds = [{}]\n[selftest]\nsleep_ms = {sleep_ms}\nlog = {:?}\n",
+            seeds.join(", "),
+            dir.join("exec.log")
+        ),
+    )
+    .unwrap();
+    path
+}
+
+fn run(dir: &Path, args: &[&str]) -> Output {
+    let out = tempo().current_dir(dir).args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "tempo {args:?} failed:\n{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn counts(dir: &Path, what: &str) -> HashMap<String, usize> {
+    let mut n = HashMap::new();
+    let text = std::fs::read_to_string(dir.join("exec.log")).unwrap_or_default();
+    for line in text.lines() {
+        if let Some(id) = line.strip_prefix(what) {
+            *n.entry(id.trim().to_string()).or_default() += 1;
+        }
+    }
+    n
+}
+
+fn done_jobs(store: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(store.join("jobs"))
+        .map(|d| {
+            d.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+#[test]
+fn plan_prints_runs_and_jobs_without_running_anything() {
+    let dir = tempfile::tempdir().unwrap();
+    write_sweep(dir.path(), 3, 0);
+    let a = run(dir.path(), &["plan", "s.toml"]);
+    let b = run(dir.path(), &["plan", "s.toml"]);
+    let text = String::from_utf8_lossy(&a.stdout);
+    assert_eq!(
+        a.stdout, b.stdout,
+        "plans (and their ids) are the same in every process"
+    );
+    assert!(text.contains("3 runs"), "{text}");
+    assert!(text.contains("4 jobs, 0 done, 4 to run"), "{text}");
+    assert!(!dir.path().join("results").exists(), "plan writes nothing");
+    let only = run(dir.path(), &["plan", "s.toml", "--only", "seed=2"]);
+    assert!(String::from_utf8_lossy(&only.stdout).contains("2 jobs, 0 done"));
+}
+
+#[test]
+fn resume_after_sigkill_reruns_only_unfinished_jobs_and_loses_none() {
+    let dir = tempfile::tempdir().unwrap();
+    write_sweep(dir.path(), 6, 300);
+    let store = dir.path().join("results/s");
+    let mut child = tempo()
+        .current_dir(dir.path())
+        .args(["run", "s.toml", "--jobs", "1"])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill it once some jobs are finished and one is half way.
+    let t0 = Instant::now();
+    while done_jobs(&store).len() < 3 {
+        assert!(t0.elapsed() < Duration::from_secs(30), "no progress");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(150));
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let before = done_jobs(&store);
+    assert!((3..7).contains(&before.len()), "{before:?}");
+    let descriptions: Vec<String> = before
+        .iter()
+        .map(|id| std::fs::read_to_string(store.join("jobs").join(id).join("job.json")).unwrap())
+        .collect();
+
+    let out = run(dir.path(), &["run", "s.toml", "--jobs", "1"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains(&format!(
+            "ran {}, already done {}",
+            7 - before.len(),
+            before.len()
+        )),
+        "{text}"
+    );
+    let after = done_jobs(&store);
+    assert_eq!(after.len(), 7);
+    let starts = counts(dir.path(), "start ");
+    for (id, desc) in before.iter().zip(&descriptions) {
+        assert_eq!(
+            starts[id], 1,
+            "{id} was finished before the kill and must not run again"
+        );
+        let now = std::fs::read_to_string(store.join("jobs").join(id).join("job.json")).unwrap();
+        assert_eq!(&now, desc, "{id} was rewritten");
+    }
+    assert!(counts(dir.path(), "end ").values().all(|&n| n <= 2));
+    let work: Vec<_> = std::fs::read_dir(store.join("tmp/work")).unwrap().collect();
+    assert!(work.is_empty(), "a finished sweep leaves no work folders");
+}
+
+#[test]
+fn two_concurrent_runs_do_every_job_exactly_once() {
+    let dir = tempfile::tempdir().unwrap();
+    write_sweep(dir.path(), 7, 150);
+    let spawn = || {
+        tempo()
+            .current_dir(dir.path())
+            .args(["run", "s.toml", "--jobs", "1", "--cores", "1"])
+            .output()
+    };
+    let (a, b) = std::thread::scope(|s| {
+        let a = s.spawn(spawn);
+        let b = s.spawn(spawn);
+        (a.join().unwrap().unwrap(), b.join().unwrap().unwrap())
+    });
+    assert!(a.status.success() && b.status.success());
+    let store = dir.path().join("results/s");
+    assert_eq!(done_jobs(&store).len(), 8);
+    let starts = counts(dir.path(), "start ");
+    let ends = counts(dir.path(), "end ");
+    assert_eq!(starts.len(), 8);
+    assert!(starts.values().all(|&n| n == 1), "{starts:?}");
+    assert!(ends.values().all(|&n| n == 1), "{ends:?}");
+    // Both did some of the work (the beta jobs are independent once alpha is done).
+    let ran = |o: &Output| {
+        let t = String::from_utf8_lossy(&o.stdout).into_owned();
+        let n: usize = t
+            .split("ran ")
+            .nth(1)
+            .unwrap()
+            .split(',')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap();
+        n
+    };
+    assert_eq!(ran(&a) + ran(&b), 8);
+
+    let status = run(dir.path(), &["status", "results/s"]);
+    let text = String::from_utf8_lossy(&status.stdout);
+    assert!(
+        text.contains("total             8        0        0        0        0"),
+        "{text}"
+    );
+}
+
+#[test]
+fn failing_sweep_exits_nonzero_and_status_shows_the_error() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("s.toml"),
+        "name = \"s\"\npreset = \"ci\"\nseeds = [0, 1]\n[selftest]\npanic_when = { stage = \"beta\", \"data.seed\" = 1 }\n",
+    )
+    .unwrap();
+    let out = tempo()
+        .current_dir(dir.path())
+        .args(["run", "s.toml"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("1 jobs failed"));
+    let status = run(dir.path(), &["status", "results/s"]);
+    let text = String::from_utf8_lossy(&status.stdout);
+    assert!(text.contains("told to panic"), "{text}");
+    assert!(
+        text.contains("beta              1        0        1        0        0"),
+        "{text}"
+    );
+}

@@ -1,0 +1,186 @@
+//! Planning and the local scheduler on synthetic stages: job hashes, sharing, failure isolation,
+//! retries, resume.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+use tempo::sweep::local::{LocalOptions, Report, run_local};
+use tempo::sweep::plan::plan;
+use tempo::sweep::{JobState, Plan, Registry, Store, SweepSpec};
+
+fn spec(text: &str) -> SweepSpec {
+    SweepSpec::parse(Path::new("test.toml"), text.to_string()).unwrap()
+}
+
+fn planned(text: &str) -> (SweepSpec, Registry, Plan) {
+    let s = spec(text);
+    let r = Registry::for_spec(&s);
+    let p = plan(&s, &r, &[]).unwrap();
+    (s, r, p)
+}
+
+/// The job id of `stage` in the single run of a sweep with these overrides.
+fn id_of(stage: &str, set: &str) -> String {
+    let (_, _, p) = planned(&format!("preset = \"ci\"\n[selftest]\n[set]\n{set}\n"));
+    assert_eq!(p.runs.len(), 1);
+    p.runs[0].jobs[stage].clone()
+}
+
+#[test]
+fn job_hash_is_stable_and_covers_exactly_its_section_and_upstream() {
+    let base = "env.grid = 7\ndata.seed = 3";
+    let (alpha, beta) = (id_of("alpha", base), id_of("beta", base));
+    // Stable: the same description gives the same ids, whatever order keys are written in.
+    assert_eq!(alpha, id_of("alpha", "data.seed = 3\nenv.grid = 7"));
+    assert_eq!(beta, id_of("beta", "data.seed = 3\nenv.grid = 7"));
+    assert!(alpha.starts_with("alpha-") && alpha.len() == "alpha-".len() + 16);
+    // A change of beta's own section (data) changes beta only: alpha does not read data.
+    assert_eq!(alpha, id_of("alpha", "env.grid = 7\ndata.seed = 4"));
+    assert_ne!(beta, id_of("beta", "env.grid = 7\ndata.seed = 4"));
+    assert_ne!(
+        beta,
+        id_of("beta", "env.grid = 7\ndata.seed = 3\ndata.epsilon = 0.2")
+    );
+    // A change upstream (env, read by alpha) changes alpha and, through its id, beta.
+    assert_ne!(alpha, id_of("alpha", "env.grid = 6\ndata.seed = 3"));
+    assert_ne!(beta, id_of("beta", "env.grid = 6\ndata.seed = 3"));
+    assert_ne!(
+        alpha,
+        id_of("alpha", "env.max_steps = 99\ndata.seed = 3\nenv.grid = 7")
+    );
+}
+
+fn opts(jobs: usize, retries: usize) -> LocalOptions {
+    LocalOptions {
+        jobs,
+        cores: 2,
+        retries,
+        report: Report::Quiet,
+    }
+}
+
+fn starts(log: &Path) -> HashMap<String, usize> {
+    let mut n = HashMap::new();
+    for line in std::fs::read_to_string(log).unwrap_or_default().lines() {
+        if let Some(id) = line.strip_prefix("start ") {
+            *n.entry(id.to_string()).or_default() += 1;
+        }
+    }
+    n
+}
+
+#[test]
+fn shared_upstream_job_is_planned_and_run_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("exec.log");
+    let (_, registry, p) = planned(&format!(
+        "preset = \"ci\"\nseed_keys = [\"data.seed\"]\nseeds = [0, 1, 2, 3]\n\
+         [selftest]\nlog = {:?}\n",
+        log
+    ));
+    assert_eq!(p.runs.len(), 4);
+    let alphas: Vec<_> = p.jobs.iter().filter(|j| j.stage == "alpha").collect();
+    assert_eq!(alphas.len(), 1, "the four runs share one alpha job");
+    assert_eq!(alphas[0].runs, vec![0, 1, 2, 3]);
+    assert_eq!(p.jobs.iter().filter(|j| j.stage == "beta").count(), 4);
+
+    let store = Store::open(&dir.path().join("store")).unwrap();
+    let s = run_local(&p, &store, &registry, &opts(2, 0), &AtomicBool::new(false)).unwrap();
+    assert_eq!(s.ran.len(), 5);
+    let n = starts(&log);
+    assert_eq!(n[&alphas[0].id], 1);
+    assert!(n.values().all(|&c| c == 1), "{n:?}");
+    // Beta read its upstream's artifact.
+    for j in p.jobs.iter().filter(|j| j.stage == "beta") {
+        let out = std::fs::read_to_string(store.job_dir(&j.id).join("out.txt")).unwrap();
+        assert!(out.contains(&alphas[0].id), "{out}");
+    }
+    // Resume: a second run finds everything done and runs nothing.
+    let s = run_local(&p, &store, &registry, &opts(2, 0), &AtomicBool::new(false)).unwrap();
+    assert!(s.ran.is_empty());
+    assert_eq!(s.already_done, 5);
+    assert_eq!(starts(&log).values().sum::<usize>(), 5);
+}
+
+#[test]
+fn panicking_job_is_recorded_its_dependents_skipped_and_the_rest_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, registry, p) = planned(
+        "preset = \"ci\"\nseeds = [0, 1]\n[grid]\nenv.grid = [6, 7]\n\
+         [selftest]\npanic_when = { stage = \"alpha\", \"env.grid\" = 6 }\n\
+         fail_when = { stage = \"beta\", \"env.grid\" = 7, \"data.seed\" = 1 }\n",
+    );
+    // alpha(6) panics → its 2 betas are skipped; alpha(7) runs, beta(7, seed 1) fails.
+    assert_eq!(p.jobs.len(), 6);
+    let store = Store::open(&dir.path().join("store")).unwrap();
+    let s = run_local(&p, &store, &registry, &opts(2, 0), &AtomicBool::new(false)).unwrap();
+    assert_eq!(s.ran.len(), 2, "alpha(7) and beta(7, seed 0)");
+    assert_eq!(s.failed.len(), 2);
+    assert_eq!(s.skipped.len(), 2);
+    assert!(
+        s.failed
+            .iter()
+            .any(|(id, e)| id.starts_with("alpha-") && e.contains("panicked"))
+    );
+    assert!(
+        s.failed
+            .iter()
+            .any(|(id, e)| id.starts_with("beta-") && e.contains("told to fail"))
+    );
+
+    let states = store.states(&p).unwrap();
+    let count = |l: &str| states.iter().filter(|s| s.label() == l).count();
+    assert_eq!(
+        (count("done"), count("failed"), count("skipped")),
+        (2, 2, 2)
+    );
+    for (job, state) in p.jobs.iter().zip(&states) {
+        if let JobState::Skipped(why) = state {
+            let up = &job.upstream["alpha"];
+            assert!(why.contains(up.as_str()), "{why}");
+            assert!(!store.is_done(&job.id));
+        }
+    }
+    // The index has one row per run with its status.
+    store.write_index(&p).unwrap();
+    let csv = std::fs::read_to_string(store.root().join("index.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 5);
+    assert!(
+        rows[0].starts_with("run,status,env.grid,seed,alpha.job,beta.job"),
+        "{}",
+        rows[0]
+    );
+    assert_eq!(rows.iter().filter(|r| r.contains(",failed,")).count(), 3);
+    assert_eq!(rows.iter().filter(|r| r.contains(",done,")).count(), 1);
+    let jsonl = std::fs::read_to_string(store.root().join("index.jsonl")).unwrap();
+    assert_eq!(jsonl.lines().count(), 4);
+}
+
+#[test]
+fn retries_rerun_a_failing_job_and_keep_its_last_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("exec.log");
+    let (_, registry, p) = planned(&format!(
+        "preset = \"ci\"\n[selftest]\nlog = {log:?}\nfail_when = {{ stage = \"beta\" }}\n"
+    ));
+    let store = Store::open(&dir.path().join("store")).unwrap();
+    let s = run_local(&p, &store, &registry, &opts(1, 2), &AtomicBool::new(false)).unwrap();
+    let beta = &p.runs[0].jobs["beta"];
+    assert_eq!(starts(&log)[beta], 3, "one attempt and two retries");
+    assert_eq!(s.failed.len(), 1);
+    assert!(s.failed[0].1.contains("attempt 3"), "{}", s.failed[0].1);
+    assert!(store.failure(beta).unwrap().contains("told to fail"));
+    assert!(store.is_done(&p.runs[0].jobs["alpha"]));
+}
+
+#[test]
+fn a_stop_request_starts_nothing_and_loses_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, registry, p) = planned("preset = \"ci\"\nseeds = [0, 1]\n[selftest]\n");
+    let store = Store::open(&dir.path().join("store")).unwrap();
+    let s = run_local(&p, &store, &registry, &opts(1, 0), &AtomicBool::new(true)).unwrap();
+    assert_eq!((s.ran.len(), s.stopped), (0, 3));
+    let s = run_local(&p, &store, &registry, &opts(1, 0), &AtomicBool::new(false)).unwrap();
+    assert_eq!(s.ran.len(), 3);
+}
