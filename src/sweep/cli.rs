@@ -1,7 +1,7 @@
 //! The sweep subcommands (`plan`, `run`, `status`, `submit`, `worker`): argument structs and the
 //! glue from them to the library, so `main.rs` stays a thin dispatcher.
 
-use super::exec::{Executor, Outcome};
+use super::exec::{Executor, Outcome, job_pool};
 use super::local::{LocalOptions, Report, run_local};
 use super::plan::{Only, Plan, describe, plan};
 use super::slurm::{SubmitOptions, submit, wait};
@@ -43,9 +43,10 @@ pub struct PlanArgs {
 pub struct RunArgs {
     #[command(flatten)]
     pub sweep: SweepArgs,
-    /// Jobs at once; each gets cores/jobs compute threads.
-    #[arg(long, short = 'j', default_value_t = 1)]
-    pub jobs: usize,
+    /// Jobs at once; each gets cores/jobs compute threads [default: one job per core, measured
+    /// faster than one job on every core for small jobs (benches/sweep.rs)].
+    #[arg(long, short = 'j')]
+    pub jobs: Option<usize>,
     /// Cores to use (default: all this machine has).
     #[arg(long)]
     pub cores: Option<usize>,
@@ -188,7 +189,7 @@ impl RunArgs {
             Report::Lines
         };
         let opts = LocalOptions {
-            jobs: self.jobs,
+            jobs: self.jobs.unwrap_or(cores),
             cores,
             retries: self.retries,
             report,
@@ -332,7 +333,7 @@ impl WorkerArgs {
             stop: &stop,
         };
         let lock = store.lock(&job.id)?;
-        let outcome = exec.run(job, &lock, self.threads.max(1), &ProgressBar::hidden())?;
+        let outcome = exec.run(job, &lock, &job_pool(self.threads)?, &ProgressBar::hidden())?;
         drop(lock);
         store.write_index(&plan)?;
         match outcome {

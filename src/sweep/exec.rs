@@ -29,6 +29,14 @@ pub enum Outcome {
     Skipped(String),
 }
 
+/// A rayon pool of `threads` compute threads for running jobs in.
+pub fn job_pool(threads: usize) -> Result<rayon::ThreadPool> {
+    Ok(rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .thread_name(|i| format!("job-{i}"))
+        .build()?)
+}
+
 /// Everything one execution needs besides the job itself.
 pub struct Executor<'a> {
     /// Where results go.
@@ -42,14 +50,17 @@ pub struct Executor<'a> {
 }
 
 impl Executor<'_> {
-    /// Runs `job` while holding its lock (taken by the caller), unless it is already done.
+    /// Runs `job` inside `pool` (its thread budget) while holding its lock (taken by the
+    /// caller), unless it is already done. Callers reuse one pool for many jobs: building a pool
+    /// costs more than the framework's whole per-job bookkeeping.
     pub fn run(
         &self,
         job: &Job,
         lock: &JobLock,
-        threads: usize,
+        pool: &rayon::ThreadPool,
         progress: &ProgressBar,
     ) -> Result<Outcome> {
+        let threads = pool.current_num_threads();
         if self.store.is_done(&job.id) {
             return Ok(Outcome::AlreadyDone);
         }
@@ -64,10 +75,6 @@ impl Executor<'_> {
             }
             upstream.insert(s.clone(), self.store.job_dir(id));
         }
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .thread_name(move |i| format!("job-{i}"))
-            .build()?;
         let mut last_error = String::new();
         for attempt in 0..=self.retries {
             let work = self.store.work_dir(&job.id, lock)?;

@@ -6,7 +6,7 @@
 //! another process holds the lock of (a second `tempo run`, a Slurm worker) is waited for, not
 //! run twice. Ctrl-C stops dispatching and lets running jobs finish; the next `tempo run` resumes.
 
-use super::exec::{Executor, Outcome};
+use super::exec::{Executor, Outcome, job_pool};
 use super::plan::Plan;
 use super::stage::Registry;
 use super::store::{JobLock, Store};
@@ -128,6 +128,7 @@ pub fn run_local(
         for _ in 0..k {
             let to_coordinator = to_coordinator.clone();
             let (exec, from_coordinator) = (&exec, &from_coordinator);
+            let pool = job_pool(threads)?;
             scope.spawn(move || {
                 loop {
                     let next = from_coordinator
@@ -135,7 +136,7 @@ pub fn run_local(
                         .unwrap_or_else(|e| e.into_inner())
                         .recv();
                     let Ok((i, lock, bar)) = next else { break };
-                    let outcome = exec.run(&plan.jobs[i], &lock, threads, &bar);
+                    let outcome = exec.run(&plan.jobs[i], &lock, &pool, &bar);
                     drop(lock);
                     if to_coordinator.send((i, outcome)).is_err() {
                         break;

@@ -49,9 +49,10 @@ pub fn submit(
     slurm: &SlurmSpec,
     opts: &SubmitOptions,
 ) -> Result<Vec<Array>> {
-    let dir = store.root().join("tmp/slurm");
-    std::fs::create_dir_all(dir.join("logs"))?;
+    // Absolute paths: array tasks may start in another directory, on another node.
     let root = std::path::absolute(store.root())?;
+    let dir = root.join("tmp/slurm");
+    std::fs::create_dir_all(dir.join("logs"))?;
     let mut arrays: Vec<Array> = Vec::new();
     for job in plan.jobs.iter().filter(|j| !store.is_done(&j.id)) {
         match arrays

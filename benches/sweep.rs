@@ -1,0 +1,129 @@
+//! Sweep framework overheads and parallel speed-up (`cargo bench --bench sweep`; prints numbers).
+//!
+//! 1. Planning: parse, expand and hash a sweep of 10,000 trivial jobs.
+//! 2. Scheduling: run those 10,000 jobs (which do nothing) through the local scheduler and the
+//!    store: locks, work folder, job files, atomic rename, per-job rayon pool.
+//! 3. Speed-up of `--jobs 2` over `--jobs 1` on small real stage jobs (the `data` stage).
+
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+use tempo::config::Config;
+use tempo::sweep::local::{LocalOptions, Report, run_local};
+use tempo::sweep::plan::plan;
+use tempo::sweep::{JobContext, Metrics, Registry, Stage, Store, SweepSpec};
+
+/// A stage that does nothing: what is left is the framework's own cost.
+struct Noop;
+
+impl Stage for Noop {
+    fn name(&self) -> &'static str {
+        "noop"
+    }
+    fn upstream(&self, _: &Config) -> Vec<&'static str> {
+        vec![]
+    }
+    fn section(&self, config: &Config) -> toml::Value {
+        config.get("data").expect("every config has data")
+    }
+    fn run(&self, _: &JobContext) -> anyhow::Result<Metrics> {
+        Ok(Metrics::new())
+    }
+}
+
+fn sweep(text: String) -> SweepSpec {
+    SweepSpec::parse(Path::new("bench.toml"), text).expect("a valid sweep")
+}
+
+fn seeds(n: usize) -> String {
+    (0..n).map(|s| s.to_string()).collect::<Vec<_>>().join(", ")
+}
+
+fn main() -> anyhow::Result<()> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let n = 10_000;
+    let registry = Registry::new(vec![Box::new(Noop)]);
+    let text = format!(
+        "preset = \"ci\"\nstages = [\"noop\"]\nseeds = [{}]\n",
+        seeds(n)
+    );
+
+    let t = Instant::now();
+    let spec = sweep(text);
+    let parse = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let p = plan(&spec, &registry, &[])?;
+    let planning = t.elapsed().as_secs_f64();
+    assert_eq!(p.jobs.len(), n);
+    println!(
+        "planning {n} trivial jobs: parse {:.1} ms, expand+hash {:.1} ms = {:.1} µs/job",
+        parse * 1e3,
+        planning * 1e3,
+        (parse + planning) / n as f64 * 1e6
+    );
+
+    for jobs in [1, 2] {
+        let dir = tempfile::tempdir()?;
+        let store = Store::open(&dir.path().join("store"))?;
+        let opts = LocalOptions {
+            jobs,
+            cores,
+            retries: 0,
+            report: Report::Quiet,
+        };
+        let t = Instant::now();
+        let s = run_local(&p, &store, &registry, &opts, &AtomicBool::new(false))?;
+        let run = t.elapsed().as_secs_f64();
+        assert_eq!(s.ran.len(), n);
+        let t = Instant::now();
+        store.write_index(&p)?;
+        let index = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let again = run_local(&p, &store, &registry, &opts, &AtomicBool::new(false))?;
+        let resume = t.elapsed().as_secs_f64();
+        assert_eq!(again.already_done, n);
+        println!(
+            "scheduling {n} trivial jobs, --jobs {jobs}: {:.2} s = {:.0} µs/job; index {:.0} ms; \
+             resume with all done {:.1} µs/job",
+            run,
+            run / n as f64 * 1e6,
+            index * 1e3,
+            resume / n as f64 * 1e6
+        );
+    }
+
+    // Small real jobs: `data` on the ci preset, 8 seeds.
+    let k = 8;
+    let spec = sweep(format!(
+        "preset = \"ci\"\nstages = [\"data\"]\nseeds = [{}]\n",
+        seeds(k)
+    ));
+    let standard = Registry::standard();
+    let p = plan(&spec, &standard, &[])?;
+    let mut times = Vec::new();
+    for jobs in [1, 2] {
+        let dir = tempfile::tempdir()?;
+        let store = Store::open(&dir.path().join("store"))?;
+        let opts = LocalOptions {
+            jobs,
+            cores,
+            retries: 0,
+            report: Report::Quiet,
+        };
+        let t = Instant::now();
+        let s = run_local(&p, &store, &standard, &opts, &AtomicBool::new(false))?;
+        let secs = t.elapsed().as_secs_f64();
+        assert_eq!(s.ran.len(), k, "{:?}", s.failed);
+        println!(
+            "{k} data jobs (ci preset), --jobs {jobs} × {} threads on {cores} cores: {secs:.2} s ({:.2} s/job)",
+            (cores / jobs).max(1),
+            secs / k as f64
+        );
+        times.push(secs);
+    }
+    println!(
+        "speed-up of --jobs 2 over --jobs 1: {:.2}×",
+        times[0] / times[1]
+    );
+    Ok(())
+}
