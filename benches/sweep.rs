@@ -100,8 +100,9 @@ fn main() -> anyhow::Result<()> {
     ));
     let standard = Registry::standard();
     let p = plan(&spec, &standard, &[])?;
-    let mut times = Vec::new();
-    for jobs in [1, 2] {
+    // Alternate and keep the best of three, so other load on the machine biases neither side.
+    let mut best = [f64::INFINITY; 2];
+    for jobs in [1, 2, 1, 2, 1, 2] {
         let dir = tempfile::tempdir()?;
         let store = Store::open(&dir.path().join("store"))?;
         let opts = LocalOptions {
@@ -119,11 +120,11 @@ fn main() -> anyhow::Result<()> {
             (cores / jobs).max(1),
             secs / k as f64
         );
-        times.push(secs);
+        best[jobs - 1] = best[jobs - 1].min(secs);
     }
     println!(
-        "speed-up of --jobs 2 over --jobs 1: {:.2}×",
-        times[0] / times[1]
+        "speed-up of --jobs 2 over --jobs 1 (best of 3 each): {:.2}×",
+        best[0] / best[1]
     );
     Ok(())
 }

@@ -120,7 +120,8 @@ impl PlanArgs {
     pub fn run(&self) -> Result<()> {
         let l = load(&self.sweep)?;
         // Read-only: the store is only looked at, never created.
-        let done = |id: &str| l.store_path.join("jobs").join(id).is_dir();
+        let store = Store::at(&l.store_path);
+        let done = |id: &str| store.is_done(id);
         println!(
             "sweep {} (preset {}): {} runs, store {}",
             l.spec.name,

@@ -70,9 +70,14 @@ impl Store {
             fs::create_dir_all(root.join(sub))
                 .with_context(|| format!("cannot create {}", root.join(sub).display()))?;
         }
-        Ok(Store {
+        Ok(Store::at(root))
+    }
+
+    /// The store at `root`, as it is: for looking without writing (`tempo plan`).
+    pub fn at(root: &Path) -> Store {
+        Store {
             root: root.to_path_buf(),
-        })
+        }
     }
 
     /// The store of a sweep under a results folder: `results/NAME`.
