@@ -203,3 +203,135 @@ fn failing_sweep_exits_nonzero_and_status_shows_the_error() {
         "{text}"
     );
 }
+
+#[test]
+fn ctrl_c_finishes_the_running_job_and_stops_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    write_sweep(dir.path(), 5, 400);
+    let store = dir.path().join("results/s");
+    let child = tempo()
+        .current_dir(dir.path())
+        .args(["run", "s.toml", "--jobs", "1"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while counts(dir.path(), "start ").len() < 2 {
+        assert!(t0.elapsed() < Duration::from_secs(30), "no progress");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // SIGINT while the second job runs.
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        !out.status.success(),
+        "a stopped sweep is not a finished one"
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("stopping after the running jobs"));
+    // The running job was finished and stored, nothing else started, no work folder is left.
+    assert_eq!(done_jobs(&store).len(), 2);
+    assert_eq!(counts(dir.path(), "start ").len(), 2);
+    assert!(
+        std::fs::read_dir(store.join("tmp/work"))
+            .unwrap()
+            .next()
+            .is_none()
+    );
+    let out = run(dir.path(), &["run", "s.toml"]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("ran 4, already done 2"));
+}
+
+#[test]
+fn slurm_scripts_run_by_hand_give_the_same_store() {
+    // What the array tasks do, without Slurm: each line of each level's job list is one
+    // `tempo worker` call; levels run in order.
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("s.toml"),
+        "name = \"s\"\npreset = \"ci\"\nseeds = [0, 1]\n[grid]\nenv.grid = [6, 7]\n\
+         [selftest]\npanic_when = { stage = \"alpha\", \"env.grid\" = 6 }\n\
+         [slurm]\ncpus = 2\nextra = [\"--account=rl\"]\n",
+    )
+    .unwrap();
+    let out = run(dir.path(), &["submit", "s.toml", "--dry-run"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("level 0 alpha: 2 tasks"), "{text}");
+    let slurm = dir.path().join("results/s/tmp/slurm");
+    let script = std::fs::read_to_string(slurm.join("L1-beta.sbatch")).unwrap();
+    assert!(
+        script.contains("#SBATCH --cpus-per-task=2\n#SBATCH --account=rl\n"),
+        "{script}"
+    );
+    // A later plan of the same store must not strand the queued tasks.
+    run(
+        dir.path(),
+        &["run", "s.toml", "--only", "env.grid=7", "--only", "seed=0"],
+    );
+    let mut codes = Vec::new();
+    for level in ["L0-alpha", "L1-beta"] {
+        let list = std::fs::read_to_string(slurm.join(format!("{level}.jobs"))).unwrap();
+        for job in list.lines() {
+            let out = tempo()
+                .current_dir(dir.path())
+                .args([
+                    "worker",
+                    "--store",
+                    "results/s",
+                    "--job",
+                    job,
+                    "--threads",
+                    "2",
+                ])
+                .output()
+                .unwrap();
+            codes.push((
+                job.to_string(),
+                out.status.success(),
+                String::from_utf8_lossy(&out.stdout).into_owned(),
+            ));
+        }
+    }
+    // alpha(6) fails (non-zero exit), its betas report skipped, the rest is done.
+    assert_eq!(
+        codes.iter().filter(|(_, ok, _)| !ok).count(),
+        1,
+        "{codes:?}"
+    );
+    assert_eq!(
+        codes
+            .iter()
+            .filter(|(_, _, o)| o.contains("skipped"))
+            .count(),
+        2,
+        "{codes:?}"
+    );
+    assert_eq!(
+        codes
+            .iter()
+            .filter(|(_, _, o)| o.contains("already done"))
+            .count(),
+        2,
+        "{codes:?}"
+    );
+    assert_eq!(done_jobs(&dir.path().join("results/s")).len(), 3);
+    let bad = tempo()
+        .current_dir(dir.path())
+        .args([
+            "worker",
+            "--store",
+            "results/s",
+            "--job",
+            "beta-0000000000000000",
+        ])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("beta-0000000000000000 was never planned")
+    );
+}

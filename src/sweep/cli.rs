@@ -315,14 +315,7 @@ impl WorkerArgs {
     /// Runs one job of the store's plan; exits non-zero if it failed.
     pub fn run(&self) -> Result<()> {
         let store = Store::open(&self.store)?;
-        let plan = store.load_plan()?;
-        let job = plan.job(&self.job).with_context(|| {
-            format!(
-                "job {} is not in {}",
-                self.job,
-                self.store.join("plan.json").display()
-            )
-        })?;
+        let job = &store.load_job(&self.job)?;
         let sweep_file = self.store.join("sweep.toml");
         let spec = SweepSpec::parse(&sweep_file, store.sweep_source()?)?;
         let registry = Registry::for_spec(&spec);
@@ -336,7 +329,7 @@ impl WorkerArgs {
         let lock = store.lock(&job.id)?;
         let outcome = exec.run(job, &lock, &job_pool(self.threads)?, &ProgressBar::hidden())?;
         drop(lock);
-        store.write_index(&plan)?;
+        store.write_index(&store.load_plan()?)?;
         match outcome {
             Outcome::Done { seconds } => println!("{}: done in {seconds:.2}s", job.id),
             Outcome::AlreadyDone => println!("{}: already done", job.id),

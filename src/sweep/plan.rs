@@ -63,11 +63,6 @@ pub struct Plan {
 }
 
 impl Plan {
-    /// The job of that id.
-    pub fn job(&self, id: &str) -> Option<&Job> {
-        self.jobs.iter().find(|j| j.id == id)
-    }
-
     /// Job id → position in `jobs`.
     pub fn positions(&self) -> HashMap<&str, usize> {
         self.jobs
@@ -459,6 +454,21 @@ mod tests {
         assert_ne!(job_hash("s", 1, &a, &none), job_hash("s", 1, &c, &none));
         assert_ne!(job_hash("s", 1, &a, &none), job_hash("s", 2, &a, &none));
         assert_ne!(job_hash("s", 1, &a, &none), job_hash("t", 1, &a, &none));
+    }
+
+    /// The recipe is part of the store format: if this changes, stored jobs are orphaned, so
+    /// bump FORMAT_VERSION on purpose rather than by accident.
+    #[test]
+    fn hash_recipe_is_pinned() {
+        let section: Value =
+            toml::from_str::<toml::Table>("a = 1\nb = [0.5, \"x\"]\n[c]\nd = true")
+                .unwrap()
+                .into();
+        let up = BTreeMap::from([("data".to_string(), "data-0123456789abcdef".to_string())]);
+        assert_eq!(
+            job_hash("base", 1, &section, &up),
+            "dc52898a56c98e5b488ee6f4101ef05f20e4daefd9689d4dfda43d28806ad7c1"
+        );
     }
 
     #[test]

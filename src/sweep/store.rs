@@ -8,6 +8,7 @@
 //! results/NAME/tmp/work/         jobs being written (renamed into jobs/ when complete)
 //! results/NAME/tmp/locks/ID.lock held while a process runs job ID
 //! results/NAME/tmp/failed/ID/    the last failed attempt of job ID: error.txt, log.txt
+//! results/NAME/tmp/spec/ID.json  what job ID is (stage, config, upstream): what workers run
 //! ```
 //!
 //! A job folder appears in `jobs/` only by an atomic rename of a complete folder, so "the folder
@@ -209,14 +210,33 @@ impl Store {
         Ok(states)
     }
 
-    /// Saves the sweep file and the plan, so `status` and `worker` can read them back.
+    /// Saves the sweep file and the plan, so `status` can read them back, and each job's
+    /// description as `tmp/spec/ID.json`, which is what `tempo worker` executes: a later plan
+    /// of the same store (another `--only`) replaces plan.json but never a queued job's spec.
     pub fn save_plan(&self, plan: &Plan, sweep_source: &str) -> Result<()> {
+        let specs = self.root.join("tmp/spec");
+        fs::create_dir_all(&specs)?;
+        for job in &plan.jobs {
+            let path = specs.join(format!("{}.json", job.id));
+            // Content-addressed: an existing spec of this id is this spec.
+            if !path.exists() {
+                write_atomic(&path, serde_json::to_string(job)?.as_bytes())?;
+            }
+        }
         let _guard = self.store_lock()?;
         write_atomic(&self.root.join("sweep.toml"), sweep_source.as_bytes())?;
         write_atomic(
             &self.root.join("plan.json"),
             serde_json::to_string(plan)?.as_bytes(),
         )
+    }
+
+    /// The description of one job saved by [`Store::save_plan`].
+    pub fn load_job(&self, id: &str) -> Result<Job> {
+        let path = self.root.join("tmp/spec").join(format!("{id}.json"));
+        let text = fs::read_to_string(&path)
+            .with_context(|| format!("job {id} was never planned in {}", self.root.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{} is not a job", path.display()))
     }
 
     /// The plan saved by the last `plan`/`run`/`submit` on this store.
