@@ -17,13 +17,16 @@ use toml::Value;
 /// Version of the store layout and of the hash recipe; bump to invalidate every stored job.
 pub const FORMAT_VERSION: u32 = 1;
 
+/// A run's coordinates, in file order: grid and zip axis values, `ablation`, `seed`.
+pub type Labels = Vec<(String, Value)>;
+
 /// One point of the sweep: a resolved configuration and the jobs it needs.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Run {
     /// Position in the expansion (stable for a given sweep file).
     pub index: usize,
-    /// The run's coordinates: grid and zip axis values, `ablation`, `seed`.
-    pub labels: Vec<(String, Value)>,
+    /// The run's coordinates.
+    pub labels: Labels,
     /// The run's configuration.
     pub config: Config,
     /// Job id per stage.
@@ -185,7 +188,7 @@ pub fn plan(spec: &SweepSpec, registry: &Registry, only: &[Only]) -> Result<Plan
 }
 
 /// Every combination of grid × zip × ablation × seed, resolved and validated, in a stable order.
-pub fn expand(spec: &SweepSpec) -> Result<Vec<(Vec<(String, Value)>, Config)>, SpecError> {
+pub fn expand(spec: &SweepSpec) -> Result<Vec<(Labels, Config)>, SpecError> {
     let loc = spec.locator();
     let base = {
         let mut c = Config::preset(spec.preset);
