@@ -100,6 +100,19 @@ mem = "300M"
         "the skipped jobs never started: {starts:?}"
     );
     assert!(starts.values().all(|&n| n == 1), "{starts:?}");
+    // The final task refreshed the index after the arrays, whatever their outcome.
+    assert!(stdout.contains("index refresh: slurm job"), "{stdout}");
+    let logs = dir.path().join("results/slurm/tmp/slurm/logs");
+    let index_log = std::fs::read_dir(&logs)
+        .unwrap()
+        .flatten()
+        .find(|e| e.file_name().to_string_lossy().starts_with("index-"))
+        .expect("the index task ran");
+    let index_out = std::fs::read_to_string(index_log.path()).unwrap();
+    assert!(
+        index_out.contains("sweep slurm: 6 runs, 8 jobs"),
+        "{index_out}"
+    );
     let index = std::fs::read_to_string(dir.path().join("results/slurm/index.csv")).unwrap();
     assert_eq!(
         index.lines().filter(|l| l.contains(",done,")).count(),

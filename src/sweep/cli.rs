@@ -55,7 +55,7 @@ pub struct RunArgs {
     pub retries: usize,
 }
 
-/// `tempo status`: where every job of a store stands.
+/// `tempo status`: where every job of a store stands (and a refreshed index).
 #[derive(clap::Args, Clone, Debug)]
 pub struct StatusArgs {
     /// The store, e.g. results/quick.
@@ -233,14 +233,16 @@ impl StatusArgs {
     }
 }
 
-/// The text `tempo status` prints for a store.
+/// The text `tempo status` prints for a store; also refreshes the store's index, which is how
+/// a store that Slurm workers fill gets an up-to-date index.
 pub fn status_text(root: &Path) -> Result<String> {
-    if !root.join("plan.json").is_file() {
-        bail!("{} is not a sweep store (no plan.json)", root.display());
+    if !Store::at(root).plan_path().is_file() {
+        bail!("{} is not a sweep store (no tmp/plan.json)", root.display());
     }
     let store = Store::open(root)?;
     let plan = store.load_plan()?;
     let states = store.states(&plan)?;
+    store.write_index(&plan)?;
     let labels = ["done", "running", "failed", "skipped", "pending"];
     let mut out = format!(
         "sweep {}: {} runs, {} jobs\n{:<10}{}\n",
@@ -286,11 +288,11 @@ impl SubmitArgs {
             dry_run: self.dry_run,
             tempo: std::env::current_exe().context("cannot locate the tempo binary")?,
         };
-        let arrays = submit(&l.plan, &store, &l.spec.slurm, &opts)?;
-        if arrays.is_empty() {
+        let submission = submit(&l.plan, &store, &l.spec.slurm, &opts)?;
+        if submission.arrays.is_empty() {
             println!("nothing to submit: all {} jobs are done", l.plan.jobs.len());
         }
-        for a in &arrays {
+        for a in &submission.arrays {
             println!(
                 "level {} {}: {} tasks, {}{}",
                 a.level,
@@ -302,9 +304,11 @@ impl SubmitArgs {
                     .map_or(String::new(), |id| format!(", slurm job {id}"))
             );
         }
+        if let Some(id) = &submission.index_job {
+            println!("index refresh: slurm job {id}");
+        }
         if self.wait && !self.dry_run {
-            wait(&arrays)?;
-            store.write_index(&l.plan)?;
+            wait(&submission)?;
             print!("{}", status_text(store.root())?);
         }
         Ok(())
@@ -328,8 +332,9 @@ impl WorkerArgs {
         };
         let lock = store.lock(&job.id)?;
         let outcome = exec.run(job, &lock, &job_pool(self.threads)?, &ProgressBar::hidden())?;
+        // No index update here: a thousand tasks each rebuilding it would serialise on the
+        // store lock; `submit` queues one `tempo status` after the last array instead.
         drop(lock);
-        store.write_index(&store.load_plan()?)?;
         match outcome {
             Outcome::Done { seconds } => println!("{}: done in {seconds:.2}s", job.id),
             Outcome::AlreadyDone => println!("{}: already done", job.id),

@@ -9,7 +9,7 @@
 //! resubmitted or duplicated task harmless.
 
 use super::plan::Plan;
-use super::spec::SlurmSpec;
+use super::spec::{Resources, SlurmSpec};
 use super::store::Store;
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
@@ -42,13 +42,14 @@ pub struct SubmitOptions {
     pub tempo: PathBuf,
 }
 
-/// Writes the array scripts for every unfinished job and (unless dry-run) submits them in order.
+/// Writes the array scripts for every unfinished job and (unless dry-run) submits them in order,
+/// followed by one task that refreshes the index.
 pub fn submit(
     plan: &Plan,
     store: &Store,
     slurm: &SlurmSpec,
     opts: &SubmitOptions,
-) -> Result<Vec<Array>> {
+) -> Result<Submission> {
     // Absolute paths: array tasks may start in another directory, on another node.
     let root = std::path::absolute(store.root())?;
     let dir = root.join("tmp/slurm");
@@ -88,34 +89,78 @@ pub fn submit(
             .filter(|a| a.level < arrays[i].level)
             .filter_map(|a| a.slurm_id.as_deref())
             .collect();
-        let mut cmd = Command::new("sbatch");
-        cmd.arg("--parsable");
-        if !after.is_empty() {
-            cmd.arg(format!("--dependency=afterany:{}", after.join(":")));
-        }
-        cmd.arg(&arrays[i].script);
-        let out = cmd
-            .output()
-            .context("cannot run sbatch (is Slurm installed and on PATH?)")?;
-        if !out.status.success() {
-            bail!(
-                "sbatch {} failed: {}",
-                arrays[i].script.display(),
-                String::from_utf8_lossy(&out.stderr).trim()
-            );
-        }
-        let text = String::from_utf8_lossy(&out.stdout);
-        // `--parsable` prints `ID` or `ID;CLUSTER`.
-        let id = text.trim().split(';').next().unwrap_or("").to_string();
-        if id.is_empty() {
-            bail!(
-                "sbatch printed no job id for {}",
-                arrays[i].script.display()
-            );
-        }
-        arrays[i].slurm_id = Some(id);
+        arrays[i].slurm_id = Some(sbatch(&arrays[i].script, &after)?);
     }
-    Ok(arrays)
+    if arrays.is_empty() {
+        return Ok(Submission {
+            arrays,
+            index_job: None,
+        });
+    }
+    // One last task refreshes the index once every array has ended, however they ended.
+    let res = slurm.default.merged(&Resources {
+        cpus: Some(1),
+        ..Resources::default()
+    });
+    let mut text = String::from("#!/bin/bash\n");
+    text += &directives(
+        &res,
+        &format!("tempo-{}-index", plan.name),
+        &root.join("tmp/slurm/logs/index-%j.out"),
+    );
+    text += &format!(
+        "exec {} status {}\n",
+        quote(&opts.tempo.display().to_string()),
+        quote(&root.display().to_string())
+    );
+    let script = dir.join("index.sbatch");
+    std::fs::write(&script, text)?;
+    let index_job = if opts.dry_run {
+        None
+    } else {
+        let all: Vec<&str> = arrays
+            .iter()
+            .filter_map(|a| a.slurm_id.as_deref())
+            .collect();
+        Some(sbatch(&script, &all)?)
+    };
+    Ok(Submission { arrays, index_job })
+}
+
+/// What `submit` queued.
+#[derive(Clone, Debug)]
+pub struct Submission {
+    /// The job arrays, in level order.
+    pub arrays: Vec<Array>,
+    /// The Slurm id of the final index refresh.
+    pub index_job: Option<String>,
+}
+
+/// Submits a script after the given Slurm jobs (whatever their end) and returns its job id.
+fn sbatch(script: &Path, after: &[&str]) -> Result<String> {
+    let mut cmd = Command::new("sbatch");
+    cmd.arg("--parsable");
+    if !after.is_empty() {
+        cmd.arg(format!("--dependency=afterany:{}", after.join(":")));
+    }
+    cmd.arg(script);
+    let out = cmd
+        .output()
+        .context("cannot run sbatch (is Slurm installed and on PATH?)")?;
+    if !out.status.success() {
+        bail!(
+            "sbatch {} failed: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    // `--parsable` prints `ID` or `ID;CLUSTER`.
+    let id = text.trim().split(';').next().unwrap_or("").to_string();
+    if id.is_empty() {
+        bail!("sbatch printed no job id for {}", script.display());
+    }
+    Ok(id)
 }
 
 fn script_text(
@@ -126,39 +171,16 @@ fn script_text(
     list: &Path,
     opts: &SubmitOptions,
 ) -> String {
-    let res = slurm.for_stage(&array.stage);
     let mut s = String::from("#!/bin/bash\n");
-    let mut directive = |line: String| s.push_str(&format!("#SBATCH {line}\n"));
-    directive(format!(
-        "--job-name=tempo-{}-{}-L{}",
-        plan.name, array.stage, array.level
-    ));
-    directive(format!("--array=0-{}", array.jobs.len() - 1));
-    directive(format!(
-        "--output={}",
-        store
-            .join(format!(
-                "tmp/slurm/logs/L{}-{}-%A_%a.out",
-                array.level, array.stage
-            ))
-            .display()
-    ));
-    directive(format!("--cpus-per-task={}", res.cpus.unwrap_or(1)));
-    if let Some(m) = &res.mem {
-        directive(format!("--mem={m}"));
-    }
-    if let Some(t) = &res.time {
-        directive(format!("--time={t}"));
-    }
-    if let Some(p) = &res.partition {
-        directive(format!("--partition={p}"));
-    }
-    if let Some(g) = res.gpus.filter(|&g| g > 0) {
-        directive(format!("--gres=gpu:{g}"));
-    }
-    for e in &res.extra {
-        directive(e.clone());
-    }
+    s += &format!("#SBATCH --array=0-{}\n", array.jobs.len() - 1);
+    s += &directives(
+        &slurm.for_stage(&array.stage),
+        &format!("tempo-{}-{}-L{}", plan.name, array.stage, array.level),
+        &store.join(format!(
+            "tmp/slurm/logs/L{}-{}-%A_%a.out",
+            array.level, array.stage
+        )),
+    );
     s.push_str("set -euo pipefail\n");
     s.push_str(&format!(
         "JOB=$(sed -n \"$((SLURM_ARRAY_TASK_ID + 1))p\" {})\n",
@@ -173,16 +195,37 @@ fn script_text(
     s
 }
 
+/// The `#SBATCH` lines of a job: its name, log file and resources.
+fn directives(res: &Resources, name: &str, output: &Path) -> String {
+    let mut lines = vec![
+        format!("--job-name={name}"),
+        format!("--output={}", output.display()),
+        format!("--cpus-per-task={}", res.cpus.unwrap_or(1)),
+    ];
+    lines.extend(res.mem.as_ref().map(|m| format!("--mem={m}")));
+    lines.extend(res.time.as_ref().map(|t| format!("--time={t}")));
+    lines.extend(res.partition.as_ref().map(|p| format!("--partition={p}")));
+    lines.extend(
+        res.gpus
+            .filter(|&g| g > 0)
+            .map(|g| format!("--gres=gpu:{g}")),
+    );
+    lines.extend(res.extra.iter().cloned());
+    lines.iter().map(|l| format!("#SBATCH {l}\n")).collect()
+}
+
 /// Single-quotes a word for bash.
 fn quote(s: &str) -> String {
     format!("'{}'", s.replace('\'', "'\\''"))
 }
 
-/// Waits until none of the submitted arrays is pending or running.
-pub fn wait(arrays: &[Array]) -> Result<()> {
-    let ids: Vec<&str> = arrays
+/// Waits until none of the submitted jobs is pending or running.
+pub fn wait(submission: &Submission) -> Result<()> {
+    let ids: Vec<&str> = submission
+        .arrays
         .iter()
         .filter_map(|a| a.slurm_id.as_deref())
+        .chain(submission.index_job.as_deref())
         .collect();
     if ids.is_empty() {
         return Ok(());

@@ -2,8 +2,8 @@
 //!
 //! ```text
 //! results/NAME/sweep.toml        the sweep file as last planned
-//! results/NAME/plan.json         runs and jobs of that plan (what `tempo worker` executes)
 //! results/NAME/index.csv|.jsonl  one row per run: axis values, status, headline metrics
+//! results/NAME/tmp/plan.json     runs and jobs of that plan (what `tempo status` reports on)
 //! results/NAME/jobs/ID/          finished jobs: job.json, config.toml, metrics.json, log.txt, artifacts
 //! results/NAME/tmp/work/         jobs being written (renamed into jobs/ when complete)
 //! results/NAME/tmp/locks/ID.lock held while a process runs job ID
@@ -16,6 +16,8 @@
 //! `tmp/work/`, never a half-written result. A job runs only under its lock file's exclusive
 //! lock, which the OS drops when the holder dies, so concurrent `tempo run`s and Slurm workers
 //! on one store each job exactly once. Nothing in `jobs/` is ever overwritten or deleted.
+//! Everything but the sweep file and the index lives in `jobs/` and `tmp/`, which git ignores:
+//! a plan of 10,000 runs is megabytes, not something to commit beside a report.
 
 use super::plan::{Job, Plan};
 use super::stage::Metrics;
@@ -212,7 +214,7 @@ impl Store {
 
     /// Saves the sweep file and the plan, so `status` can read them back, and each job's
     /// description as `tmp/spec/ID.json`, which is what `tempo worker` executes: a later plan
-    /// of the same store (another `--only`) replaces plan.json but never a queued job's spec.
+    /// of the same store (another `--only`) replaces the plan but never a queued job's spec.
     pub fn save_plan(&self, plan: &Plan, sweep_source: &str) -> Result<()> {
         let specs = self.root.join("tmp/spec");
         fs::create_dir_all(&specs)?;
@@ -225,10 +227,12 @@ impl Store {
         }
         let _guard = self.store_lock()?;
         write_atomic(&self.root.join("sweep.toml"), sweep_source.as_bytes())?;
-        write_atomic(
-            &self.root.join("plan.json"),
-            serde_json::to_string(plan)?.as_bytes(),
-        )
+        write_atomic(&self.plan_path(), serde_json::to_string(plan)?.as_bytes())
+    }
+
+    /// Where the last saved plan is.
+    pub fn plan_path(&self) -> PathBuf {
+        self.root.join("tmp/plan.json")
     }
 
     /// The description of one job saved by [`Store::save_plan`].
@@ -241,7 +245,7 @@ impl Store {
 
     /// The plan saved by the last `plan`/`run`/`submit` on this store.
     pub fn load_plan(&self) -> Result<Plan> {
-        let path = self.root.join("plan.json");
+        let path = self.plan_path();
         let text = fs::read_to_string(&path).with_context(|| {
             format!(
                 "cannot read {} (has this sweep been run or submitted?)",
