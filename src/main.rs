@@ -30,6 +30,18 @@ enum Command {
         /// A D.mcap or Dstar.mcap file.
         file: PathBuf,
     },
+    /// Pretrain the base model on D and measure it in the environment.
+    #[command(subcommand)]
+    Base(BaseCmd),
+    /// Linear probes of the subgoal from every layer of a trained base model (Fig. 3).
+    Probe(LaterStageArgs),
+    /// Supervised per-subgoal controllers at chosen layers, switched in ground-truth order on the
+    /// post-training task (Fig. 4).
+    Control(LaterStageArgs),
+    /// Train the metacontroller on D* through the base (frozen or co-trained) and measure its
+    /// switching: rate, distortion, switches, boundary F1, code reuse (§5, Fig. 6–7).
+    #[command(subcommand)]
+    Meta(MetaCmd),
     /// Look at the environment.
     #[command(subcommand)]
     Env(EnvCmd),
@@ -67,6 +79,43 @@ enum EnvCmd {
         #[arg(long, default_value_t = 0.0)]
         epsilon: f64,
     },
+}
+
+#[derive(Subcommand)]
+enum BaseCmd {
+    /// Train on DATA/D.mcap, writing metrics, checkpoints and weights into OUT (resumes there).
+    Train {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Folder written by `tempo data`.
+        #[arg(long)]
+        data: PathBuf,
+        /// Run folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum MetaCmd {
+    /// Train and measure; writes summary.json, metrics.jsonl, meta.safetensors, traces.mcap.
+    Train(LaterStageArgs),
+}
+
+/// Arguments of the stages that read a trained base model and D*.
+#[derive(clap::Args)]
+struct LaterStageArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Folder written by `tempo base train` (its config must match --preset/--set).
+    #[arg(long)]
+    base: PathBuf,
+    /// Folder written by `tempo data`.
+    #[arg(long)]
+    data: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Subcommand)]
@@ -113,6 +162,26 @@ fn main() -> Result<()> {
                 "{}",
                 tempo::data::generate::DatasetSummary::of(&d, 0.0, std::fs::metadata(&file)?.len())
             );
+        }
+        Command::Base(BaseCmd::Train { config, data, out }) => {
+            let resolved = config.resolve()?;
+            std::fs::create_dir_all(&out)?;
+            std::fs::write(out.join("config.toml"), resolved.to_toml())?;
+            let r = tempo::model::stage::run_stage(&resolved, &data, &out)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+        }
+        Command::Probe(a) => {
+            let r = tempo::probe::run_stage(&a.config.resolve()?, &a.base, &a.data, &a.out)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+        }
+        Command::Control(a) => {
+            let r =
+                tempo::probe::control::run_stage(&a.config.resolve()?, &a.base, &a.data, &a.out)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+        }
+        Command::Meta(MetaCmd::Train(a)) => {
+            let r = tempo::meta::stage::run_stage(&a.config.resolve()?, &a.base, &a.data, &a.out)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Env(EnvCmd::Show {
             config,

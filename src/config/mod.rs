@@ -22,6 +22,14 @@ pub struct Config {
     pub env: EnvConfig,
     /// Expert demonstrations D and D* (PAPER.md §2).
     pub data: DataConfig,
+    /// The pretrained autoregressive model (PAPER.md §3).
+    pub base: BaseConfig,
+    /// Linear probes of the subgoal per layer (PAPER.md §4.1).
+    pub probe: ProbeConfig,
+    /// Supervised per-subgoal controllers (PAPER.md §4.2).
+    pub control: ControlConfig,
+    /// The metacontroller (PAPER.md §5).
+    pub meta: MetaConfig,
 }
 
 /// How an observation is laid out for the model.
@@ -47,8 +55,6 @@ pub struct EnvConfig {
     pub walls: usize,
     /// T: episodes are truncated after this many steps.
     pub max_steps: usize,
-    /// Observation encoding handed to models.
-    pub obs: ObsEncoding,
 }
 
 /// Expert datasets D (ε-noisy) and D* (ε = 0).
@@ -68,6 +74,142 @@ pub struct DataConfig {
     pub seed: u64,
     /// How many episodes per dataset also get a JSON trace channel for Foxglove.
     pub trace_episodes: usize,
+}
+
+/// The base autoregressive model and its training (Eq. 5, Tables A4, A16).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BaseConfig {
+    /// Observation encoding fed to the model (stored datasets are encoding-free).
+    pub obs: ObsEncoding,
+    /// Transformer blocks L.
+    pub layers: usize,
+    /// Residual width n_e.
+    pub width: usize,
+    /// Attention heads (head dimension = width / heads).
+    pub heads: usize,
+    /// MLP hidden size (a multiple of `width`).
+    pub mlp: usize,
+    /// T5 relative-position buckets of the attention bias (0: none).
+    pub rel_buckets: usize,
+    /// Also learn absolute position embeddings (the paper uses only the relative bias).
+    pub abs_pos: bool,
+    /// Variance scaling of every initialiser.
+    pub init_scale: f64,
+    /// Feed the previous action as an input (PAPER.md open question 6).
+    pub prev_action: bool,
+    /// λ: weight of the next-observation loss (a categorical over the agent's next cell, the
+    /// only part of o_{t+1} that changes within an episode).
+    pub obs_weight: f64,
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Trajectories per batch.
+    pub batch: usize,
+    /// AdamW learning rate (constant).
+    pub lr: f64,
+    /// AdamW decoupled weight decay.
+    pub weight_decay: f64,
+    /// Gradient clipping by global norm (0: off).
+    pub grad_clip: f64,
+    /// Fraction of D held out for validation.
+    pub val_fraction: f64,
+    /// Steps between validation, metrics and checkpoints.
+    pub eval_every: usize,
+    /// Stop after this many validations without a better validation NLL (0: never stop early).
+    pub patience: usize,
+    /// Episodes per evaluation rollout.
+    pub eval_episodes: usize,
+    /// Sample rollout actions greedily (arg max) rather than from the policy.
+    pub greedy: bool,
+    /// Seed of initialisation, batching and rollouts.
+    pub seed: u64,
+}
+
+/// Linear probes of the ground-truth subgoal from e_{t,l} (App. C.2, Table A6).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProbeConfig {
+    /// Optimiser steps per layer.
+    pub steps: usize,
+    /// Time steps per batch.
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Fraction of D* trajectories held out for scoring.
+    pub val_fraction: f64,
+    pub seed: u64,
+}
+
+/// Supervised low-rank controllers, one per subgoal (App. C.3, Table A7).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlConfig {
+    /// Rank of each controller U = up · down.
+    pub rank: usize,
+    /// Controlled layers (after block l; 0 = the embedding). Empty: L/2 only.
+    pub layers: Vec<usize>,
+    pub steps: usize,
+    /// Trajectories per batch.
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Episodes of the post-training task per evaluation.
+    pub eval_episodes: usize,
+    pub seed: u64,
+}
+
+/// Whether the metacontroller trains through a frozen pretrained base or co-trains it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BaseMode {
+    /// θ frozen (the paper's method).
+    Frozen,
+    /// θ and φ trained jointly on Eq. 3 (App. C.4.2): the grid starts θ from scratch.
+    Cotrain,
+}
+
+/// The metacontroller and its self-supervised training (Eqs. 3, 11–18, Table A9).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MetaConfig {
+    /// α: weight of Σ_t KL(N(μ_t, Σ_t) ‖ N(0, I)), not weighted by β (App. E.1).
+    pub kl_weight: f64,
+    /// Controlled layer l (after block l).
+    pub layer: usize,
+    /// `frozen` or `cotrain`.
+    pub base: BaseMode,
+    /// β ≡ 1 in training and use (App. C.4.1).
+    pub forced_switch: bool,
+    /// Gumbel-sigmoid switch in training (App. C.6, grid rate–distortion sweep).
+    pub gumbel: bool,
+    /// Temperature of the Gumbel-sigmoid.
+    pub gumbel_temperature: f64,
+    /// n_z: latent code size.
+    pub n_z: usize,
+    /// Hidden size of the controller encoder MLP.
+    pub encoder_hidden: usize,
+    /// Hidden size of the decoder hypernetwork.
+    pub decoder_hidden: usize,
+    /// Hidden size of the switching unit's MLP (not given in the paper).
+    pub switch_hidden: usize,
+    /// n_h: history GRU size.
+    pub n_h: usize,
+    /// n_s: sequence embedding size.
+    pub n_s: usize,
+    /// Rank of the controller U = up(z) · down(z).
+    pub rank: usize,
+    pub steps: usize,
+    /// Trajectories per batch.
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Fraction of D* held out for the metrics.
+    pub val_fraction: f64,
+    /// Switch-boundary matching tolerance in steps (for precision/recall/F1).
+    pub tolerance: usize,
+    /// Trajectories written as β/z traces.
+    pub trace_trajectories: usize,
+    pub seed: u64,
 }
 
 /// A bad configuration key or value; every variant names the key.
@@ -209,6 +351,105 @@ impl Config {
         }
         if d.star_episodes_per_task == 0 {
             return Err(invalid("data.star_episodes_per_task", "must be ≥ 1".into()));
+        }
+        let b = &self.base;
+        let positive = [
+            ("base.layers", b.layers),
+            ("base.width", b.width),
+            ("base.heads", b.heads),
+            ("base.steps", b.steps),
+            ("base.batch", b.batch),
+            ("base.eval_every", b.eval_every),
+            ("probe.steps", self.probe.steps),
+            ("probe.batch", self.probe.batch),
+            ("control.rank", self.control.rank),
+            ("control.steps", self.control.steps),
+            ("control.batch", self.control.batch),
+            ("meta.n_z", self.meta.n_z),
+            ("meta.encoder_hidden", self.meta.encoder_hidden),
+            ("meta.decoder_hidden", self.meta.decoder_hidden),
+            ("meta.switch_hidden", self.meta.switch_hidden),
+            ("meta.n_h", self.meta.n_h),
+            ("meta.n_s", self.meta.n_s),
+            ("meta.rank", self.meta.rank),
+            ("meta.steps", self.meta.steps),
+            ("meta.batch", self.meta.batch),
+        ];
+        for (key, v) in positive {
+            if v == 0 {
+                return Err(invalid(key, "must be ≥ 1".into()));
+            }
+        }
+        if b.width % b.heads != 0 {
+            return Err(invalid(
+                "base.heads",
+                format!("must divide base.width = {}, got {}", b.width, b.heads),
+            ));
+        }
+        if b.mlp == 0 || b.mlp % b.width != 0 {
+            return Err(invalid(
+                "base.mlp",
+                format!(
+                    "must be a positive multiple of base.width = {}, got {}",
+                    b.width, b.mlp
+                ),
+            ));
+        }
+        for (key, v) in [
+            ("base.val_fraction", b.val_fraction),
+            ("probe.val_fraction", self.probe.val_fraction),
+        ] {
+            if !(0.0..0.9).contains(&v) {
+                return Err(invalid(key, format!("must be in [0, 0.9), got {v}")));
+            }
+        }
+        for (key, v) in [
+            ("base.lr", b.lr),
+            ("probe.lr", self.probe.lr),
+            ("control.lr", self.control.lr),
+        ] {
+            if !(v > 0.0 && v < 1.0) {
+                return Err(invalid(key, format!("must be in (0, 1), got {v}")));
+            }
+        }
+        if self.meta.layer > b.layers {
+            return Err(invalid(
+                "meta.layer",
+                format!(
+                    "layer {} does not exist: the base has layers 0..={}",
+                    self.meta.layer, b.layers
+                ),
+            ));
+        }
+        if !(0.0..=100.0).contains(&self.meta.kl_weight) {
+            return Err(invalid(
+                "meta.kl_weight",
+                format!("must be in [0, 100], got {}", self.meta.kl_weight),
+            ));
+        }
+        if !(self.meta.gumbel_temperature > 0.0) {
+            return Err(invalid("meta.gumbel_temperature", "must be > 0".into()));
+        }
+        if !(0.0..0.9).contains(&self.meta.val_fraction) {
+            return Err(invalid(
+                "meta.val_fraction",
+                format!("must be in [0, 0.9), got {}", self.meta.val_fraction),
+            ));
+        }
+        if !(self.meta.lr > 0.0 && self.meta.lr < 1.0) {
+            return Err(invalid(
+                "meta.lr",
+                format!("must be in (0, 1), got {}", self.meta.lr),
+            ));
+        }
+        if let Some(&l) = self.control.layers.iter().find(|&&l| l > b.layers) {
+            return Err(invalid(
+                "control.layers",
+                format!(
+                    "layer {l} does not exist: the base has layers 0..={}",
+                    b.layers
+                ),
+            ));
         }
         Ok(())
     }
