@@ -11,6 +11,7 @@ fn parse(text: &str) -> Result<SweepSpec, SpecError> {
 const FULL: &str = r#"
 name = "counts"
 preset = "ci"
+stages = ["data"]
 seeds = [0, 1]
 
 [set]
@@ -100,16 +101,24 @@ fn err(text: &str) -> SpecError {
 
 #[test]
 fn unknown_key_names_line_and_key() {
-    // `meta` does not exist yet: a key of a future section is an unknown key like any other.
-    let e = err("name = \"x\"\n\n[grid]\nmeta.kl_weight = [0, 0.05, 0.1]\n");
+    // A section the config does not have is an unknown key like any other…
+    let e = err("name = \"x\"\n\n[grid]\nnosuch.kl_weight = [0, 0.05, 0.1]\n");
     assert_eq!(e.line, Some(4));
-    assert_eq!(e.key.as_deref(), Some("meta.kl_weight"));
+    assert_eq!(e.key.as_deref(), Some("nosuch.kl_weight"));
     let text = e.to_string();
     assert!(
-        text.starts_with("sweeps/test.toml:4: key `meta.kl_weight`"),
+        text.starts_with("sweeps/test.toml:4: key `nosuch.kl_weight`"),
         "{text}"
     );
     assert!(text.contains("unknown config key"), "{text}");
+    // …and a section that has landed in the config works with no change to the sweep code.
+    let spec = parse("[grid]\nmeta.kl_weight = [0, 0.05, 0.1]\n").unwrap();
+    assert_eq!(spec.grid[0].values.len(), 3);
+    let e = err("[grid]\nmeta.kl_wieght = [0, 0.05]\n");
+    assert_eq!(
+        (e.line, e.key.as_deref()),
+        (Some(2), Some("meta.kl_wieght"))
+    );
 
     let e = err("[set]\nenv.gird = 6\n");
     assert_eq!((e.line, e.key.as_deref()), (Some(2), Some("env.gird")));

@@ -97,7 +97,7 @@ impl Registry {
 
     /// The pipeline's stages, as they land: data → base → {probe, control} → meta | compile → rl.
     pub fn standard() -> Registry {
-        Registry::new(vec![Box::new(super::pipeline::DataStage)])
+        Registry::new(super::pipeline::stages())
     }
 
     /// The registry a sweep file asks for: its `[selftest]` stages, or the pipeline's.
