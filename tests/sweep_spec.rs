@@ -188,7 +188,7 @@ fn unknown_stage_names_the_line() {
 
 #[test]
 fn shipped_sweeps_parse_and_plan() {
-    for file in ["sweeps/quick.toml", "sweeps/ci.toml"] {
+    for file in ["sweeps/quick.toml", "sweeps/ci.toml", "sweeps/example.toml"] {
         let spec = SweepSpec::load(Path::new(file)).unwrap();
         let p = plan(&spec, &Registry::for_spec(&spec), &[]).unwrap();
         assert!(!p.jobs.is_empty(), "{file}");

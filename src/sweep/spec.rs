@@ -7,6 +7,8 @@
 //! before anything runs. Sections that the config does not have yet (`meta.*` before the
 //! metacontroller lands) are unknown keys like any other; they start working when the section is
 //! added to [`Config`], with no change here.
+//!
+//! `sweeps/example.toml` shows every feature of the format once.
 
 use crate::config::{Config, Preset};
 use serde::Deserialize;
