@@ -5,6 +5,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 use std::process::Command;
+use std::time::{Duration, Instant};
 
 fn slurm_available() -> bool {
     Command::new("sbatch")
@@ -60,7 +61,32 @@ mem = "300M"
         ),
     )
     .unwrap();
-    let out = tempo(dir.path(), &["submit", "s.toml", "--wait"]);
+    // A node that never runs the tasks must fail the test, not hang it.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tempo"))
+        .current_dir(dir.path())
+        .env("TEMPO_NO_PROGRESS", "1")
+        .args(["submit", "s.toml", "--wait"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while child.try_wait().unwrap().is_none() {
+        if Instant::now() > deadline {
+            child.kill().ok();
+            for name in ["alpha-L0", "beta-L1", "index"] {
+                Command::new("scancel")
+                    .arg(format!("--name=tempo-slurm-{name}"))
+                    .status()
+                    .ok();
+            }
+            panic!(
+                "the Slurm sweep did not finish in 120 s (is the node up? see sinfo, /var/log/slurm)"
+            );
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let out = child.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
