@@ -147,7 +147,7 @@ fn panicking_job_is_recorded_its_dependents_skipped_and_the_rest_runs() {
     let rows: Vec<&str> = csv.lines().collect();
     assert_eq!(rows.len(), 5);
     assert!(
-        rows[0].starts_with("run,status,env.grid,seed,alpha.job,beta.job"),
+        rows[0].starts_with("run,status,env.grid,seed,alpha:job,beta:job"),
         "{}",
         rows[0]
     );

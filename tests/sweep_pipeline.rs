@@ -69,3 +69,49 @@ fn downstream_changes_leave_upstream_hashes_alone() {
         assert_ne!(a[stage], d[stage], "{stage} is downstream of data");
     }
 }
+
+#[test]
+fn a_tiny_real_pipeline_runs_end_to_end_and_indexes_every_stage() {
+    use std::sync::atomic::AtomicBool;
+    use tempo::sweep::Store;
+    use tempo::sweep::local::{LocalOptions, Report, run_local};
+    // Every stage at a size that only checks the wiring (seconds, not results).
+    let p = planned(
+        "preset = \"ci\"\nstages = [\"probe\", \"control\", \"meta\"]\n[set]\n\
+         data.episodes_per_task = 8\ndata.star_episodes_per_task = 4\ndata.trace_episodes = 0\n\
+         base.steps = 10\nbase.eval_every = 5\nbase.eval_episodes = 8\nbase.batch = 8\n\
+         probe.steps = 5\ncontrol.steps = 5\ncontrol.eval_episodes = 8\ncontrol.batch = 8\n\
+         meta.steps = 5\nmeta.batch = 8\nmeta.trace_trajectories = 1\n\
+         [grid]\nmeta.base = [\"frozen\", \"cotrain\"]\n",
+    );
+    assert_eq!(p.jobs.len(), 6);
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(&dir.path().join("store")).unwrap();
+    let opts = LocalOptions {
+        jobs: 2,
+        cores: 2,
+        retries: 0,
+        report: Report::Quiet,
+    };
+    let registry = Registry::standard();
+    let s = run_local(&p, &store, &registry, &opts, &AtomicBool::new(false)).unwrap();
+    assert!(s.failed.is_empty(), "{:?}", s.failed);
+    assert_eq!(s.ran.len(), 6);
+    store.write_index(&p).unwrap();
+    let index = std::fs::read_to_string(store.root().join("index.csv")).unwrap();
+    let header = index.lines().next().unwrap();
+    for column in [
+        "meta.base",
+        "data:d.success_rate",
+        "base:train.steps",
+        "probe:job",
+        "control:job",
+        "meta:metrics.f1",
+    ] {
+        assert!(
+            header.split(',').any(|c| c == column),
+            "no {column} in {header}"
+        );
+    }
+    assert_eq!(index.lines().filter(|l| l.contains(",done,")).count(), 2);
+}

@@ -262,7 +262,9 @@ impl Store {
     }
 
     /// Rewrites `index.csv` and `index.jsonl`: one row per run with its labels, status, job ids
-    /// and every scalar metric of its jobs (as `STAGE.KEY`, nested keys dotted).
+    /// and every scalar metric of its jobs. Axis columns are config keys (`meta.kl_weight`);
+    /// job and metric columns are `STAGE:job` and `STAGE:KEY.SUBKEY` (`meta:metrics.f1`), so
+    /// the two can never collide.
     pub fn write_index(&self, plan: &Plan) -> Result<()> {
         let states = self.states(plan)?;
         let pos = plan.positions();
@@ -291,13 +293,14 @@ impl Store {
                 .unwrap_or("done");
             row.insert("status".into(), status.into());
             for (stage, id) in &run.jobs {
-                let c = format!("{stage}.job");
+                let c = format!("{stage}:job");
                 add_column(&mut columns, &c);
                 row.insert(c, id.clone().into());
                 let mut scalars = Vec::new();
                 let metrics = serde_json::Value::Object(self.metrics(id).unwrap_or_default());
-                flatten_scalars(&metrics, stage, &mut scalars);
-                for (c, v) in scalars {
+                flatten_scalars(&metrics, "", &mut scalars);
+                for (key, v) in scalars {
+                    let c = format!("{stage}:{key}");
                     add_column(&mut columns, &c);
                     row.insert(c, v);
                 }
@@ -377,21 +380,22 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// Numbers, strings and booleans of a metrics tree as `PREFIX.KEY.SUBKEY` (lists are skipped:
+/// Numbers, strings and booleans of a metrics tree as `KEY.SUBKEY` paths (lists are skipped:
 /// curves belong in artifacts, not in the index).
-fn flatten_scalars(
-    v: &serde_json::Value,
-    prefix: &str,
-    out: &mut Vec<(String, serde_json::Value)>,
-) {
+fn flatten_scalars(v: &serde_json::Value, path: &str, out: &mut Vec<(String, serde_json::Value)>) {
     match v {
         serde_json::Value::Object(m) => {
             for (k, x) in m {
-                flatten_scalars(x, &format!("{prefix}.{k}"), out);
+                let sub = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                flatten_scalars(x, &sub, out);
             }
         }
         serde_json::Value::Array(_) | serde_json::Value::Null => {}
-        scalar => out.push((prefix.to_string(), scalar.clone())),
+        scalar => out.push((path.to_string(), scalar.clone())),
     }
 }
 
