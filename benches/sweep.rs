@@ -3,7 +3,8 @@
 //! 1. Planning: parse, expand and hash a sweep of 10,000 trivial jobs.
 //! 2. Scheduling: run those 10,000 jobs (which do nothing) through the local scheduler and the
 //!    store: locks, work folder, job files, atomic rename, per-job rayon pool.
-//! 3. Speed-up of `--jobs 2` over `--jobs 1` on small real stage jobs (the `data` stage).
+//! 3. Speed-up of `--jobs 2` over `--jobs 1` on small real stage jobs: eight datasets, and a
+//!    small pipeline (data → base → probe, control, four metacontrollers).
 
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
@@ -92,15 +93,32 @@ fn main() -> anyhow::Result<()> {
         );
     }
 
-    // Small real jobs: `data` on the ci preset, 8 seeds.
-    let k = 8;
-    let spec = sweep(format!(
-        "preset = \"ci\"\nstages = [\"data\"]\nseeds = [{}]\n",
-        seeds(k)
-    ));
+    speedup(
+        "data jobs (ci preset, 8 seeds)",
+        format!(
+            "preset = \"ci\"\nstages = [\"data\"]\nseeds = [{}]\n",
+            seeds(8)
+        ),
+        cores,
+    )?;
+    speedup(
+        "pipeline jobs (data, base, probe, control, 4 × meta; ci preset, 50 steps each)",
+        "preset = \"ci\"\nstages = [\"probe\", \"control\", \"meta\"]\n[set]\n\
+         data.episodes_per_task = 50\ndata.star_episodes_per_task = 20\n\
+         base.steps = 50\nbase.eval_every = 25\nbase.eval_episodes = 32\n\
+         probe.steps = 50\ncontrol.steps = 50\ncontrol.eval_episodes = 32\nmeta.steps = 50\n\
+         [grid]\nmeta.kl_weight = [0, 0.1, 0.3, 1]\n"
+            .to_string(),
+        cores,
+    )
+}
+
+/// Wall time of a sweep of real stage jobs with `--jobs 1` and `--jobs 2`, alternated, best of
+/// three each, so other load on the machine biases neither side.
+fn speedup(what: &str, text: String, cores: usize) -> anyhow::Result<()> {
     let standard = Registry::standard();
-    let p = plan(&spec, &standard, &[])?;
-    // Alternate and keep the best of three, so other load on the machine biases neither side.
+    let p = plan(&sweep(text), &standard, &[])?;
+    let k = p.jobs.len();
     let mut best = [f64::INFINITY; 2];
     for jobs in [1, 2, 1, 2, 1, 2] {
         let dir = tempfile::tempdir()?;
@@ -115,15 +133,17 @@ fn main() -> anyhow::Result<()> {
         let s = run_local(&p, &store, &standard, &opts, &AtomicBool::new(false))?;
         let secs = t.elapsed().as_secs_f64();
         assert_eq!(s.ran.len(), k, "{:?}", s.failed);
-        println!(
-            "{k} data jobs (ci preset), --jobs {jobs} × {} threads on {cores} cores: {secs:.2} s ({:.2} s/job)",
-            (cores / jobs).max(1),
-            secs / k as f64
-        );
         best[jobs - 1] = best[jobs - 1].min(secs);
     }
+    for jobs in [1, 2] {
+        println!(
+            "{k} {what}, --jobs {jobs} × {} threads on {cores} cores: {:.2} s",
+            (cores / jobs).max(1),
+            best[jobs - 1]
+        );
+    }
     println!(
-        "speed-up of --jobs 2 over --jobs 1 (best of 3 each): {:.2}×",
+        "  speed-up of --jobs 2 over --jobs 1 (best of 3 each): {:.2}×",
         best[0] / best[1]
     );
     Ok(())
