@@ -85,31 +85,31 @@ pub fn run_local(
     let threads = (opts.cores / k).max(1);
     let n = plan.jobs.len();
     let pos = plan.positions();
-    let mut dependents: Vec<Vec<usize>> = vec![Vec::new(); n];
-    let mut missing: Vec<usize> = vec![0; n];
-    let mut state = vec![State::Waiting; n];
+    let mut dag = Dag {
+        state: vec![State::Waiting; n],
+        dependents: vec![Vec::new(); n],
+        missing: vec![0; n],
+        ready: BTreeSet::new(),
+    };
     let mut summary = Summary::default();
     for (i, job) in plan.jobs.iter().enumerate() {
         for u in job.upstream.values() {
-            dependents[pos[u.as_str()]].push(i);
+            dag.dependents[pos[u.as_str()]].push(i);
         }
-    }
-    for (i, job) in plan.jobs.iter().enumerate() {
         if store.is_done(&job.id) {
-            state[i] = State::Done;
+            dag.state[i] = State::Done;
             summary.already_done += 1;
         }
     }
-    let mut ready = BTreeSet::new();
     for (i, job) in plan.jobs.iter().enumerate() {
-        missing[i] = job
+        dag.missing[i] = job
             .upstream
             .values()
-            .filter(|u| state[pos[u.as_str()]] != State::Done)
+            .filter(|u| dag.state[pos[u.as_str()]] != State::Done)
             .count();
-        if state[i] == State::Waiting && missing[i] == 0 {
-            state[i] = State::Ready;
-            ready.insert(i);
+        if dag.state[i] == State::Waiting && dag.missing[i] == 0 {
+            dag.state[i] = State::Ready;
+            dag.ready.insert(i);
         }
     }
 
@@ -125,6 +125,8 @@ pub fn run_local(
     let (to_coordinator, results) = mpsc::channel::<(usize, Result<Outcome>)>();
 
     std::thread::scope(|scope| -> Result<()> {
+        // Owned here so that any early return closes the channel and lets the workers end.
+        let to_workers = to_workers;
         for _ in 0..k {
             let to_coordinator = to_coordinator.clone();
             let (exec, from_coordinator) = (&exec, &from_coordinator);
@@ -152,24 +154,19 @@ pub fn run_local(
         loop {
             let stopping = stop.load(Ordering::Relaxed);
             while !stopping && running < k {
-                let Some(i) = ready.pop_first() else { break };
+                let Some(i) = dag.ready.pop_first() else {
+                    break;
+                };
                 let id = &plan.jobs[i].id;
                 if store.is_done(id) {
                     summary.already_done += 1;
                     reporter.finished(id, "already done");
-                    finish(
-                        i,
-                        State::Done,
-                        &mut state,
-                        &dependents,
-                        &mut missing,
-                        &mut ready,
-                    );
+                    dag.finish(i, State::Done);
                     continue;
                 }
                 match store.try_lock(id)? {
                     Some(lock) => {
-                        state[i] = State::Running;
+                        dag.state[i] = State::Running;
                         running += 1;
                         let bar = reporter.start(id);
                         to_workers
@@ -177,12 +174,12 @@ pub fn run_local(
                             .expect("workers live until the channel closes");
                     }
                     None => {
-                        state[i] = State::Elsewhere;
+                        dag.state[i] = State::Elsewhere;
                         elsewhere.push(i);
                     }
                 }
             }
-            if running == 0 && (stopping || (ready.is_empty() && elsewhere.is_empty())) {
+            if running == 0 && (stopping || (dag.ready.is_empty() && elsewhere.is_empty())) {
                 break;
             }
             match results.recv_timeout(POLL) {
@@ -195,38 +192,17 @@ pub fn run_local(
                         Outcome::Done { seconds } => {
                             reporter.finished(&id, &format!("done in {seconds:.2}s"));
                             summary.ran.push(id);
-                            finish(
-                                i,
-                                State::Done,
-                                &mut state,
-                                &dependents,
-                                &mut missing,
-                                &mut ready,
-                            );
+                            dag.finish(i, State::Done);
                         }
                         Outcome::AlreadyDone => {
                             summary.already_done += 1;
                             reporter.finished(&id, "already done");
-                            finish(
-                                i,
-                                State::Done,
-                                &mut state,
-                                &dependents,
-                                &mut missing,
-                                &mut ready,
-                            );
+                            dag.finish(i, State::Done);
                         }
                         Outcome::Failed(e) | Outcome::Skipped(e) => {
                             reporter.finished(&id, &format!("FAILED: {e}"));
                             summary.failed.push((id, e));
-                            finish(
-                                i,
-                                State::Failed,
-                                &mut state,
-                                &dependents,
-                                &mut missing,
-                                &mut ready,
-                            );
+                            dag.finish(i, State::Failed);
                         }
                     }
                 }
@@ -240,18 +216,11 @@ pub fn run_local(
                     if store.is_done(&plan.jobs[i].id) {
                         summary.already_done += 1;
                         reporter.finished(&plan.jobs[i].id, "done elsewhere");
-                        finish(
-                            i,
-                            State::Done,
-                            &mut state,
-                            &dependents,
-                            &mut missing,
-                            &mut ready,
-                        );
+                        dag.finish(i, State::Done);
                     } else if store.try_lock(&plan.jobs[i].id)?.is_some() {
                         // Its holder let go without finishing it (failed or died): try it here.
-                        state[i] = State::Ready;
-                        ready.insert(i);
+                        dag.state[i] = State::Ready;
+                        dag.ready.insert(i);
                     } else {
                         still.push(i);
                     }
@@ -263,7 +232,7 @@ pub fn run_local(
         Ok(())
     })?;
 
-    for (i, s) in state.iter().enumerate() {
+    for (i, s) in dag.state.iter().enumerate() {
         match s {
             State::Skipped => summary.skipped.push(plan.jobs[i].id.clone()),
             State::Ready | State::Waiting | State::Elsewhere => summary.stopped += 1,
@@ -275,25 +244,30 @@ pub fn run_local(
     Ok(summary)
 }
 
-/// Records a finished job: a done job may make dependents ready; a failed one skips them all.
-fn finish(
-    i: usize,
-    outcome: State,
-    state: &mut [State],
-    dependents: &[Vec<usize>],
-    missing: &mut [usize],
-    ready: &mut BTreeSet<usize>,
-) {
-    state[i] = outcome;
-    for &d in &dependents[i] {
-        if outcome == State::Done {
-            missing[d] -= 1;
-            if missing[d] == 0 && state[d] == State::Waiting {
-                state[d] = State::Ready;
-                ready.insert(d);
+/// The scheduler's view of the DAG: each job's state, who waits on whom, and what can start.
+struct Dag {
+    state: Vec<State>,
+    dependents: Vec<Vec<usize>>,
+    /// Upstream jobs of each job that are not done yet.
+    missing: Vec<usize>,
+    /// Jobs whose upstream is done, lowest plan position first (upstream-first, deterministic).
+    ready: BTreeSet<usize>,
+}
+
+impl Dag {
+    /// Records a finished job: a done job may make dependents ready; a failed one skips them all.
+    fn finish(&mut self, i: usize, outcome: State) {
+        self.state[i] = outcome;
+        for d in self.dependents[i].clone() {
+            if outcome == State::Done {
+                self.missing[d] -= 1;
+                if self.missing[d] == 0 && self.state[d] == State::Waiting {
+                    self.state[d] = State::Ready;
+                    self.ready.insert(d);
+                }
+            } else if self.state[d] == State::Waiting {
+                self.finish(d, State::Skipped);
             }
-        } else if state[d] == State::Waiting {
-            finish(d, State::Skipped, state, dependents, missing, ready);
         }
     }
 }
