@@ -9,7 +9,6 @@ use super::spec::SweepSpec;
 use super::stage::Registry;
 use super::store::{JobState, Store};
 use anyhow::{Context, Result, bail};
-use indicatif::ProgressBar;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -184,11 +183,12 @@ impl RunArgs {
         let cores = self
             .cores
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-        let report = if std::io::stderr().is_terminal() {
-            Report::Bars
-        } else {
-            Report::Lines
-        };
+        let report =
+            if std::io::stderr().is_terminal() && std::env::var_os("TEMPO_NO_PROGRESS").is_none() {
+                Report::Bars
+            } else {
+                Report::Lines
+            };
         let opts = LocalOptions {
             jobs: self.jobs.unwrap_or(cores),
             cores,
@@ -331,7 +331,7 @@ impl WorkerArgs {
             stop: &stop,
         };
         let lock = store.lock(&job.id)?;
-        let outcome = exec.run(job, &lock, &job_pool(self.threads)?, &ProgressBar::hidden())?;
+        let outcome = exec.run(job, &lock, &job_pool(self.threads)?)?;
         // No index update here: a thousand tasks each rebuilding it would serialise on the
         // store lock; `submit` queues one `tempo status` after the last array instead.
         drop(lock);

@@ -8,7 +8,6 @@ use super::plan::Job;
 use super::stage::{JobContext, Registry};
 use super::store::{JobLock, Store};
 use anyhow::{Result, anyhow};
-use indicatif::ProgressBar;
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::panic::{AssertUnwindSafe, catch_unwind};
@@ -53,13 +52,7 @@ impl Executor<'_> {
     /// Runs `job` inside `pool` (its thread budget) while holding its lock (taken by the
     /// caller), unless it is already done. Callers reuse one pool for many jobs: building a pool
     /// costs more than the framework's whole per-job bookkeeping.
-    pub fn run(
-        &self,
-        job: &Job,
-        lock: &JobLock,
-        pool: &rayon::ThreadPool,
-        progress: &ProgressBar,
-    ) -> Result<Outcome> {
+    pub fn run(&self, job: &Job, lock: &JobLock, pool: &rayon::ThreadPool) -> Result<Outcome> {
         let threads = pool.current_num_threads();
         if self.store.is_done(&job.id) {
             return Ok(Outcome::AlreadyDone);
@@ -84,7 +77,6 @@ impl Executor<'_> {
                 dir: &work,
                 upstream: &upstream,
                 threads,
-                progress,
                 log: Mutex::new(File::create(work.join("log.txt"))?),
                 stop: self.stop,
             };

@@ -120,7 +120,7 @@ pub fn run_local(
         retries: opts.retries,
         stop,
     };
-    let (to_workers, from_coordinator) = mpsc::channel::<(usize, JobLock, ProgressBar)>();
+    let (to_workers, from_coordinator) = mpsc::channel::<(usize, JobLock)>();
     let from_coordinator = Mutex::new(from_coordinator);
     let (to_coordinator, results) = mpsc::channel::<(usize, Result<Outcome>)>();
 
@@ -137,8 +137,8 @@ pub fn run_local(
                         .lock()
                         .unwrap_or_else(|e| e.into_inner())
                         .recv();
-                    let Ok((i, lock, bar)) = next else { break };
-                    let outcome = exec.run(&plan.jobs[i], &lock, &pool, &bar);
+                    let Ok((i, lock)) = next else { break };
+                    let outcome = exec.run(&plan.jobs[i], &lock, &pool);
                     drop(lock);
                     if to_coordinator.send((i, outcome)).is_err() {
                         break;
@@ -168,9 +168,9 @@ pub fn run_local(
                     Some(lock) => {
                         dag.state[i] = State::Running;
                         running += 1;
-                        let bar = reporter.start(id);
+                        reporter.start(id);
                         to_workers
-                            .send((i, lock, bar))
+                            .send((i, lock))
                             .expect("workers live until the channel closes");
                     }
                     None => {
@@ -295,6 +295,9 @@ impl Reporter {
             .progress_chars("=> "),
         );
         overall.set_prefix("sweep");
+        if mode == Report::Bars {
+            crate::progress::host(Some(multi.clone()));
+        }
         Reporter {
             mode,
             multi,
@@ -303,25 +306,22 @@ impl Reporter {
         }
     }
 
-    fn start(&self, id: &str) -> ProgressBar {
+    fn start(&self, id: &str) {
         if self.mode != Report::Bars {
-            return ProgressBar::hidden();
+            return;
         }
         let bar = self.multi.add(ProgressBar::new_spinner());
         bar.set_style(
-            ProgressStyle::with_template(
-                "  {spinner} {prefix} [{bar:20}] {pos}/{len} {msg} ETA {eta}",
-            )
-            .expect("a valid template")
-            .progress_chars("=> "),
+            ProgressStyle::with_template("  {spinner} {prefix} running for {elapsed}")
+                .expect("a valid template")
+                .progress_chars("=> "),
         );
         bar.set_prefix(id.to_string());
         bar.enable_steady_tick(Duration::from_millis(200));
         self.bars
             .lock()
             .unwrap_or_else(|e| e.into_inner())
-            .insert(id.to_string(), bar.clone());
-        bar
+            .insert(id.to_string(), bar);
     }
 
     fn finished(&self, id: &str, what: &str) {
@@ -347,6 +347,9 @@ impl Reporter {
     }
 
     fn done(&self) {
+        if self.mode == Report::Bars {
+            crate::progress::host(None);
+        }
         self.overall.finish_and_clear();
     }
 }

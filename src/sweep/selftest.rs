@@ -107,11 +107,12 @@ impl Stage for Synthetic {
 
     fn run(&self, ctx: &JobContext) -> Result<Metrics> {
         self.log(&format!("start {}", ctx.id))?;
-        ctx.progress.set_length(10);
+        let bar = crate::progress::bar(10, self.name);
         for _ in 0..10 {
             std::thread::sleep(Duration::from_millis(self.test.sleep_ms / 10));
-            ctx.progress.inc(1);
+            bar.inc(1);
         }
+        bar.finish_and_clear();
         if self.matches(&self.test.panic_when, ctx.config) {
             panic!("selftest: {} told to panic", ctx.id);
         }

@@ -7,7 +7,6 @@
 //! so a new stage plugs in by implementing it and adding one line to [`Registry::standard`].
 
 use crate::config::Config;
-use indicatif::ProgressBar;
 use std::collections::BTreeMap;
 use std::fmt::Display;
 use std::fs::File;
@@ -45,6 +44,8 @@ pub trait Stage: Send + Sync {
 }
 
 /// What a running job gets: its configuration, a folder to write, its upstream outputs, threads.
+/// Long loops show progress with [`crate::progress::bar`]; under `tempo run` those bars join
+/// the scheduler's display below the overall and per-job lines.
 pub struct JobContext<'a> {
     /// The job's id (`data-3fa19c0d2b7e4a11`).
     pub id: &'a str,
@@ -56,8 +57,6 @@ pub struct JobContext<'a> {
     pub upstream: &'a BTreeMap<String, PathBuf>,
     /// Compute threads this job may use; `run` already executes inside a rayon pool this size.
     pub threads: usize,
-    /// The job's own progress bar (set a length and advance it; hidden when not on a terminal).
-    pub progress: &'a ProgressBar,
     pub(crate) log: Mutex<File>,
     pub(crate) stop: &'a AtomicBool,
 }
