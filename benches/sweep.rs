@@ -102,11 +102,11 @@ fn main() -> anyhow::Result<()> {
         cores,
     )?;
     speedup(
-        "pipeline jobs (data, base, probe, control, 4 × meta; ci preset, 50 steps each)",
+        "pipeline jobs (data, base, probe, control, 4 × meta; ci preset, 20 steps each)",
         "preset = \"ci\"\nstages = [\"probe\", \"control\", \"meta\"]\n[set]\n\
          data.episodes_per_task = 50\ndata.star_episodes_per_task = 20\n\
-         base.steps = 50\nbase.eval_every = 25\nbase.eval_episodes = 32\n\
-         probe.steps = 50\ncontrol.steps = 50\ncontrol.eval_episodes = 32\nmeta.steps = 50\n\
+         base.steps = 20\nbase.eval_every = 10\nbase.eval_episodes = 16\n\
+         probe.steps = 20\ncontrol.steps = 20\ncontrol.eval_episodes = 16\nmeta.steps = 20\n\
          [grid]\nmeta.kl_weight = [0, 0.1, 0.3, 1]\n"
             .to_string(),
         cores,
