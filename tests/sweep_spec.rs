@@ -187,6 +187,21 @@ fn unknown_stage_names_the_line() {
 }
 
 #[test]
+fn slurm_resources_are_checked() {
+    let e = err("[slurm]\ncpus = \"two\"\n");
+    assert_eq!((e.line, e.key.as_deref()), (Some(2), Some("slurm")));
+    let e = err("[slurm]\nmemory = \"2G\"\n");
+    assert!(e.to_string().contains("memory"), "{e}");
+    let spec = parse("preset = \"ci\"\n[slurm.stages.bsae]\ncpus = 2\n").unwrap();
+    let e = plan(&spec, &Registry::standard(), &[]).unwrap_err();
+    assert_eq!(e.key.as_deref(), Some("slurm.stages.bsae"));
+    let spec = parse("[slurm]\ncpus = 4\nmem = \"8G\"\n[slurm.stages.data]\ncpus = 1\n").unwrap();
+    let data = spec.slurm.for_stage("data");
+    assert_eq!((data.cpus, data.mem.as_deref()), (Some(1), Some("8G")));
+    assert_eq!(spec.slurm.for_stage("base").cpus, Some(4));
+}
+
+#[test]
 fn shipped_sweeps_parse_and_plan() {
     for file in ["sweeps/quick.toml", "sweeps/ci.toml", "sweeps/example.toml"] {
         let spec = SweepSpec::load(Path::new(file)).unwrap();

@@ -129,6 +129,18 @@ pub fn plan(spec: &SweepSpec, registry: &Registry, only: &[Only]) -> Result<Plan
             ));
         }
     }
+    for stage in spec.slurm.stages.keys() {
+        if registry.get(stage).is_none() {
+            return Err(loc.error(
+                None,
+                Some(&format!("slurm.stages.{stage}")),
+                format!(
+                    "no stage `{stage}` (stages here: {})",
+                    registry.names().join(", ")
+                ),
+            ));
+        }
+    }
     if targets.is_empty() {
         return Err(loc.error(None, Some("stages"), "no stages to run"));
     }

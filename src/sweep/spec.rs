@@ -83,15 +83,12 @@ pub struct Ablation {
 }
 
 /// Slurm resources: defaults plus per-stage overrides (`[slurm.stages.base]`).
-#[derive(Clone, Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Clone, Debug, Default)]
 pub struct SlurmSpec {
     /// Resources of every stage unless overridden.
-    #[serde(flatten)]
     pub default: Resources,
     /// Per-stage overrides, by stage name.
-    #[serde(default)]
-    pub stages: toml::map::Map<String, Value>,
+    pub stages: std::collections::BTreeMap<String, Resources>,
 }
 
 /// What one Slurm array task asks for.
@@ -131,9 +128,7 @@ impl SlurmSpec {
     /// The resources of one stage's array tasks.
     pub fn for_stage(&self, stage: &str) -> Resources {
         match self.stages.get(stage) {
-            Some(v) => self
-                .default
-                .merged(&v.clone().try_into().expect("checked when parsing")),
+            Some(over) => self.default.merged(over),
             None => self.default.clone(),
         }
     }
@@ -406,19 +401,7 @@ impl SweepSpec {
         }
 
         let slurm = match get("slurm") {
-            Some(v) => {
-                let spec: SlurmSpec = deserialize(&loc, "slurm", v)?;
-                for (stage, over) in &spec.stages {
-                    over.clone().try_into::<Resources>().map_err(|e| {
-                        loc.error(
-                            Some(v.span()),
-                            Some(&format!("slurm.stages.{stage}")),
-                            e.message().to_string(),
-                        )
-                    })?;
-                }
-                spec
-            }
+            Some(v) => slurm_spec(&loc, v)?,
             None => SlurmSpec::default(),
         };
         let selftest = get("selftest")
@@ -563,6 +546,29 @@ fn deserialize<'de, T: Deserialize<'de>>(
             e.message().to_string(),
         )
     })
+}
+
+/// `[slurm]`: its own keys are the default resources, `[slurm.stages.NAME]` override them.
+/// Read field by field (not with serde's flatten) so a bad value is reported at its own line.
+fn slurm_spec(loc: &Locator, v: &Spanned<DeValue>) -> Result<SlurmSpec, SpecError> {
+    let mut defaults = DeTable::new();
+    let mut stages = std::collections::BTreeMap::new();
+    for (k, x) in table(loc, "slurm", v)?.iter() {
+        if k.get_ref() != "stages" {
+            defaults.insert(k.clone(), x.clone());
+            continue;
+        }
+        for (stage, over) in table(loc, "slurm.stages", x)?.iter() {
+            let key = format!("slurm.stages.{}", stage.get_ref());
+            stages.insert(stage.get_ref().to_string(), deserialize(loc, &key, over)?);
+        }
+    }
+    let default = deserialize(
+        loc,
+        "slurm",
+        &Spanned::new(v.span(), DeValue::Table(defaults)),
+    )?;
+    Ok(SlurmSpec { default, stages })
 }
 
 /// The leaves of a table as dotted keys: `[grid] meta.kl_weight = [..]` and
