@@ -6,7 +6,8 @@
 //! `afterok`: with `afterok` one failed dataset would leave every later array pending forever.
 //! Instead each worker checks that its upstream jobs are done and records itself as skipped if
 //! not, which keeps the same failure isolation as the local scheduler. The store's locks make a
-//! resubmitted or duplicated task harmless.
+//! resubmitted or duplicated task harmless. A last one-task job runs `tempo status` after every
+//! array has ended, which refreshes the run index once instead of once per task.
 
 use super::plan::Plan;
 use super::spec::{Resources, SlurmSpec};

@@ -9,13 +9,15 @@
 //! results/NAME/tmp/locks/ID.lock held while a process runs job ID
 //! results/NAME/tmp/failed/ID/    the last failed attempt of job ID: error.txt, log.txt
 //! results/NAME/tmp/spec/ID.json  what job ID is (stage, config, upstream): what workers run
+//! results/NAME/tmp/slurm/        sbatch scripts, their job lists and task logs
 //! ```
 //!
 //! A job folder appears in `jobs/` only by an atomic rename of a complete folder, so "the folder
 //! exists" is the completion marker: a killed process leaves at most a stale folder in
 //! `tmp/work/`, never a half-written result. A job runs only under its lock file's exclusive
 //! lock, which the OS drops when the holder dies, so concurrent `tempo run`s and Slurm workers
-//! on one store each job exactly once. Nothing in `jobs/` is ever overwritten or deleted.
+//! on one store run each job exactly once; the shared files (plan, index) are written under the
+//! store's `.lock` and replaced atomically. Nothing in `jobs/` is ever overwritten or deleted.
 //! Everything but the sweep file and the index lives in `jobs/` and `tmp/`, which git ignores:
 //! a plan of 10,000 runs is megabytes, not something to commit beside a report.
 
