@@ -15,6 +15,9 @@ if ! command -v slurmctld >/dev/null 2>&1 || ! command -v munged >/dev/null 2>&1
     apt-get install -y -q slurm-wlm munge
 fi
 
+# Whether the daemon whose pid file is $1 is alive (no pgrep: slim images lack procps).
+running() { [ -s "$1" ] && kill -0 "$(cat "$1")" 2>/dev/null; }
+
 host=$(hostname -s)
 # The node's real layout (sockets, cores, threads) as slurmd sees it, so slurmd does not refuse it;
 # leave 1 GiB of memory to the OS (RealMemory is in MiB).
@@ -32,7 +35,7 @@ chown -R munge:munge /etc/munge /var/log/munge /var/lib/munge /run/munge
 chmod 0700 /etc/munge /var/log/munge /var/lib/munge
 chmod 0755 /run/munge
 chmod 0400 /etc/munge/munge.key
-if ! pgrep -x munged >/dev/null; then
+if ! running /run/munge/munged.pid; then
     runuser -u munge -- /usr/sbin/munged
 fi
 
@@ -76,10 +79,10 @@ CONF
 # No cgroup.conf: proctrack/linuxproc and task/none need no cgroups (containers often lack them).
 rm -f "$conf_dir/cgroup.conf"
 
-if ! pgrep -x slurmctld >/dev/null; then
+if ! running /run/slurmctld.pid; then
     /usr/sbin/slurmctld
 fi
-if ! pgrep -x slurmd >/dev/null; then
+if ! running /run/slurmd.pid; then
     /usr/sbin/slurmd
 fi
 
