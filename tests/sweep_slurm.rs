@@ -30,7 +30,11 @@ fn tempo(dir: &Path, args: &[&str]) -> std::process::Output {
 #[test]
 fn submit_runs_the_sweep_on_slurm_with_failure_isolation() {
     if !slurm_available() {
-        eprintln!(
+        // Written to the stderr handle, not with eprintln!: the test harness captures the macros'
+        // output of passing tests, and a skip must be seen in a plain `cargo test`.
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
             "SKIPPED submit_runs_the_sweep_on_slurm_with_failure_isolation: no Slurm here \
              (no sbatch on PATH or no node in sinfo); run `bash .ci/slurm-setup.sh` as root to start one"
         );
