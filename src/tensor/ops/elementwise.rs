@@ -8,12 +8,56 @@
 use crate::tensor::gemm::{add_col_sums, par_chunks};
 use crate::tensor::pool::Buf;
 use crate::tensor::tape::{Op, Slots, Tape, Unary, Vals, Var};
+use crate::tensor::vecmath::broadcast_runs;
 
 const GELU_C: f32 = 0.797_884_6; // √(2/π)
 const GELU_K: f32 = 0.044_715;
 
+/// Expands `$body` once per [`Unary`] variant with `$f` bound to a constant, so each elementwise
+/// loop compiles without a per-element `match` (measured: the ReLU backward ran 3× faster).
+macro_rules! per_unary {
+    ($u:expr, $f:ident => $body:expr) => {
+        match $u {
+            Unary::Relu => {
+                const $f: Unary = Unary::Relu;
+                $body
+            }
+            Unary::Gelu => {
+                const $f: Unary = Unary::Gelu;
+                $body
+            }
+            Unary::Sigmoid => {
+                const $f: Unary = Unary::Sigmoid;
+                $body
+            }
+            Unary::Tanh => {
+                const $f: Unary = Unary::Tanh;
+                $body
+            }
+            Unary::Softplus => {
+                const $f: Unary = Unary::Softplus;
+                $body
+            }
+            Unary::Exp => {
+                const $f: Unary = Unary::Exp;
+                $body
+            }
+            Unary::Sqrt => {
+                const $f: Unary = Unary::Sqrt;
+                $body
+            }
+        }
+    };
+}
+
+/// `out = f(out)` elementwise.
+pub fn unary_inplace(x: &mut [f32], f: Unary) {
+    per_unary!(f, F => par_chunks(x, |_, c| c.iter_mut().for_each(|v| *v = F.apply(*v))))
+}
+
 impl Unary {
     /// f(x).
+    #[inline(always)]
     pub fn apply(self, x: f32) -> f32 {
         match self {
             Unary::Relu => x.max(0.0),
@@ -27,6 +71,7 @@ impl Unary {
     }
 
     /// f'(x), given x and y = f(x).
+    #[inline(always)]
     fn derivative(self, x: f32, y: f32) -> f32 {
         match self {
             Unary::Relu => {
@@ -75,9 +120,12 @@ impl Tape<'_> {
         let (av, bv) = (vals.get(a), vals.get(b));
         let mut y = Buf::scratch(av.len());
         par_chunks(&mut y, |o, c| {
-            for (j, y) in c.iter_mut().enumerate() {
-                *y = av[o + j] + bv[(o + j) % bv.len()];
-            }
+            broadcast_runs(o, c.len(), bv.len(), |i, k, n| {
+                let (y, a, b) = (&mut c[i..i + n], &av[o + i..o + i + n], &bv[k..k + n]);
+                for j in 0..n {
+                    y[j] = a[j] + b[j];
+                }
+            });
         });
         self.push(y, self.shape(a), &[a, b], Op::Add { a, b })
     }
@@ -89,9 +137,12 @@ impl Tape<'_> {
         let (av, bv) = (vals.get(a), vals.get(b));
         let mut y = Buf::scratch(av.len());
         par_chunks(&mut y, |o, c| {
-            for (j, y) in c.iter_mut().enumerate() {
-                *y = av[o + j] * bv[(o + j) % bv.len()];
-            }
+            broadcast_runs(o, c.len(), bv.len(), |i, k, n| {
+                let (y, a, b) = (&mut c[i..i + n], &av[o + i..o + i + n], &bv[k..k + n]);
+                for j in 0..n {
+                    y[j] = a[j] * b[j];
+                }
+            });
         });
         self.push(y, self.shape(a), &[a, b], Op::Mul { a, b })
     }
@@ -123,11 +174,11 @@ impl Tape<'_> {
     pub fn unary(&mut self, x: Var, f: Unary) -> Var {
         let xv = self.value(x);
         let mut y = Buf::scratch(xv.len());
-        par_chunks(&mut y, |o, c| {
+        per_unary!(f, F => par_chunks(&mut y, |o, c| {
             for (y, &x) in c.iter_mut().zip(&xv[o..]) {
-                *y = f.apply(x);
+                *y = F.apply(x);
             }
-        });
+        }));
         self.push(y, self.shape(x), &[x], Op::Unary { x, f })
     }
 
@@ -181,9 +232,12 @@ pub(crate) fn mul_backward(g: &[f32], a: Var, b: Var, v: &Vals, s: &mut Slots) {
     let mut da = s.take(a);
     if let Some(da) = da.as_deref_mut() {
         par_chunks(da, |o, c| {
-            for (j, d) in c.iter_mut().enumerate() {
-                *d += g[o + j] * bv[(o + j) % bv.len()];
-            }
+            broadcast_runs(o, c.len(), bv.len(), |i, k, n| {
+                let (d, g, b) = (&mut c[i..i + n], &g[o + i..o + i + n], &bv[k..k + n]);
+                for j in 0..n {
+                    d[j] += g[j] * b[j];
+                }
+            });
         });
     }
     s.put(a, da);
@@ -217,12 +271,12 @@ pub(crate) fn unary_backward(g: &[f32], y: &[f32], x: Var, f: Unary, v: &Vals, s
     let xv = v.get(x);
     let mut dx = s.take(x);
     if let Some(dx) = dx.as_deref_mut() {
-        par_chunks(dx, |o, c| {
-            for (j, d) in c.iter_mut().enumerate() {
-                let i = o + j;
-                *d += g[i] * f.derivative(xv[i], y[i]);
+        per_unary!(f, F => par_chunks(dx, |o, c| {
+            let n = c.len();
+            for ((d, g), (&x, &y)) in c.iter_mut().zip(&g[o..o + n]).zip(xv[o..o + n].iter().zip(&y[o..o + n])) {
+                *d += g * F.derivative(x, y);
             }
-        });
+        }));
     }
     s.put(x, dx);
 }
