@@ -19,4 +19,5 @@ pub mod model;
 pub mod probe;
 pub mod progress;
 pub mod seed;
+pub mod sweep;
 pub mod tensor;

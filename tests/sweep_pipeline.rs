@@ -1,0 +1,117 @@
+//! Planning the real pipeline (data → base → {probe, control} → meta): which jobs runs share,
+//! and which config changes reach which job hashes.
+
+use std::path::Path;
+use tempo::sweep::plan::plan;
+use tempo::sweep::{Plan, Registry, SweepSpec};
+
+fn planned(text: &str) -> Plan {
+    let spec = SweepSpec::parse(Path::new("p.toml"), text.to_string()).unwrap();
+    plan(&spec, &Registry::standard(), &[]).unwrap()
+}
+
+fn count(p: &Plan, stage: &str) -> usize {
+    p.jobs.iter().filter(|j| j.stage == stage).count()
+}
+
+#[test]
+fn a_kl_sweep_trains_one_base_and_one_metacontroller_per_value() {
+    let p = planned(
+        "preset = \"ci\"\nstages = [\"meta\", \"probe\"]\n\
+         [grid]\nmeta.kl_weight = [0, 0.05, 0.1, 0.17, 0.3, 0.5, 1]\nmeta.base = [\"frozen\", \"cotrain\"]\n",
+    );
+    assert_eq!(p.runs.len(), 14);
+    assert_eq!(count(&p, "data"), 1);
+    assert_eq!(
+        count(&p, "base"),
+        1,
+        "every frozen metacontroller shares one base"
+    );
+    assert_eq!(count(&p, "probe"), 1, "the probe does not read meta.*");
+    assert_eq!(count(&p, "meta"), 14);
+    let base = &p.jobs.iter().find(|j| j.stage == "base").unwrap().id;
+    for run in &p.runs {
+        let meta = p.jobs.iter().find(|j| j.id == run.jobs["meta"]).unwrap();
+        let frozen = run.config.meta.base == tempo::config::BaseMode::Frozen;
+        assert_eq!(
+            meta.upstream.get("base") == Some(base),
+            frozen,
+            "{:?}",
+            run.labels
+        );
+        assert_eq!(meta.level, if frozen { 2 } else { 1 });
+    }
+}
+
+#[test]
+fn downstream_changes_leave_upstream_hashes_alone() {
+    let ids = |set: &str| {
+        let p = planned(&format!(
+            "preset = \"ci\"\nstages = [\"meta\", \"control\"]\n[set]\n{set}\n"
+        ));
+        p.runs[0].jobs.clone()
+    };
+    let a = ids("meta.kl_weight = 0.1");
+    let b = ids("meta.kl_weight = 0.3");
+    for stage in ["data", "base", "control"] {
+        assert_eq!(a[stage], b[stage], "{stage} does not read meta.kl_weight");
+    }
+    assert_ne!(a["meta"], b["meta"]);
+    // A base change reaches base, and through it everything downstream, but not data.
+    let c = ids(&format!("meta.kl_weight = 0.1\nbase.seed = {}", 99));
+    assert_eq!(a["data"], c["data"]);
+    for stage in ["base", "control", "meta"] {
+        assert_ne!(a[stage], c[stage], "{stage} is downstream of base");
+    }
+    // A data change reaches every stage.
+    let d = ids("meta.kl_weight = 0.1\ndata.epsilon = 0.2");
+    for stage in ["data", "base", "control", "meta"] {
+        assert_ne!(a[stage], d[stage], "{stage} is downstream of data");
+    }
+}
+
+#[test]
+fn a_tiny_real_pipeline_runs_end_to_end_and_indexes_every_stage() {
+    use std::sync::atomic::AtomicBool;
+    use tempo::sweep::Store;
+    use tempo::sweep::local::{LocalOptions, Report, run_local};
+    // Every stage at a size that only checks the wiring (seconds, not results).
+    let p = planned(
+        "preset = \"ci\"\nstages = [\"probe\", \"control\", \"meta\"]\n[set]\n\
+         data.episodes_per_task = 8\ndata.star_episodes_per_task = 4\ndata.trace_episodes = 0\n\
+         base.steps = 10\nbase.eval_every = 5\nbase.eval_episodes = 8\nbase.batch = 8\n\
+         probe.steps = 5\ncontrol.steps = 5\ncontrol.eval_episodes = 8\ncontrol.batch = 8\n\
+         meta.steps = 5\nmeta.batch = 8\nmeta.trace_trajectories = 1\n\
+         [grid]\nmeta.base = [\"frozen\", \"cotrain\"]\n",
+    );
+    assert_eq!(p.jobs.len(), 6);
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(&dir.path().join("store")).unwrap();
+    let opts = LocalOptions {
+        jobs: 2,
+        cores: 2,
+        retries: 0,
+        report: Report::Quiet,
+    };
+    let registry = Registry::standard();
+    let s = run_local(&p, &store, &registry, &opts, &AtomicBool::new(false)).unwrap();
+    assert!(s.failed.is_empty(), "{:?}", s.failed);
+    assert_eq!(s.ran.len(), 6);
+    store.write_index(&p).unwrap();
+    let index = std::fs::read_to_string(store.root().join("index.csv")).unwrap();
+    let header = index.lines().next().unwrap();
+    for column in [
+        "meta.base",
+        "data:d.success_rate",
+        "base:train.steps",
+        "probe:job",
+        "control:job",
+        "meta:metrics.f1",
+    ] {
+        assert!(
+            header.split(',').any(|c| c == column),
+            "no {column} in {header}"
+        );
+    }
+    assert_eq!(index.lines().filter(|l| l.contains(",done,")).count(), 2);
+}
