@@ -7,6 +7,7 @@ use tempo::env::obs;
 
 fn small() -> Config {
     let mut c = Config::preset(Preset::Ci);
+    c.env = Config::preset(Preset::Paper).env; // the paper's 7×7 grid: 637-dim observations
     c.data.episodes_per_task = 12;
     c.data.star_episodes_per_task = 6;
     c.data.epsilon = 0.2;

@@ -159,6 +159,7 @@ fn cpu() -> Config {
     c.base.eval_every = 500;
     c.base.patience = 6; // early stopping on validation NLL
     c.base.eval_episodes = 500;
+    c.base.greedy = true; // arg-max rollouts: a task-blind imitator's sampling noise ends episodes
     c.probe.steps = 2000;
     c.control.steps = 2000;
     c.control.batch = 64;
@@ -171,14 +172,22 @@ fn cpu() -> Config {
 
 fn ci() -> Config {
     let mut c = cpu();
-    c.data.episodes_per_task = 500;
-    c.data.star_episodes_per_task = 200;
+    // A smaller grid (allowed for `ci`: the rules are the paper's, only G and W shrink), chosen by
+    // measurement: on 5×5 with 2 walls a width-32 model reaches ~0.28 task-agnostic success in
+    // 4000 steps (≈ 4 min on 2 cores), where 7×7 needs far longer.
+    c.env.grid = 5;
+    c.env.walls = 2;
+    c.data.episodes_per_task = 2000;
+    c.data.star_episodes_per_task = 500;
     c.data.trace_episodes = 4;
     c.base.width = 32;
     c.base.mlp = 64;
-    c.base.steps = 1500;
-    c.base.eval_every = 250;
-    c.base.eval_episodes = 200;
+    c.base.steps = 4000;
+    c.base.lr = 2e-3; // measured: val accuracy 0.775 vs 0.725 at 1e-3 after 3000 steps
+    c.base.eval_every = 500;
+    c.base.patience = 4;
+    c.base.greedy = true;
+    c.base.eval_episodes = 300;
     c.probe.steps = 500;
     c.control.steps = 500;
     c.control.eval_episodes = 200;
