@@ -39,6 +39,15 @@ fn setup(c: &Config) -> (Dataset, MetaModel, BaseModel) {
     (d, MetaModel::new(c, base.clone()).unwrap(), base)
 }
 
+/// Metacontroller training on every trajectory of `d`.
+fn train_on_all(
+    c: &Config,
+    model: &mut MetaModel,
+    d: &Dataset,
+) -> anyhow::Result<tempo::meta::stage::MetaParts> {
+    train(c, model, d, (0..d.trajectories.len()).collect(), None)
+}
+
 fn logits(model: &BaseModel, batch: &SeqBatch) -> Vec<f32> {
     let mut t = Tape::new(&model.store);
     let x = model.inputs(&mut t, batch);
@@ -201,14 +210,7 @@ fn frozen_training_changes_only_the_metacontroller() {
         }
     }
     drop(t);
-    train(
-        &c,
-        &mut model,
-        &d,
-        (0..d.trajectories.len()).collect(),
-        None,
-    )
-    .unwrap();
+    train_on_all(&c, &mut model, &d).unwrap();
     let changed = common::changed_only_under(&before, &model.base.store, "meta.");
     assert!(changed > 5, "{changed} metacontroller tensors changed");
 }
@@ -220,14 +222,7 @@ fn cotraining_updates_the_base() {
     let (d, mut model, _) = setup(&c);
     let id = model.base.store.id("blocks.0.attn.qkv.weight").unwrap();
     let before = model.base.store.value(id).to_vec();
-    train(
-        &c,
-        &mut model,
-        &d,
-        (0..d.trajectories.len()).collect(),
-        None,
-    )
-    .unwrap();
+    train_on_all(&c, &mut model, &d).unwrap();
     assert_ne!(model.base.store.value(id), &before[..]);
 }
 
@@ -237,13 +232,6 @@ fn a_nan_loss_stops_meta_training_naming_the_step() {
     let (d, mut model, _) = setup(&c);
     let id = model.base.store.id("meta.encoder.out.bias").unwrap();
     model.base.store.value_mut(id)[0] = f32::NAN;
-    let err = train(
-        &c,
-        &mut model,
-        &d,
-        (0..d.trajectories.len()).collect(),
-        None,
-    )
-    .unwrap_err();
+    let err = train_on_all(&c, &mut model, &d).unwrap_err();
     assert!(err.to_string().contains("step 0"), "{err}");
 }

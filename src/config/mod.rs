@@ -380,13 +380,13 @@ impl Config {
                 return Err(invalid(key, "must be ≥ 1".into()));
             }
         }
-        if b.width % b.heads != 0 {
+        if !b.width.is_multiple_of(b.heads) {
             return Err(invalid(
                 "base.heads",
                 format!("must divide base.width = {}, got {}", b.width, b.heads),
             ));
         }
-        if b.mlp == 0 || b.mlp % b.width != 0 {
+        if b.mlp == 0 || !b.mlp.is_multiple_of(b.width) {
             return Err(invalid(
                 "base.mlp",
                 format!(
@@ -427,7 +427,7 @@ impl Config {
                 format!("must be in [0, 100], got {}", self.meta.kl_weight),
             ));
         }
-        if !(self.meta.gumbel_temperature > 0.0) {
+        if self.meta.gumbel_temperature.is_nan() || self.meta.gumbel_temperature <= 0.0 {
             return Err(invalid("meta.gumbel_temperature", "must be > 0".into()));
         }
         if !(0.0..0.9).contains(&self.meta.val_fraction) {

@@ -343,7 +343,7 @@ impl Metacontroller {
         let col = t.reshape(e, [n, d, 1]);
         let y = t.bmm(down, col, false, false);
         let u = t.bmm(up, y, false, false);
-        let u = t.reshape(u, s.clone());
+        let u = t.reshape(u, s);
         t.add(e, u)
     }
 

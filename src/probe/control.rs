@@ -84,7 +84,7 @@ impl SubgoalControllers {
             let (down, up) = (t.param(self.down[g]), t.param(self.up[g]));
             let z = t.linear(e, down, None);
             let u = t.linear(z, up, None);
-            let m = t.input(&mask, shape.clone());
+            let m = t.input(&mask, shape);
             let u = t.mul(u, m);
             out = t.add(out, u);
         }

@@ -34,13 +34,14 @@ pub fn to_bytes_with_metadata(
     Ok(safetensors::serialize(views, metadata)?)
 }
 
-/// Every f32 tensor of safetensors bytes by name, and the header metadata.
-pub fn read_all(
-    bytes: &[u8],
-) -> anyhow::Result<(
+/// Tensors by name, and the header's string metadata.
+pub type TensorsAndMetadata = (
     std::collections::HashMap<String, Vec<f32>>,
     std::collections::HashMap<String, String>,
-)> {
+);
+
+/// Every f32 tensor of safetensors bytes by name, and the header metadata.
+pub fn read_all(bytes: &[u8]) -> anyhow::Result<TensorsAndMetadata> {
     let (_, header) = SafeTensors::read_metadata(bytes)?;
     let st = SafeTensors::deserialize(bytes)?;
     let mut out = std::collections::HashMap::new();

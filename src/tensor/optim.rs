@@ -96,12 +96,8 @@ impl AdamW {
         let mut moments = ParamStore::new();
         for (id, p) in store.iter() {
             if let Some(Some((m, v))) = self.moments.get(id.index()) {
-                moments.insert(&format!("{}.exp_avg", p.name), p.shape.clone(), m.clone())?;
-                moments.insert(
-                    &format!("{}.exp_avg_sq", p.name),
-                    p.shape.clone(),
-                    v.clone(),
-                )?;
+                moments.insert(&format!("{}.exp_avg", p.name), p.shape, m.clone())?;
+                moments.insert(&format!("{}.exp_avg_sq", p.name), p.shape, v.clone())?;
             }
         }
         super::io::to_bytes_with_metadata(&moments, [("step".to_string(), self.t.to_string())])
