@@ -161,7 +161,7 @@ fn train_step(
     batch: &SeqBatch,
     step: usize,
 ) -> Result<(LossParts, f32)> {
-    let mut grads = {
+    let (mut grads, parts) = {
         let mut t = Tape::new(&model.store);
         let x = model.inputs(&mut t, batch);
         let logits = model.forward(&mut t, x);
@@ -172,16 +172,17 @@ fn train_step(
                 "base training diverged: the loss is {value} at step {step}; lower base.lr or set base.grad_clip"
             );
         }
-        let grads = t.backward(loss)?;
-        (grads, parts)
+        (t.backward(loss)?, parts)
     };
-    let norm = if model.cfg.grad_clip > 0.0 {
-        clip_grad_norm(&mut grads.0, model.cfg.grad_clip as f32)
+    // Clipping at +∞ only measures the norm, for the metrics.
+    let max_norm = if model.cfg.grad_clip > 0.0 {
+        model.cfg.grad_clip as f32
     } else {
-        clip_grad_norm(&mut grads.0, f32::INFINITY)
+        f32::INFINITY
     };
-    adam.step(&mut model.store, &grads.0);
-    Ok((grads.1, norm))
+    let norm = clip_grad_norm(&mut grads, max_norm);
+    adam.step(&mut model.store, &grads);
+    Ok((parts, norm))
 }
 
 /// Mean loss parts over `batches`, weighted by real steps, without recording gradients.
