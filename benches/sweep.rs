@@ -66,12 +66,7 @@ fn main() -> anyhow::Result<()> {
     for jobs in [1, 2] {
         let dir = tempfile::tempdir()?;
         let store = Store::open(&dir.path().join("store"))?;
-        let opts = LocalOptions {
-            jobs,
-            cores,
-            retries: 0,
-            report: Report::Quiet,
-        };
+        let opts = quiet(jobs, cores);
         let t = Instant::now();
         let s = run_local(&p, &store, &registry, &opts, &AtomicBool::new(false))?;
         let run = t.elapsed().as_secs_f64();
@@ -115,6 +110,16 @@ fn main() -> anyhow::Result<()> {
 
 /// Wall time of a sweep of real stage jobs with `--jobs 1` and `--jobs 2`, alternated, best of
 /// three each, so other load on the machine biases neither side.
+/// Scheduler options for a timed run: `jobs` at once on `cores`, no retries, no display.
+fn quiet(jobs: usize, cores: usize) -> LocalOptions {
+    LocalOptions {
+        jobs,
+        cores,
+        retries: 0,
+        report: Report::Quiet,
+    }
+}
+
 fn speedup(what: &str, text: String, cores: usize) -> anyhow::Result<()> {
     let standard = Registry::standard();
     let p = plan(&sweep(text), &standard, &[])?;
@@ -123,14 +128,14 @@ fn speedup(what: &str, text: String, cores: usize) -> anyhow::Result<()> {
     for jobs in [1, 2, 1, 2, 1, 2] {
         let dir = tempfile::tempdir()?;
         let store = Store::open(&dir.path().join("store"))?;
-        let opts = LocalOptions {
-            jobs,
-            cores,
-            retries: 0,
-            report: Report::Quiet,
-        };
         let t = Instant::now();
-        let s = run_local(&p, &store, &standard, &opts, &AtomicBool::new(false))?;
+        let s = run_local(
+            &p,
+            &store,
+            &standard,
+            &quiet(jobs, cores),
+            &AtomicBool::new(false),
+        )?;
         let secs = t.elapsed().as_secs_f64();
         assert_eq!(s.ran.len(), k, "{:?}", s.failed);
         best[jobs - 1] = best[jobs - 1].min(secs);

@@ -28,6 +28,11 @@ fn write_sweep(dir: &Path, seeds: usize, sleep_ms: u64) -> PathBuf {
     path
 }
 
+/// What `tempo status results/s` prints in `dir`.
+fn status_text(dir: &Path) -> String {
+    String::from_utf8_lossy(&run(dir, &["status", "results/s"]).stdout).into_owned()
+}
+
 fn run(dir: &Path, args: &[&str]) -> Output {
     let out = tempo().current_dir(dir).args(args).output().unwrap();
     assert!(
@@ -172,8 +177,7 @@ fn two_concurrent_runs_do_every_job_exactly_once() {
     };
     assert_eq!(ran(&a) + ran(&b), 8);
 
-    let status = run(dir.path(), &["status", "results/s"]);
-    let text = String::from_utf8_lossy(&status.stdout);
+    let text = status_text(dir.path());
     assert!(
         text.contains("total             8        0        0        0        0"),
         "{text}"
@@ -195,8 +199,7 @@ fn failing_sweep_exits_nonzero_and_status_shows_the_error() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("1 jobs failed"));
-    let status = run(dir.path(), &["status", "results/s"]);
-    let text = String::from_utf8_lossy(&status.stdout);
+    let text = status_text(dir.path());
     assert!(text.contains("told to panic"), "{text}");
     assert!(
         text.contains("beta              1        0        1        0        0"),
