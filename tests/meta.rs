@@ -185,6 +185,42 @@ fn forced_switching_switches_every_step() {
 }
 
 #[test]
+fn the_first_step_always_takes_a_fresh_code() {
+    let c = config();
+    let (d, model, _) = setup(&c);
+    let batch = SeqBatch::new(&d, &[0, 1, 2], &model.base.input);
+    let mut t = Tape::new(&model.base.store);
+    let (_, out) = model.forward(
+        &mut t,
+        &batch,
+        &Noise::none(batch.batch, batch.steps, c.meta.n_z),
+    );
+    let (beta, z, mu) = (t.value(out.beta), t.value(out.z), t.value(out.mu));
+    let n = c.meta.n_z;
+    for b in 0..batch.batch {
+        let first = b * batch.steps;
+        assert_eq!(beta[first], 1.0, "β_1 ≡ 1 (trajectory {b})");
+        assert_eq!(
+            &z[first * n..(first + 1) * n],
+            &mu[first * n..(first + 1) * n]
+        );
+        // Later steps are the learned switch's: strictly inside (0, 1) at initialisation.
+        assert!(beta[first + 1] > 0.0 && beta[first + 1] < 1.0);
+    }
+}
+
+#[test]
+fn kl_warmup_holds_the_weight_at_zero_then_ramps_to_alpha() {
+    use tempo::meta::stage::kl_ramp;
+    assert_eq!(kl_ramp(0, 0), 1.0, "no warm-up: α from the first step");
+    assert_eq!(kl_ramp(0, 100), 0.0);
+    assert_eq!(kl_ramp(100, 100), 0.0);
+    assert_eq!(kl_ramp(150, 100), 0.5);
+    assert_eq!(kl_ramp(200, 100), 1.0);
+    assert_eq!(kl_ramp(10_000, 100), 1.0);
+}
+
+#[test]
 fn frozen_training_changes_only_the_metacontroller() {
     let c = config();
     let (d, mut model, _) = setup(&c);
@@ -196,6 +232,7 @@ fn frozen_training_changes_only_the_metacontroller() {
         &mut t,
         &batch,
         &Noise::none(batch.batch, batch.steps, c.meta.n_z),
+        c.meta.kl_weight as f32,
     );
     let grads = t.backward(loss).unwrap();
     let up = model.base.store.id("meta.decoder.up.weight").unwrap();

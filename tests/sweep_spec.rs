@@ -203,9 +203,18 @@ fn slurm_resources_are_checked() {
 
 #[test]
 fn shipped_sweeps_parse_and_plan() {
-    for file in ["sweeps/quick.toml", "sweeps/ci.toml", "sweeps/example.toml"] {
-        let spec = SweepSpec::load(Path::new(file)).unwrap();
-        let p = plan(&spec, &Registry::for_spec(&spec), &[]).unwrap();
-        assert!(!p.jobs.is_empty(), "{file}");
+    let mut files = 0;
+    for entry in std::fs::read_dir("sweeps").unwrap() {
+        let file = entry.unwrap().path();
+        if file.extension().is_some_and(|e| e == "toml") {
+            let spec = SweepSpec::load(&file).unwrap();
+            let p = plan(&spec, &Registry::for_spec(&spec), &[]).unwrap();
+            assert!(!p.jobs.is_empty(), "{}", file.display());
+            files += 1;
+        }
     }
+    assert!(
+        files >= 5,
+        "every shipped sweep file is checked ({files} found)"
+    );
 }

@@ -174,6 +174,10 @@ pub enum BaseMode {
 pub struct MetaConfig {
     /// α: weight of Σ_t KL(N(μ_t, Σ_t) ‖ N(0, I)), not weighted by β (App. E.1).
     pub kl_weight: f64,
+    /// KL warm-up w: the KL weight is 0 for the first w steps, then ramps linearly to α over the
+    /// next w (0: α from the first step, as in the paper). tempo's own: with a short budget any
+    /// α > 0 from the start keeps the codes at the prior (posterior collapse, measured).
+    pub kl_warmup: usize,
     /// Controlled layer l (after block l).
     pub layer: usize,
     /// `frozen` or `cotrain`.

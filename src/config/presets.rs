@@ -114,6 +114,7 @@ fn paper() -> Config {
         },
         meta: MetaConfig {
             kl_weight: 0.1,          // Table A9: α searched over [0, 0.05, 0.1, 0.17, 0.3, 0.5, 1]
+            kl_warmup: 0,            // the paper uses none
             layer: 3,                // Table A9: L/2 of 6
             base: BaseMode::Frozen,  // §5: the base is frozen
             forced_switch: false,    // App. C.4.1 ablation off
@@ -163,12 +164,21 @@ fn cpu() -> Config {
     c.base.eval_episodes = 500;
     c.base.greedy = true; // arg-max rollouts: a task-blind imitator's sampling noise ends episodes
     c.probe.steps = 2000;
-    c.control.steps = 2000;
+    // Table A7's 3200 steps at 1/8 of its batch (≈ 6 min per layer). Measured at L/2 against
+    // 2000 steps: post-training success 0.010 vs 0.006, first unseen transition taken 143 vs 109
+    // times in 500 episodes; lr 3e-3 instead of 1e-3 gave 0.008.
+    c.control.steps = 3200;
     c.control.batch = 64;
     c.control.eval_episodes = 500;
     c.meta.layer = 2; // L/2 of 4
     c.meta.steps = 3000;
     c.meta.batch = 64;
+    // With 1/170 of Table A9's budget, α > 0 from the first step keeps every code at the prior
+    // (posterior collapse, measured at α ∈ {0.03, 0.05, 0.1} and lr up to 1e-2): the codes become
+    // useful only after a few hundred free steps. So α is 0 for the first `kl_warmup` steps and
+    // then ramps to its value, and the LR is 3e-3 (README: Metacontroller).
+    c.meta.lr = 3e-3;
+    c.meta.kl_warmup = 1000;
     c
 }
 
@@ -192,6 +202,7 @@ fn ci() -> Config {
     c.probe.steps = 500;
     c.control.steps = 500;
     c.control.eval_episodes = 200;
-    c.meta.steps = 600;
+    c.meta.steps = 1500;
+    c.meta.kl_warmup = 500;
     c
 }

@@ -12,7 +12,10 @@
 //! * β_t = σ(f_switch(e_t, h_{t−1}, z_{t−1})) (Eq. 16), an MLP (open question 3); with
 //!   `meta.gumbel` the logit gets logistic noise and a temperature (Gumbel-sigmoid, App. C.6);
 //!   with `meta.forced_switch` β ≡ 1 (App. C.4.1).
-//! * z_t = β_t z̃_t + (1 − β_t) z_{t−1}, z_0 = 0 (Eq. 17; open question 5).
+//! * z_t = β_t z̃_t + (1 − β_t) z_{t−1} (Eq. 17) with β_1 ≡ 1, so z_1 = z̃_1 (open question 5).
+//!   With z_0 = 0 and a learned β_1 the code 0 is a free, noise-free controller: training with
+//!   it collapsed to β ≡ 0 (no switch at all, rate 0) at every α tried, because any sampled z̃
+//!   costs NLL and 0 costs nothing. Every trajectory therefore starts with one switch.
 //! * U_t = up(z_t) · down(z_t) from a one-hidden-layer hypernetwork (Eq. 18), rank `meta.rank`;
 //!   the `up` head starts at zero, so training starts at the unmodified base model.
 
@@ -291,7 +294,7 @@ impl Metacontroller {
         for step in 0..steps {
             let zt = t.slice(z_tilde, 1, step, 1);
             let zt = t.reshape(zt, [b, c.n_z]);
-            let beta = if c.forced_switch {
+            let beta = if c.forced_switch || step == 0 {
                 t.input(&vec![1.0; b], [b, 1])
             } else {
                 let et = t.slice(e, 1, step, 1);
@@ -308,8 +311,8 @@ impl Metacontroller {
                 }
                 t.sigmoid(logit)
             };
-            // β ≡ 1 under forced switching: z_t = z̃_t exactly.
-            let z = if c.forced_switch {
+            // β ≡ 1 under forced switching and at t = 1: z_t = z̃_t exactly.
+            let z = if c.forced_switch || step == 0 {
                 zt
             } else {
                 integrate(t, beta, zt, z_prev, spread)

@@ -8,7 +8,8 @@
 //! trajectory), switches per trajectory (β_t > 0.5 at any t, so a single initial switch counts
 //! one), the fraction of β in [0.1, 0.9], boundary precision/recall/F1 against ground-truth subgoal
 //! changes (t ≥ 1, ± `meta.tolerance` steps), and the accuracy of a nearest-centroid classifier
-//! of the subgoal from the code active at the end of each ground-truth segment.
+//! of the subgoal from the code active at the middle of each ground-truth segment (the middle, so
+//! that a switch a step early or late does not hand the next segment's code to this one).
 
 use super::{MetaOutput, Metacontroller, Noise};
 use crate::analysis::boundaries::{BoundaryCounts, nearest_centroid_accuracy};
@@ -77,12 +78,13 @@ impl MetaModel {
         (logits, out.expect("the intervention ran"))
     }
 
-    /// Eq. 3 per real step: NLL + α KL.
+    /// Eq. 3 per real step: NLL + α KL (α = `kl_weight`, which the warm-up varies).
     pub fn loss(
         &self,
         t: &mut Tape,
         batch: &SeqBatch,
         noise: &Noise,
+        kl_weight: f32,
     ) -> (Var, MetaParts, MetaOutput) {
         let (logits, out) = self.forward(t, batch, noise);
         let (nll, parts) = self.base.loss(t, logits, batch);
@@ -95,7 +97,7 @@ impl MetaModel {
             nll: parts.action_nll,
             kl: t.value(kl)[0],
         };
-        let weighted = t.scale(kl, self.meta.cfg.kl_weight as f32);
+        let weighted = t.scale(kl, kl_weight);
         (t.add(nll, weighted), parts, out)
     }
 }
@@ -119,7 +121,8 @@ pub fn train(
         let noise = Noise::draw(batch.batch, batch.steps, c.n_z, c.gumbel, &mut rng);
         let grads = {
             let mut t = Tape::new(&model.base.store);
-            let (loss, parts, _) = model.loss(&mut t, &batch, &noise);
+            let alpha = c.kl_weight * kl_ramp(step, c.kl_warmup);
+            let (loss, parts, _) = model.loss(&mut t, &batch, &noise, alpha as f32);
             let v = t.value(loss)[0];
             if !v.is_finite() {
                 bail!(
@@ -143,6 +146,14 @@ pub fn train(
     Ok(last)
 }
 
+/// The KL weight's factor at `step` with warm-up `w`: 0 for w steps, then linear to 1 over w.
+pub fn kl_ramp(step: usize, w: usize) -> f64 {
+    if w == 0 {
+        return 1.0;
+    }
+    (step.saturating_sub(w) as f64 / w as f64).min(1.0)
+}
+
 /// What the metacontroller discovered, measured on held-out trajectories.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct MetaMetrics {
@@ -163,7 +174,8 @@ pub struct MetaMetrics {
     pub precision: f64,
     pub recall: f64,
     pub f1: f64,
-    /// Nearest-centroid accuracy of the subgoal from the code at the end of each true segment.
+    /// Nearest-centroid accuracy of the subgoal from the code at the middle of each true segment
+    /// (fit on the first half of the segments, scored on the second).
     pub code_accuracy: f64,
 }
 
@@ -194,7 +206,7 @@ pub fn evaluate(
         let mut t = Tape::new(&model.base.store);
         t.set_grad_enabled(false);
         let noise = Noise::none(batch.batch, batch.steps, c.n_z);
-        let (_, parts, out) = model.loss(&mut t, &batch, &noise);
+        let (_, parts, out) = model.loss(&mut t, &batch, &noise, c.kl_weight as f32);
         let n = batch.real_steps();
         nll_sum += parts.nll as f64 * n as f64;
         kl_sum += parts.kl as f64 * n as f64;
@@ -225,10 +237,12 @@ pub fn evaluate(
         switches += tr.beta.iter().filter(|&&b| b > 0.5).count();
         m.true_switches_per_trajectory += truth.len() as f64;
         m.boundaries.add(&predicted, &truth, c.tolerance);
-        // The code at the last step of each true segment.
+        // The code at the middle of each true segment.
+        let mut start = 0;
         for s in 0..tr.subgoals.len() {
             if s + 1 == tr.subgoals.len() || tr.switches[s + 1] {
-                codes.push((tr.z[s].clone(), tr.subgoals[s]));
+                codes.push((tr.z[(start + s) / 2].clone(), tr.subgoals[s]));
+                start = s + 1;
             }
         }
     }

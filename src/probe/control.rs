@@ -126,6 +126,9 @@ impl Intervention for GroundTruthSwitching<'_> {
 pub struct LayerControl {
     pub layer: usize,
     pub final_nll: f32,
+    /// Wall time of the controller training and its training steps per second.
+    pub train_seconds: f64,
+    pub train_steps_per_s: f64,
     /// The post-training task with controllers switched in ground-truth order.
     pub post: RolloutStats,
 }
@@ -169,7 +172,9 @@ pub fn run(config: &Config, base: &BaseModel, data: &Dataset) -> Result<ControlR
             c.rank,
             crate::seed::derive(c.seed, &[layer as u64]),
         )?;
+        let start = std::time::Instant::now();
         let final_nll = train(config, &mut model, &ctrl, data)?;
+        let train_seconds = start.elapsed().as_secs_f64();
         let mut switching = GroundTruthSwitching {
             controllers: &ctrl,
             model: &model,
@@ -180,6 +185,8 @@ pub fn run(config: &Config, base: &BaseModel, data: &Dataset) -> Result<ControlR
         out.push(LayerControl {
             layer,
             final_nll,
+            train_seconds,
+            train_steps_per_s: c.steps as f64 / train_seconds,
             post,
         });
     }

@@ -35,6 +35,8 @@ pub struct ProbeReport {
     pub majority: f32,
     pub train_steps: usize,
     pub val_steps: usize,
+    /// Wall time of feature extraction and every layer's fit.
+    pub seconds: f64,
 }
 
 /// Residual streams e_0..e_L of every step of `indices`, as `[layer][step × width]`, with the
@@ -68,6 +70,7 @@ pub fn residual_features(
 /// Trains and scores one probe per layer on D* (`data`).
 pub fn run(config: &Config, model: &BaseModel, data: &Dataset) -> Result<ProbeReport> {
     let p = &config.probe;
+    let start = std::time::Instant::now();
     let (train_idx, val_idx) = split(data.trajectories.len(), p.val_fraction, p.seed);
     let (train_x, train_y) = residual_features(model, data, &train_idx);
     let (val_x, val_y) = residual_features(model, data, &val_idx);
@@ -98,6 +101,7 @@ pub fn run(config: &Config, model: &BaseModel, data: &Dataset) -> Result<ProbeRe
         majority: *counts.iter().max().unwrap_or(&0) as f32 / val_y.len().max(1) as f32,
         train_steps: train_y.len(),
         val_steps: val_y.len(),
+        seconds: start.elapsed().as_secs_f64(),
     })
 }
 
