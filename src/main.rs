@@ -25,9 +25,10 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
-    /// Summarise a dataset file written by `tempo data`.
+    /// Summarise a dataset file written by `tempo data`, or print the β/z traces of a
+    /// `tempo meta train` run (switches against the true subgoal changes, codes per segment).
     Inspect {
-        /// A D.mcap or Dstar.mcap file.
+        /// A D.mcap or Dstar.mcap file, or a metacontroller's traces.mcap.
         file: PathBuf,
     },
     /// Pretrain the base model on D and measure it in the environment.
@@ -157,6 +158,10 @@ fn main() -> Result<()> {
             println!("{}\n{}", summary.d, summary.d_star);
         }
         Command::Inspect { file } => {
+            if let Some(traces) = tempo::meta::stage::read_traces(&file)? {
+                traces.iter().for_each(|t| print!("{}", t.render()));
+                return Ok(());
+            }
             let d = tempo::data::read_mcap(&file)?;
             println!(
                 "{}",

@@ -272,3 +272,37 @@ fn a_nan_loss_stops_meta_training_naming_the_step() {
     let err = train_on_all(&c, &mut model, &d).unwrap_err();
     assert!(err.to_string().contains("step 0"), "{err}");
 }
+
+#[test]
+fn traces_round_trip_through_mcap_and_render_the_switches() {
+    let c = config();
+    let (d, model, _) = setup(&c);
+    let (_, traces) = tempo::meta::stage::evaluate(&c, &model, &d, &[0, 1, 2]);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("traces.mcap");
+    tempo::meta::stage::write_traces(&path, &traces).unwrap();
+    let back = tempo::meta::stage::read_traces(&path).unwrap().unwrap();
+    assert_eq!(back.len(), traces.len());
+    for (a, b) in traces.iter().zip(&back) {
+        assert_eq!(a.index, b.index);
+        assert_eq!(a.beta, b.beta);
+        assert_eq!(a.z, b.z);
+        assert_eq!(a.subgoals, b.subgoals);
+        assert_eq!(a.switches, b.switches);
+        let text = b.render();
+        let beta_row = text.lines().nth(1).unwrap().trim_start_matches("  β>0.5 ");
+        assert!(
+            beta_row.starts_with('|'),
+            "β_1 ≡ 1 shows as a switch: {text}"
+        );
+        assert_eq!(beta_row.chars().count(), b.beta.len());
+    }
+    // A dataset file has no /meta channel.
+    let data_path = dir.path().join("Dstar.mcap");
+    tempo::data::write_mcap(&data_path, &d, 0).unwrap();
+    assert!(
+        tempo::meta::stage::read_traces(&data_path)
+            .unwrap()
+            .is_none()
+    );
+}

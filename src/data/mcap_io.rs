@@ -295,3 +295,31 @@ pub fn write_json_trace(path: &Path, topic: &str, rows: &[(u64, serde_json::Valu
         Ok(())
     })
 }
+
+/// The JSON messages on `topic` of an MCAP file, in file order; `None` when the file has no
+/// channel of that name (e.g. a dataset file).
+pub fn read_json_trace(path: &Path, topic: &str) -> Result<Option<Vec<serde_json::Value>>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let records = mcap::read::ChunkFlattener::new_with_options(
+        &bytes,
+        mcap::read::Options::ValidateChunkCrcs.into(),
+    )
+    .with_context(|| format!("{} is not an MCAP file", path.display()))?;
+    let (mut channel, mut rows) = (None, Vec::new());
+    for record in records {
+        match record.with_context(|| format!("{}: damaged MCAP record stream", path.display()))? {
+            Record::Channel(c) if c.topic == topic => channel = Some(c.id),
+            Record::Message { header, data } if Some(header.channel_id) == channel => {
+                rows.push(serde_json::from_slice(&data).with_context(|| {
+                    format!(
+                        "{}: message {} is not JSON",
+                        path.display(),
+                        header.sequence
+                    )
+                })?);
+            }
+            _ => {}
+        }
+    }
+    Ok(channel.map(|_| rows))
+}
