@@ -202,6 +202,9 @@ fn ci() -> Config {
     c.probe.steps = 500;
     c.control.steps = 500;
     c.control.eval_episodes = 200;
+    // Measured on the ci base (α = 0.1, seed 0): 1500 steps with a 500-step warm-up reach
+    // boundary F1 0.90; with α from the first step, or ramped from 0 without the free phase,
+    // every code stays at the prior.
     c.meta.steps = 1500;
     c.meta.kl_warmup = 500;
     c
