@@ -108,8 +108,6 @@ fn main() -> anyhow::Result<()> {
     )
 }
 
-/// Wall time of a sweep of real stage jobs with `--jobs 1` and `--jobs 2`, alternated, best of
-/// three each, so other load on the machine biases neither side.
 /// Scheduler options for a timed run: `jobs` at once on `cores`, no retries, no display.
 fn quiet(jobs: usize, cores: usize) -> LocalOptions {
     LocalOptions {
@@ -120,6 +118,8 @@ fn quiet(jobs: usize, cores: usize) -> LocalOptions {
     }
 }
 
+/// Wall time of a sweep of real stage jobs with `--jobs 1` and `--jobs 2`, alternated, best of
+/// three each, so other load on the machine biases neither side.
 fn speedup(what: &str, text: String, cores: usize) -> anyhow::Result<()> {
     let standard = Registry::standard();
     let p = plan(&sweep(text), &standard, &[])?;

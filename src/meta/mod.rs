@@ -294,7 +294,9 @@ impl Metacontroller {
         for step in 0..steps {
             let zt = t.slice(z_tilde, 1, step, 1);
             let zt = t.reshape(zt, [b, c.n_z]);
-            let beta = if c.forced_switch || step == 0 {
+            // β ≡ 1 under forced switching and at t = 1: z_t = z̃_t exactly.
+            let fixed = c.forced_switch || step == 0;
+            let beta = if fixed {
                 t.input(&vec![1.0; b], [b, 1])
             } else {
                 let et = t.slice(e, 1, step, 1);
@@ -311,8 +313,7 @@ impl Metacontroller {
                 }
                 t.sigmoid(logit)
             };
-            // β ≡ 1 under forced switching and at t = 1: z_t = z̃_t exactly.
-            let z = if c.forced_switch || step == 0 {
+            let z = if fixed {
                 zt
             } else {
                 integrate(t, beta, zt, z_prev, spread)

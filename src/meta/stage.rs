@@ -237,13 +237,8 @@ pub fn evaluate(
         switches += tr.beta.iter().filter(|&&b| b > 0.5).count();
         m.true_switches_per_trajectory += truth.len() as f64;
         m.boundaries.add(&predicted, &truth, c.tolerance);
-        // The code at the middle of each true segment.
-        let mut start = 0;
-        for s in 0..tr.subgoals.len() {
-            if s + 1 == tr.subgoals.len() || tr.switches[s + 1] {
-                codes.push((tr.z[(start + s) / 2].clone(), tr.subgoals[s]));
-                start = s + 1;
-            }
+        for (start, end) in tr.segments() {
+            codes.push((tr.z[(start + end) / 2].clone(), tr.subgoals[end]));
         }
     }
     let n = traces.len().max(1) as f64;
@@ -310,11 +305,25 @@ pub fn run_stage(
         metrics,
         seconds: start.elapsed().as_secs_f64(),
     };
-    crate::probe::write_summary(out, &report)?;
+    crate::model::train::write_summary(out, &report)?;
     Ok(report)
 }
 
 impl Trace {
+    /// The true subgoal segments as inclusive step ranges `(start, end)`, in order.
+    pub fn segments(&self) -> Vec<(usize, usize)> {
+        let n = self.subgoals.len();
+        let mut out = Vec::new();
+        let mut start = 0;
+        for s in 0..n {
+            if s + 1 == n || self.switches[s + 1] {
+                out.push((start, s));
+                start = s + 1;
+            }
+        }
+        out
+    }
+
     /// Two text rows over time: `β` marks steps with β > 0.5, `truth` the true subgoal changes
     /// (and the first step); then the code at the middle of each true segment.
     pub fn render(&self) -> String {
@@ -330,20 +339,16 @@ impl Trace {
             row(&|s| self.beta[s] > 0.5),
             row(&|s| s == 0 || self.switches[s]),
         );
-        let mut start = 0;
-        for s in 0..self.subgoals.len() {
-            if s + 1 == self.subgoals.len() || self.switches[s + 1] {
-                let z: Vec<String> = self.z[(start + s) / 2]
-                    .iter()
-                    .map(|v| format!("{v:+.2}"))
-                    .collect();
-                out += &format!(
-                    "  subgoal {} (t {start}..={s}): z = [{}]\n",
-                    self.subgoals[s],
-                    z.join(" ")
-                );
-                start = s + 1;
-            }
+        for (start, end) in self.segments() {
+            let z: Vec<String> = self.z[(start + end) / 2]
+                .iter()
+                .map(|v| format!("{v:+.2}"))
+                .collect();
+            out += &format!(
+                "  subgoal {} (t {start}..={end}): z = [{}]\n",
+                self.subgoals[end],
+                z.join(" ")
+            );
         }
         out
     }

@@ -66,6 +66,6 @@ pub fn run_stage(config: &Config, data_dir: &Path, run_dir: &Path) -> Result<Bas
         post,
         rollout_steps_per_s: steps / start.elapsed().as_secs_f64(),
     };
-    crate::probe::write_summary(run_dir, &report)?;
+    super::train::write_summary(run_dir, &report)?;
     Ok(report)
 }

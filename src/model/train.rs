@@ -260,6 +260,15 @@ pub fn append_jsonl(path: &Path, value: &impl Serialize) -> Result<()> {
     Ok(())
 }
 
+/// Writes a stage's report as `out/summary.json` (creating `out`), atomically.
+pub fn write_summary(out: &Path, report: &impl Serialize) -> Result<()> {
+    std::fs::create_dir_all(out)?;
+    atomic_write(
+        &out.join("summary.json"),
+        serde_json::to_string_pretty(report)?.as_bytes(),
+    )
+}
+
 /// Writes `bytes` to `path` through a temporary file and a rename, so `path` is never partial.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("partial");

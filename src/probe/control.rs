@@ -245,6 +245,6 @@ pub fn run_stage(
 ) -> Result<ControlReport> {
     let (model, data) = super::load_inputs(config, base_dir, data_dir)?;
     let report = run(config, &model, &data)?;
-    super::write_summary(out, &report)?;
+    crate::model::train::write_summary(out, &report)?;
     Ok(report)
 }

@@ -189,15 +189,6 @@ pub fn load_base(config: &Config, base_dir: &std::path::Path) -> Result<BaseMode
     )
 }
 
-/// Writes a stage's report as `out/summary.json` (creating `out`).
-pub fn write_summary(out: &std::path::Path, report: &impl Serialize) -> Result<()> {
-    std::fs::create_dir_all(out)?;
-    crate::model::train::atomic_write(
-        &out.join("summary.json"),
-        serde_json::to_string_pretty(report)?.as_bytes(),
-    )
-}
-
 /// The `probe` stage: probes of the base in `base_dir` on `data_dir/Dstar.mcap`, written to
 /// `out/summary.json`.
 pub fn run_stage(
@@ -208,6 +199,6 @@ pub fn run_stage(
 ) -> Result<ProbeReport> {
     let (model, data) = load_inputs(config, base_dir, data_dir)?;
     let report = run(config, &model, &data)?;
-    write_summary(out, &report)?;
+    crate::model::train::write_summary(out, &report)?;
     Ok(report)
 }

@@ -2,18 +2,24 @@
 //! instead of one sequential f32 chain, and an inlined polynomial `exp` instead of a libm call
 //! per element (the attention softmax spent most of its time in scalar `expf`).
 
-/// Σ x, with eight partial sums.
-#[inline]
-pub fn sum(x: &[f32]) -> f32 {
+/// Σ f(x), with eight partial sums.
+#[inline(always)]
+fn sum_by(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     let mut acc = [0.0f32; 8];
     let c = x.chunks_exact(8);
-    let tail: f32 = c.remainder().iter().sum();
+    let tail: f32 = c.remainder().iter().map(|&v| f(v)).sum();
     for v in c {
         for k in 0..8 {
-            acc[k] += v[k];
+            acc[k] += f(v[k]);
         }
     }
     acc.iter().sum::<f32>() + tail
+}
+
+/// Σ x, with eight partial sums.
+#[inline]
+pub fn sum(x: &[f32]) -> f32 {
+    sum_by(x, |v| v)
 }
 
 /// Σ a ⊙ b, with eight partial sums.
@@ -40,15 +46,7 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// Σ (x − m)², with eight partial sums.
 #[inline]
 pub fn sq_dev(x: &[f32], m: f32) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let c = x.chunks_exact(8);
-    let tail: f32 = c.remainder().iter().map(|v| (v - m) * (v - m)).sum();
-    for v in c {
-        for k in 0..8 {
-            acc[k] += (v[k] - m) * (v[k] - m);
-        }
-    }
-    acc.iter().sum::<f32>() + tail
+    sum_by(x, |v| (v - m) * (v - m))
 }
 
 /// Splits the element range `o..o + len` of a tensor into runs that stay inside one repeat of a

@@ -50,6 +50,19 @@ macro_rules! per_unary {
     };
 }
 
+/// `f(&mut out[i], a[i], b[i mod |b|])` for every i, in parallel chunks; `b` is broadcast over
+/// the leading dimensions, walked in contiguous runs so the loop is a plain slice zip.
+fn zip_broadcast(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(&mut f32, f32, f32) + Sync) {
+    par_chunks(out, |o, c| {
+        broadcast_runs(o, c.len(), b.len(), |i, k, n| {
+            let (y, a, b) = (&mut c[i..i + n], &a[o + i..o + i + n], &b[k..k + n]);
+            for j in 0..n {
+                f(&mut y[j], a[j], b[j]);
+            }
+        });
+    });
+}
+
 /// `out = f(out)` elementwise.
 pub fn unary_inplace(x: &mut [f32], f: Unary) {
     per_unary!(f, F => par_chunks(x, |_, c| c.iter_mut().for_each(|v| *v = F.apply(*v))))
@@ -119,14 +132,7 @@ impl Tape<'_> {
         let vals = self.vals();
         let (av, bv) = (vals.get(a), vals.get(b));
         let mut y = Buf::scratch(av.len());
-        par_chunks(&mut y, |o, c| {
-            broadcast_runs(o, c.len(), bv.len(), |i, k, n| {
-                let (y, a, b) = (&mut c[i..i + n], &av[o + i..o + i + n], &bv[k..k + n]);
-                for j in 0..n {
-                    y[j] = a[j] + b[j];
-                }
-            });
-        });
+        zip_broadcast(&mut y, av, bv, |y, a, b| *y = a + b);
         self.push(y, self.shape(a), &[a, b], Op::Add { a, b })
     }
 
@@ -136,14 +142,7 @@ impl Tape<'_> {
         let vals = self.vals();
         let (av, bv) = (vals.get(a), vals.get(b));
         let mut y = Buf::scratch(av.len());
-        par_chunks(&mut y, |o, c| {
-            broadcast_runs(o, c.len(), bv.len(), |i, k, n| {
-                let (y, a, b) = (&mut c[i..i + n], &av[o + i..o + i + n], &bv[k..k + n]);
-                for j in 0..n {
-                    y[j] = a[j] * b[j];
-                }
-            });
-        });
+        zip_broadcast(&mut y, av, bv, |y, a, b| *y = a * b);
         self.push(y, self.shape(a), &[a, b], Op::Mul { a, b })
     }
 
@@ -231,14 +230,7 @@ pub(crate) fn mul_backward(g: &[f32], a: Var, b: Var, v: &Vals, s: &mut Slots) {
     let (av, bv) = (v.get(a), v.get(b));
     let mut da = s.take(a);
     if let Some(da) = da.as_deref_mut() {
-        par_chunks(da, |o, c| {
-            broadcast_runs(o, c.len(), bv.len(), |i, k, n| {
-                let (d, g, b) = (&mut c[i..i + n], &g[o + i..o + i + n], &bv[k..k + n]);
-                for j in 0..n {
-                    d[j] += g[j] * b[j];
-                }
-            });
-        });
+        zip_broadcast(da, g, bv, |d, g, b| *d += g * b);
     }
     s.put(a, da);
     let mut db = s.take(b);
