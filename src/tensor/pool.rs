@@ -2,8 +2,12 @@
 //! drop, so a training step that repeats the same shapes reuses the same memory and does not call
 //! the allocator in steady state.
 //!
-//! Buffers are keyed by exact length (the shapes of a training step repeat exactly). Each thread
-//! has its own free lists, so rayon workers that take scratch buffers never contend on a lock.
+//! Buffers are keyed by a capacity class: the request's length rounded up to one of eight steps
+//! per power of two (at most 1/8 wasted). Sequence batches are padded to their longest
+//! trajectory, so consecutive steps ask for slightly different lengths; exact-length keys missed
+//! on nearly every step, and the fresh pages the kernel had to zero took a third of a
+//! metacontroller step. Each thread has its own free lists, so rayon workers that take scratch
+//! buffers never contend on a lock.
 
 use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
@@ -65,16 +69,23 @@ impl Buf {
         if n == 0 {
             return Self { data: Vec::new() };
         }
-        let parked = FREE.with(|f| f.borrow_mut().get_mut(&n).and_then(Vec::pop));
+        let c = class(n);
+        let parked = FREE.with(|f| f.borrow_mut().get_mut(&c).and_then(Vec::pop));
         let data = match parked {
-            Some(v) => {
+            Some(mut v) => {
                 HITS.with(|h| h.set(h.get() + 1));
-                POOLED_BYTES.with(|b| b.set(b.get() - 4 * n));
+                POOLED_BYTES.with(|b| b.set(b.get() - 4 * c));
+                debug_assert!(v.capacity() >= n);
+                // SAFETY: every pooled vector was created as `vec![0.0; c]` with capacity c and
+                // f32 has no destructor, so all c elements are still initialised.
+                unsafe { v.set_len(n) };
                 v
             }
             None => {
                 MISSES.with(|m| m.set(m.get() + 1));
-                vec![0.0; n]
+                let mut v = vec![0.0; c];
+                v.truncate(n);
+                v
             }
         };
         Self { data }
@@ -107,10 +118,21 @@ impl DerefMut for Buf {
     }
 }
 
+/// The capacity class that serves a request of `n > 0` elements: n rounded up to a multiple of
+/// 2^(⌊log₂ n⌋ − 3), i.e. eight classes per power of two.
+fn class(n: usize) -> usize {
+    if n <= 8 {
+        return n;
+    }
+    let step = 1usize << (usize::BITS - 1 - n.leading_zeros() - 3);
+    n.div_ceil(step) * step
+}
+
 impl Drop for Buf {
     fn drop(&mut self) {
-        let n = self.data.len();
-        if n == 0 {
+        let n = self.data.capacity();
+        // Only vectors made by `scratch` (capacity exactly a class) go back to the pool.
+        if n == 0 || class(n) != n {
             return;
         }
         let bytes = 4 * n;
@@ -143,5 +165,25 @@ mod tests {
         assert_eq!(s1.misses - s0.misses, 1);
         assert_eq!(s1.hits - s0.hits, 1);
         assert!(b.iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn nearby_lengths_share_a_class() {
+        clear();
+        let s0 = stats();
+        let mut a = Buf::scratch(6000);
+        a.fill(7.0);
+        drop(a);
+        let b = Buf::scratch(5900);
+        let s1 = stats();
+        assert_eq!((s1.misses - s0.misses, s1.hits - s0.hits), (1, 1));
+        assert_eq!(b.len(), 5900);
+        drop(b);
+        assert!(Buf::zeros(6100).iter().all(|&x| x == 0.0));
+        for n in 1..5000 {
+            let c = class(n);
+            assert!(c >= n && c - n <= n / 8, "class({n}) = {c}");
+            assert_eq!(class(c), c);
+        }
     }
 }

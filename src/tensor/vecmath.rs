@@ -1,6 +1,7 @@
-//! Reductions and `exp` written so that LLVM vectorises them: eight independent accumulators
-//! instead of one sequential f32 chain, and an inlined polynomial `exp` instead of a libm call
-//! per element (the attention softmax spent most of its time in scalar `expf`).
+//! Reductions and `exp`, `sigmoid`, `tanh` written so that LLVM vectorises them: eight
+//! independent accumulators instead of one sequential f32 chain, and an inlined polynomial `exp`
+//! instead of a libm call per element (the attention softmax spent most of its time in scalar
+//! `expf`, the GRU gates 40% of a metacontroller step in scalar `tanhf`).
 
 /// Σ f(x), with eight partial sums.
 #[inline(always)]
@@ -98,6 +99,26 @@ pub fn exp(x: f32) -> f32 {
     p * f32::from_bits(((k as i32 + 127) as u32) << 23)
 }
 
+/// σ(x) = 1 / (1 + e^{−x}) on the polynomial [`exp`]; relative error ≈ 1e-7 (for x < −87 it
+/// returns ≈ 1.6e-38 instead of the true, smaller value).
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// tanh x = sign(x) · (1 − e^{−2|x|}) / (1 + e^{−2|x|}) on the polynomial [`exp`], and the Taylor
+/// series x − x³/3 + 2x⁵/15 − 17x⁷/315 for |x| < 1/8, where 1 − e^{−2|x|} would cancel; error
+/// below 4e-7 relative everywhere.
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    let a = x.abs();
+    let e = exp(-2.0 * a);
+    let far = ((1.0 - e) / (1.0 + e)).copysign(x);
+    let x2 = x * x;
+    let near = x * (1.0 + x2 * (-1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (-17.0 / 315.0))));
+    if a < 0.125 { near } else { far }
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -109,6 +130,23 @@ mod tests {
             worst = worst.max((a - b).abs() / b);
         }
         assert!(worst < 5e-7, "relative error {worst}");
+    }
+
+    #[test]
+    fn sigmoid_and_tanh_match_libm() {
+        let (mut ws, mut wt) = (0.0f32, 0.0f32);
+        for i in -4000..=4000 {
+            let x = i as f32 * 0.005 + 1e-4;
+            let s = 1.0 / (1.0 + (-x as f64).exp());
+            ws = ws.max(((super::sigmoid(x) as f64 - s) / s).abs() as f32);
+            let t = (x as f64).tanh();
+            wt = wt.max(((super::tanh(x) as f64 - t) / t).abs() as f32);
+        }
+        assert!(ws < 5e-7, "sigmoid relative error {ws}");
+        assert!(wt < 5e-7, "tanh relative error {wt}");
+        assert_eq!(super::tanh(0.0), 0.0);
+        assert_eq!(super::tanh(50.0), 1.0);
+        assert_eq!(super::tanh(-50.0), -1.0);
     }
 
     #[test]

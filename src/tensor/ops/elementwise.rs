@@ -74,9 +74,9 @@ impl Unary {
     pub fn apply(self, x: f32) -> f32 {
         match self {
             Unary::Relu => x.max(0.0),
-            Unary::Gelu => 0.5 * x * (1.0 + (GELU_C * (x + GELU_K * x * x * x)).tanh()),
+            Unary::Gelu => 0.5 * x * (1.0 + tanh(GELU_C * (x + GELU_K * x * x * x))),
             Unary::Sigmoid => sigmoid(x),
-            Unary::Tanh => x.tanh(),
+            Unary::Tanh => tanh(x),
             Unary::Softplus => x.max(0.0) + (-x.abs()).exp().ln_1p(),
             Unary::Exp => x.exp(),
             Unary::Sqrt => x.sqrt(),
@@ -95,7 +95,7 @@ impl Unary {
                 }
             }
             Unary::Gelu => {
-                let t = (GELU_C * (x + GELU_K * x * x * x)).tanh();
+                let t = tanh(GELU_C * (x + GELU_K * x * x * x));
                 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_C * (1.0 + 3.0 * GELU_K * x * x)
             }
             Unary::Sigmoid => y * (1.0 - y),
@@ -107,15 +107,7 @@ impl Unary {
     }
 }
 
-/// The logistic function, stable for large |x|.
-pub fn sigmoid(x: f32) -> f32 {
-    if x >= 0.0 {
-        1.0 / (1.0 + (-x).exp())
-    } else {
-        let e = x.exp();
-        e / (1.0 + e)
-    }
-}
+use crate::tensor::vecmath::{sigmoid, tanh};
 
 impl Tape<'_> {
     fn broadcast_check(&self, a: Var, b: Var, what: &str) {

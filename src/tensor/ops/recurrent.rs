@@ -12,11 +12,11 @@
 //! `dh_0 = a_1 ⊙ γ_1`.
 
 use crate::tensor::gemm::{add_col_sums, gemm, view, view_mut};
-use crate::tensor::ops::elementwise::sigmoid;
 use crate::tensor::ops::linear::linear_forward;
 use crate::tensor::pool::Buf;
 use crate::tensor::shape::Shape;
 use crate::tensor::tape::{Op, Slots, Tape, Vals, Var};
+use crate::tensor::vecmath::{sigmoid, tanh};
 
 /// The four parameters of a GRU layer on a tape.
 #[derive(Clone, Copy, Debug)]
@@ -50,29 +50,26 @@ impl GruRefs<'_> {
     }
 }
 
-/// Combines one row's gate pre-activations into the new state; keeps `(r, z, n, Gh_n)` in
-/// `saved` for backward.
-fn gru_gates(
-    gi: &[f32],
-    gh: &[f32],
-    hprev: Option<&[f32]>,
-    hout: &mut [f32],
-    saved: Option<&mut [f32]>,
-) {
+/// Combines one row's gate pre-activations into the new state `hout` from `hprev`, keeping
+/// `(r, z, n, Gh_n)` in `saved [4H]` for backward. Straight-line slices with the polynomial
+/// sigmoid/tanh, so the loop vectorises.
+fn gru_gates(gi: &[f32], gh: &[f32], hprev: &[f32], hout: &mut [f32], saved: &mut [f32]) {
     let h = hout.len();
-    let mut saved = saved;
+    let (gi_r, gi_z, gi_n) = (&gi[..h], &gi[h..2 * h], &gi[2 * h..3 * h]);
+    let (gh_r, gh_z, gh_n) = (&gh[..h], &gh[h..2 * h], &gh[2 * h..3 * h]);
+    let (sr, rest) = saved[..4 * h].split_at_mut(h);
+    let (sz, rest) = rest.split_at_mut(h);
+    let (sn, sg) = rest.split_at_mut(h);
+    let hprev = &hprev[..h];
     for j in 0..h {
-        let r = sigmoid(gi[j] + gh[j]);
-        let z = sigmoid(gi[h + j] + gh[h + j]);
-        let n = (gi[2 * h + j] + r * gh[2 * h + j]).tanh();
-        let hp = hprev.map_or(0.0, |p| p[j]);
-        hout[j] = (1.0 - z) * n + z * hp;
-        if let Some(sv) = saved.as_deref_mut() {
-            sv[j] = r;
-            sv[h + j] = z;
-            sv[2 * h + j] = n;
-            sv[3 * h + j] = gh[2 * h + j];
-        }
+        let r = sigmoid(gi_r[j] + gh_r[j]);
+        let z = sigmoid(gi_z[j] + gh_z[j]);
+        let n = tanh(gi_n[j] + r * gh_n[j]);
+        hout[j] = (1.0 - z) * n + z * hprev[j];
+        sr[j] = r;
+        sz[j] = z;
+        sn[j] = n;
+        sg[j] = gh_n[j];
     }
 }
 
@@ -99,22 +96,22 @@ pub fn gru_step(h: &mut [f32], x: &[f32], w: &GruRefs) {
     let mut gh = Buf::scratch(rows * 3 * hd);
     linear_forward(&mut gi, x, w.wih, Some(w.bih), rows, x.len() / rows, 3 * hd);
     hidden_gates(&mut gh, Some((h, hd)), w, rows);
-    let mut hn = Buf::scratch(hd);
+    let (mut hn, mut unused) = (Buf::scratch(hd), Buf::scratch(4 * hd));
     for b in 0..rows {
         let (g1, g2) = (
             &gi[b * 3 * hd..(b + 1) * 3 * hd],
             &gh[b * 3 * hd..(b + 1) * 3 * hd],
         );
-        gru_gates(g1, g2, Some(&h[b * hd..(b + 1) * hd]), &mut hn, None);
+        gru_gates(g1, g2, &h[b * hd..(b + 1) * hd], &mut hn, &mut unused);
         h[b * hd..(b + 1) * hd].copy_from_slice(&hn);
     }
 }
 
 /// A GRU over `x [B, T, I]` from `h0 [B, H]` (zeros if `None`): writes all states `out [B, T, H]`
-/// and, when given, the saved gates `[B, T, 4H]`.
-pub fn gru_forward(
+/// and the saved gates `gates [B, T, 4H]`.
+fn gru_forward(
     out: &mut [f32],
-    mut gates: Option<&mut [f32]>,
+    gates: &mut [f32],
     x: &[f32],
     h0: Option<&[f32]>,
     w: &GruRefs,
@@ -126,6 +123,7 @@ pub fn gru_forward(
     let mut gi = Buf::scratch(b * t * 3 * hd);
     linear_forward(&mut gi, x, w.wih, Some(w.bih), b * t, i, 3 * hd);
     let mut gh = Buf::scratch(b * 3 * hd);
+    let zeros = Buf::zeros(hd);
     for step in 0..t {
         if step == 0 {
             hidden_gates(&mut gh, h0.map(|h| (h, hd)), w, b);
@@ -135,14 +133,12 @@ pub fn gru_forward(
         for bi in 0..b {
             let row = bi * t + step;
             let (prev, cur) = out.split_at_mut(row * hd);
-            let hprev = if step == 0 {
-                h0.map(|h| &h[bi * hd..(bi + 1) * hd])
-            } else {
-                Some(&prev[(row - 1) * hd..row * hd])
+            let hprev = match (step, h0) {
+                (0, Some(h)) => &h[bi * hd..(bi + 1) * hd],
+                (0, None) => &zeros[..],
+                _ => &prev[(row - 1) * hd..row * hd],
             };
-            let saved = gates
-                .as_deref_mut()
-                .map(|g| &mut g[row * 4 * hd..(row + 1) * 4 * hd]);
+            let saved = &mut gates[row * 4 * hd..(row + 1) * 4 * hd];
             gru_gates(
                 &gi[row * 3 * hd..(row + 1) * 3 * hd],
                 &gh[bi * 3 * hd..(bi + 1) * 3 * hd],
@@ -180,7 +176,7 @@ impl Tape<'_> {
         };
         gru_forward(
             &mut out,
-            Some(&mut gates),
+            &mut gates,
             vals.get(x),
             h0.map(|h| vals.get(h)),
             &refs,
