@@ -1,0 +1,47 @@
+"""Tabulates the runs of results/meta-cpu/run.sh: WORK/<base>-a<α>-s<seed>/summary.json →
+runs.csv (one row per run) and table.md (mean ± population sd over seeds per base × α).
+
+    python3 results/meta-cpu/table.py WORK [OUT]      # OUT defaults to this folder
+"""
+import csv, glob, json, os, re, statistics as st, sys
+
+work = sys.argv[1]
+out = sys.argv[2] if len(sys.argv) > 2 else os.path.dirname(os.path.abspath(__file__))
+rows = []
+for path in glob.glob(os.path.join(work, '*-a*-s*', 'summary.json')):
+    base, alpha, seed = re.match(r'(\w+)-a([\d.]+)-s(\d+)$', os.path.basename(os.path.dirname(path))).groups()
+    d = json.load(open(path))
+    m = d['metrics']
+    row = dict(base=base, kl_weight=float(alpha), seed=int(seed), seconds=round(d['seconds'], 1),
+               final_nll=d['final_train']['nll'], final_kl=d['final_train']['kl'])
+    row.update({k: v for k, v in m.items() if k != 'boundaries'})
+    row.update({f'boundaries_{k}': v for k, v in m['boundaries'].items()})
+    rows.append(row)
+if not rows:
+    sys.exit(f'no runs under {work}: expected {work}/<base>-a<α>-s<seed>/summary.json')
+order = ['frozen', 'cotrain', 'forced']
+rows.sort(key=lambda r: (order.index(r['base']), r['kl_weight'], r['seed']))
+with open(os.path.join(out, 'runs.csv'), 'w', newline='') as f:
+    w = csv.DictWriter(f, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+
+cols = [('rate', 'rate/step'), ('rate_per_trajectory', 'rate/traj'), ('distortion', 'distortion'),
+        ('switches_per_trajectory', 'switches/traj'), ('beta_ambiguous', 'β∈[.1,.9]'),
+        ('precision', 'precision'), ('recall', 'recall'), ('f1', 'F1'), ('code_accuracy', 'code acc')]
+groups = {}
+for r in rows:
+    groups.setdefault((r['base'], r['kl_weight']), []).append(r)
+lines = ['| base | α | seeds | ' + ' | '.join(c[1] for c in cols) + ' |', '|' + '---|' * (3 + len(cols))]
+for (base, alpha), rs in groups.items():
+    cells = []
+    for key, _ in cols:
+        v = [float(r[key]) for r in rs]
+        mean = st.mean(v)
+        fmt = '{:.2f}' if abs(mean) >= 10 else '{:.3f}'
+        cells.append((fmt + ' ± ' + fmt).format(mean, st.pstdev(v)) if len(v) > 1 else fmt.format(mean))
+    seeds = ','.join(str(r['seed']) for r in rs)
+    lines.append(f'| {base} | {alpha:g} | {seeds} | ' + ' | '.join(cells) + ' |')
+open(os.path.join(out, 'table.md'), 'w').write('\n'.join(lines) + '\n')
+print('\n'.join(lines))
+print(f'{len(rows)} runs, {min(r["seconds"] for r in rows)}–{max(r["seconds"] for r in rows)} s each')
