@@ -1,5 +1,6 @@
 """Tabulates the runs of results/meta-cpu/run.sh: WORK/<base>-a<α>-s<seed>/summary.json →
-runs.csv (one row per run) and table.md (mean ± population sd over seeds per base × α).
+OUT/runs.csv (one row per run), and prints REPORT.md's table (mean ± population sd over seeds
+per base × α).
 
     python3 results/meta-cpu/table.py WORK [OUT]      # OUT defaults to this folder
 """
@@ -7,6 +8,7 @@ import csv, glob, json, os, re, statistics as st, sys
 
 work = sys.argv[1]
 out = sys.argv[2] if len(sys.argv) > 2 else os.path.dirname(os.path.abspath(__file__))
+os.makedirs(out, exist_ok=True)
 rows = []
 for path in glob.glob(os.path.join(work, '*-a*-s*', 'summary.json')):
     base, alpha, seed = re.match(r'(\w+)-a([\d.]+)-s(\d+)$', os.path.basename(os.path.dirname(path))).groups()
@@ -42,6 +44,5 @@ for (base, alpha), rs in groups.items():
         cells.append((fmt + ' ± ' + fmt).format(mean, st.pstdev(v)) if len(v) > 1 else fmt.format(mean))
     seeds = ','.join(str(r['seed']) for r in rs)
     lines.append(f'| {base} | {alpha:g} | {seeds} | ' + ' | '.join(cells) + ' |')
-open(os.path.join(out, 'table.md'), 'w').write('\n'.join(lines) + '\n')
 print('\n'.join(lines))
 print(f'{len(rows)} runs, {min(r["seconds"] for r in rows)}–{max(r["seconds"] for r in rows)} s each')

@@ -4,10 +4,9 @@
 //!
 //! Buffers are keyed by a capacity class: the request's length rounded up to one of eight steps
 //! per power of two (at most 1/8 wasted). Sequence batches are padded to their longest
-//! trajectory, so consecutive steps ask for slightly different lengths; exact-length keys missed
-//! on nearly every step, and the fresh pages the kernel had to zero took a third of a
-//! metacontroller step. Each thread has its own free lists, so rayon workers that take scratch
-//! buffers never contend on a lock.
+//! trajectory, so consecutive steps ask for slightly different lengths; with exact-length keys
+//! each new length allocated fresh memory that the kernel had to page in and zero. Each thread
+//! has its own free lists, so rayon workers that take scratch buffers never contend on a lock.
 
 use std::cell::{Cell, RefCell};
 use std::collections::HashMap;

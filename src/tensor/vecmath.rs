@@ -99,16 +99,16 @@ pub fn exp(x: f32) -> f32 {
     p * f32::from_bits(((k as i32 + 127) as u32) << 23)
 }
 
-/// σ(x) = 1 / (1 + e^{−x}) on the polynomial [`exp`]; relative error ≈ 1e-7 (for x < −87 it
-/// returns ≈ 1.6e-38 instead of the true, smaller value).
+/// σ(x) = 1 / (1 + e^{−x}) on the polynomial [`exp`]; relative error below 5e-7 (for x < −88,
+/// where `exp` clamps, it returns ≈ 6e-39 instead of the true, smaller value).
 #[inline(always)]
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
 }
 
 /// tanh x = sign(x) · (1 − e^{−2|x|}) / (1 + e^{−2|x|}) on the polynomial [`exp`], and the Taylor
-/// series x − x³/3 + 2x⁵/15 − 17x⁷/315 for |x| < 1/8, where 1 − e^{−2|x|} would cancel; error
-/// below 4e-7 relative everywhere.
+/// series x − x³/3 + 2x⁵/15 − 17x⁷/315 for |x| < 1/8, where 1 − e^{−2|x|} would cancel; relative
+/// error below 5e-7.
 #[inline(always)]
 pub fn tanh(x: f32) -> f32 {
     let a = x.abs();

@@ -8,7 +8,7 @@
 use crate::tensor::gemm::{add_col_sums, par_chunks};
 use crate::tensor::pool::Buf;
 use crate::tensor::tape::{Op, Slots, Tape, Unary, Vals, Var};
-use crate::tensor::vecmath::broadcast_runs;
+use crate::tensor::vecmath::{broadcast_runs, sigmoid, tanh};
 
 const GELU_C: f32 = 0.797_884_6; // √(2/π)
 const GELU_K: f32 = 0.044_715;
@@ -106,8 +106,6 @@ impl Unary {
         }
     }
 }
-
-use crate::tensor::vecmath::{sigmoid, tanh};
 
 impl Tape<'_> {
     fn broadcast_check(&self, a: Var, b: Var, what: &str) {
