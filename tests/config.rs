@@ -105,6 +105,9 @@ fn out_of_range_values_are_named() {
         ("data.epsilon=1.5", "data.epsilon"),
         ("data.episodes_per_task=0", "data.episodes_per_task"),
         ("env.max_steps=0", "env.max_steps"),
+        ("meta.val_fraction=0", "meta.val_fraction"),
+        ("meta.embedder_layers=0", "meta.embedder_layers"),
+        ("meta.obs_weight=-1", "meta.obs_weight"),
     ] {
         let err = set(&[o]).unwrap_err();
         assert!(err.to_string().contains(key), "{o}: {err}");
@@ -122,4 +125,13 @@ fn task_colours_beyond_the_grid_are_rejected() {
     // Fewer colours make the Table A1 tasks invalid.
     let err = set(&["env.colours=6"]).unwrap_err();
     assert!(err.to_string().contains("data.tasks"), "{err}");
+}
+
+#[test]
+fn a_bidirectional_embedder_needs_an_even_embedding() {
+    let err = set(&["meta.embedder=bidirectional", "meta.n_s=33"]).unwrap_err();
+    assert!(err.to_string().contains("meta.n_s"), "{err}");
+    let c = set(&["meta.embedder=bidirectional", "meta.embedder_layers=2"]).unwrap();
+    assert_eq!(c.meta.embedder, tempo::config::Embedder::Bidirectional);
+    assert!(set(&["meta.embedder=pooled"]).is_err());
 }

@@ -5,10 +5,10 @@ mod common;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tempo::config::{BaseMode, Config, Preset};
+use tempo::config::{BaseMode, Config, Embedder, Preset};
 use tempo::data::batch::SeqBatch;
 use tempo::data::{self, Dataset, Kind};
-use tempo::meta::stage::{MetaModel, train};
+use tempo::meta::stage::{MetaModel, MetaParts, train};
 use tempo::meta::{Noise, integrate};
 use tempo::model::BaseModel;
 use tempo::tensor::Tape;
@@ -67,6 +67,198 @@ fn integration_takes_the_proposal_at_beta_one_and_holds_at_zero() {
     let beta = t.input(&[0.25, 0.5], [2, 1]);
     let z = integrate(&mut t, beta, zt, zp, ones);
     assert_eq!(t.value(z), &[-0.5, -1.0, -1.5, 2.25, 2.75, 3.25]);
+}
+
+/// μ, log σ², β and z of `model` on `batch` without noise, as `[B, T, ·]` value vectors.
+fn outputs(model: &MetaModel, batch: &SeqBatch) -> [Vec<f32>; 4] {
+    let mut t = Tape::new(&model.base.store);
+    let n_z = model.meta.cfg.n_z;
+    let (_, out) = model.forward(&mut t, batch, &Noise::none(batch.batch, batch.steps, n_z));
+    [out.mu, out.logvar, out.beta, out.z].map(|v| t.value(v).to_vec())
+}
+
+fn set_param(model: &mut MetaModel, name: &str, value: f32) {
+    let id = model.base.store.id(name).unwrap();
+    model.base.store.value_mut(id).fill(value);
+}
+
+#[test]
+fn a_closed_switch_holds_the_first_code_and_an_open_one_takes_each_proposal() {
+    let c = config();
+    let (d, mut model, _) = setup(&c);
+    let batch = SeqBatch::new(&d, &[0, 1], &model.base.input);
+    let n = c.meta.n_z;
+    // β_t = σ(−40 + small) ≈ 4e−18 for t ≥ 1: z_t = z_{t−1} = z_1 through Eq. 17.
+    set_param(&mut model, "meta.switch.out.bias", -40.0);
+    let [mu, _, beta, z] = outputs(&model, &batch);
+    for b in 0..batch.batch {
+        let first = b * batch.steps;
+        for s in 1..d.trajectories[b].len() {
+            let at = first + s;
+            assert!(
+                beta[at] < 1e-12,
+                "β = {} (trajectory {b}, step {s})",
+                beta[at]
+            );
+            for j in 0..n {
+                assert!((z[at * n + j] - z[first * n + j]).abs() < 1e-6);
+            }
+            assert!((0..n).any(|j| mu[at * n + j] != mu[first * n + j]));
+        }
+    }
+    // β_t = σ(40 + small) = 1: z_t = z̃_t = μ_t.
+    set_param(&mut model, "meta.switch.out.bias", 40.0);
+    let [mu, _, beta, z] = outputs(&model, &batch);
+    for b in 0..batch.batch {
+        for s in 0..d.trajectories[b].len() {
+            let at = b * batch.steps + s;
+            assert_eq!(beta[at], 1.0);
+            for j in 0..n {
+                assert!((z[at * n + j] - mu[at * n + j]).abs() < 1e-6);
+            }
+        }
+    }
+}
+
+/// The configuration with each sequence embedder (two layers for `last` and `bidirectional`).
+fn embedders() -> Vec<Config> {
+    [
+        (Embedder::Last, 2),
+        (Embedder::Mean, 1),
+        (Embedder::Bidirectional, 2),
+        (Embedder::None, 1),
+    ]
+    .into_iter()
+    .map(|(e, layers)| {
+        let mut c = config();
+        c.meta.n_s = 6;
+        c.meta.embedder = e;
+        c.meta.embedder_layers = layers;
+        c
+    })
+    .collect()
+}
+
+#[test]
+fn the_sequence_embedder_reads_the_whole_trajectory_unless_it_is_off() {
+    for c in embedders() {
+        let (d, model, _) = setup(&c);
+        let batch = SeqBatch::new(&d, &[0], &model.base.input);
+        let len = batch.steps;
+        let mut late = batch.clone();
+        for v in &mut late.inputs[(len - 1) * batch.input_dim..] {
+            *v += 1.0;
+        }
+        let ([mu, ..], [mu_late, ..]) = (outputs(&model, &batch), outputs(&model, &late));
+        let n = c.meta.n_z;
+        let early = (len - 1) * n;
+        if c.meta.embedder == Embedder::None {
+            assert_eq!(
+                &mu[..early],
+                &mu_late[..early],
+                "causal without an embedder"
+            );
+        } else {
+            assert_ne!(
+                &mu[..n],
+                &mu_late[..n],
+                "{:?}: the first step's posterior sees the last step",
+                c.meta.embedder
+            );
+        }
+    }
+}
+
+#[test]
+fn padding_changes_no_trajectorys_outputs_or_per_step_losses() {
+    for c in embedders() {
+        let (d, model, _) = setup(&c);
+        let lens: Vec<usize> = d.trajectories.iter().map(|t| t.len()).collect();
+        let short = (0..lens.len()).min_by_key(|&i| lens[i]).unwrap();
+        let long = (0..lens.len()).max_by_key(|&i| lens[i]).unwrap();
+        assert!(lens[short] < lens[long]);
+        let alone = SeqBatch::new(&d, &[short], &model.base.input);
+        let padded = SeqBatch::new(&d, &[short, long], &model.base.input);
+        let (a, p) = (outputs(&model, &alone), outputs(&model, &padded));
+        for (k, width) in [c.meta.n_z, c.meta.n_z, 1, c.meta.n_z]
+            .into_iter()
+            .enumerate()
+        {
+            let real = lens[short] * width;
+            for (x, y) in a[k][..real].iter().zip(&p[k][..real]) {
+                assert!(
+                    (x - y).abs() < 1e-5,
+                    "{:?}: output {k}: {x} vs {y}",
+                    c.meta.embedder
+                );
+            }
+        }
+        // Losses are means over real steps: the padded batch's is the step-weighted mean.
+        let parts = |b: &SeqBatch| -> MetaParts {
+            let mut t = Tape::new(&model.base.store);
+            model
+                .loss(&mut t, b, &Noise::none(b.batch, b.steps, c.meta.n_z), 0.1)
+                .1
+        };
+        let long_alone = SeqBatch::new(&d, &[long], &model.base.input);
+        let (ps, pl, pp) = (parts(&alone), parts(&long_alone), parts(&padded));
+        let (ns, nl) = (lens[short] as f32, lens[long] as f32);
+        for (s, l, both) in [(ps.nll, pl.nll, pp.nll), (ps.kl, pl.kl, pp.kl)] {
+            let want = (s * ns + l * nl) / (ns + nl);
+            assert!(
+                (both - want).abs() <= 1e-5 * want.abs().max(1.0),
+                "{both} vs {want}"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_observation_term_needs_its_head_and_adds_lambda_times_its_nll() {
+    let mut c = config();
+    c.meta.obs_weight = 0.5;
+    let d = data::generate(&c, Kind::DStar).unwrap();
+    let base = BaseModel::new(&c.env, &c.base).unwrap();
+    let Err(err) = MetaModel::new(&c, base) else {
+        panic!("a base without an observation head was accepted")
+    };
+    let err = err.to_string();
+    assert!(
+        err.contains("meta.obs_weight") && err.contains("base.obs_weight"),
+        "{err}"
+    );
+    c.base.obs_weight = 0.01;
+    let model = MetaModel::new(&c, BaseModel::new(&c.env, &c.base).unwrap()).unwrap();
+    let batch = SeqBatch::new(&d, &[0, 1], &model.base.input);
+    let mut t = Tape::new(&model.base.store);
+    let noise = Noise::none(batch.batch, batch.steps, c.meta.n_z);
+    let (loss, p, _) = model.loss(&mut t, &batch, &noise, 0.2);
+    assert!(p.obs > 0.0);
+    let want = p.nll + 0.5 * p.obs + 0.2 * p.kl;
+    assert!(
+        (t.value(loss)[0] - want).abs() < 1e-5,
+        "{} vs {want}",
+        t.value(loss)[0]
+    );
+}
+
+#[test]
+fn the_meta_stage_refuses_a_run_without_held_out_trajectories() {
+    let mut c = config();
+    c.meta.base = BaseMode::Cotrain;
+    let mut d = data::generate(&c, Kind::DStar).unwrap();
+    d.trajectories.truncate(3); // 3 × 0.1 rounds to no held-out trajectory
+    let dir = tempfile::tempdir().unwrap();
+    tempo::data::write_mcap(&dir.path().join(Kind::DStar.file_name()), &d, 0).unwrap();
+    let out = dir.path().join("meta");
+    let err = tempo::meta::stage::run_stage(&c, dir.path(), dir.path(), &out)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("meta.val_fraction") && err.contains("0 held out"),
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing written");
 }
 
 #[test]
@@ -270,7 +462,8 @@ fn a_nan_loss_stops_meta_training_naming_the_step() {
     let id = model.base.store.id("meta.encoder.out.bias").unwrap();
     model.base.store.value_mut(id)[0] = f32::NAN;
     let err = train_on_all(&c, &mut model, &d).unwrap_err();
-    assert!(err.to_string().contains("step 0"), "{err}");
+    let msg = err.to_string();
+    assert!(msg.contains("diverged") && msg.contains("step 0"), "{msg}");
 }
 
 #[test]
@@ -287,6 +480,7 @@ fn traces_round_trip_through_mcap_and_render_the_switches() {
         assert_eq!(a.index, b.index);
         assert_eq!(a.beta, b.beta);
         assert_eq!(a.z, b.z);
+        assert_eq!(a.actions, b.actions);
         assert_eq!(a.subgoals, b.subgoals);
         assert_eq!(a.switches, b.switches);
         let text = b.render();

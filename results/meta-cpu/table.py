@@ -16,7 +16,7 @@ for path in glob.glob(os.path.join(work, '*-a*-s*', 'summary.json')):
     m = d['metrics']
     row = dict(base=base, kl_weight=float(alpha), seed=int(seed), seconds=round(d['seconds'], 1),
                final_nll=d['final_train']['nll'], final_kl=d['final_train']['kl'])
-    row.update({k: v for k, v in m.items() if k != 'boundaries'})
+    row.update({k: v for k, v in m.items() if k not in ('boundaries', 'code_centroids')})
     row.update({f'boundaries_{k}': v for k, v in m['boundaries'].items()})
     rows.append(row)
 if not rows:

@@ -64,6 +64,25 @@ fn ratio(num: usize, den: usize, vacuous: bool) -> f64 {
     }
 }
 
+/// The mean code of each label `0..classes` over `(code, label)` pairs (`None` for a label that
+/// never occurs).
+pub fn centroids(codes: &[(Vec<f32>, u8)], classes: usize) -> Vec<Option<Vec<f64>>> {
+    let dim = codes.first().map_or(0, |(z, _)| z.len());
+    let mut sums = vec![vec![0.0f64; dim]; classes];
+    let mut counts = vec![0usize; classes];
+    for (z, g) in codes {
+        counts[*g as usize] += 1;
+        sums[*g as usize]
+            .iter_mut()
+            .zip(z)
+            .for_each(|(s, &v)| *s += v as f64);
+    }
+    sums.into_iter()
+        .zip(&counts)
+        .map(|(s, &n)| (n > 0).then(|| s.into_iter().map(|v| v / n as f64).collect()))
+        .collect()
+}
+
 /// Accuracy of a nearest-centroid classifier of the subgoal from codes: centroids from the
 /// `(code, label)` pairs of `fit`, scored on `score`. Measures whether the same subgoal gets the
 /// same code across trajectories.
@@ -72,23 +91,10 @@ pub fn nearest_centroid_accuracy(
     score: &[(Vec<f32>, u8)],
     classes: usize,
 ) -> f64 {
-    let Some(dim) = fit.first().map(|(z, _)| z.len()) else {
+    if fit.is_empty() {
         return 0.0;
-    };
-    let mut sums = vec![vec![0.0f64; dim]; classes];
-    let mut counts = vec![0usize; classes];
-    for (z, g) in fit {
-        counts[*g as usize] += 1;
-        sums[*g as usize]
-            .iter_mut()
-            .zip(z)
-            .for_each(|(s, &v)| *s += v as f64);
     }
-    let centroids: Vec<Option<Vec<f64>>> = sums
-        .into_iter()
-        .zip(&counts)
-        .map(|(s, &n)| (n > 0).then(|| s.into_iter().map(|v| v / n as f64).collect()))
-        .collect();
+    let centroids = centroids(fit, classes);
     let hits = score
         .iter()
         .filter(|(z, g)| {

@@ -168,6 +168,21 @@ pub enum BaseMode {
     Cotrain,
 }
 
+/// How the metacontroller's non-causal sequence embedding s(e_{1:T}) is formed (Eq. 13; PAPER.md
+/// open question 2: the paper's SSM embedder has an unstated depth and pooling).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Embedder {
+    /// The GRU stack's state at the last real step (it has read the whole trajectory).
+    Last,
+    /// The mean of the GRU stack's outputs over the real steps.
+    Mean,
+    /// A forward and a backward GRU stack of n_s/2 each; s = both final states.
+    Bidirectional,
+    /// No sequence embedding: the encoder sees e_t and h_{t−1} only (a causal ablation).
+    None,
+}
+
 /// The metacontroller and its self-supervised training (Eqs. 3, 11–18, Table A9).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -184,7 +199,8 @@ pub struct MetaConfig {
     pub base: BaseMode,
     /// β ≡ 1 in training and use (App. C.4.1).
     pub forced_switch: bool,
-    /// Gumbel-sigmoid switch in training (App. C.6, grid rate–distortion sweep).
+    /// Gumbel-sigmoid switch (App. C.6, grid rate–distortion sweep): logistic noise on the switch
+    /// logit in training; in evaluation β = σ(logit / τ) without noise.
     pub gumbel: bool,
     /// Temperature of the Gumbel-sigmoid.
     pub gumbel_temperature: f64,
@@ -200,6 +216,13 @@ pub struct MetaConfig {
     pub n_h: usize,
     /// n_s: sequence embedding size.
     pub n_s: usize,
+    /// How s is formed: `last`, `mean`, `bidirectional` or `none`.
+    pub embedder: Embedder,
+    /// L_emb: stacked GRU layers of the embedder (per direction).
+    pub embedder_layers: usize,
+    /// λ: weight of the observation NLL −ln p(o_{t+1} | ·) in Eq. 3 (0 in Table A9); needs a base
+    /// with an observation head (`base.obs_weight` > 0).
+    pub obs_weight: f64,
     /// Rank of the controller U = up(z) · down(z).
     pub rank: usize,
     pub steps: usize,
@@ -375,6 +398,7 @@ impl Config {
             ("meta.switch_hidden", self.meta.switch_hidden),
             ("meta.n_h", self.meta.n_h),
             ("meta.n_s", self.meta.n_s),
+            ("meta.embedder_layers", self.meta.embedder_layers),
             ("meta.rank", self.meta.rank),
             ("meta.steps", self.meta.steps),
             ("meta.batch", self.meta.batch),
@@ -434,10 +458,28 @@ impl Config {
         if self.meta.gumbel_temperature.is_nan() || self.meta.gumbel_temperature <= 0.0 {
             return Err(invalid("meta.gumbel_temperature", "must be > 0".into()));
         }
-        if !(0.0..0.9).contains(&self.meta.val_fraction) {
+        if !(self.meta.val_fraction > 0.0 && self.meta.val_fraction < 0.9) {
             return Err(invalid(
                 "meta.val_fraction",
-                format!("must be in [0, 0.9), got {}", self.meta.val_fraction),
+                format!(
+                    "must be in (0, 0.9): the metrics need held-out trajectories, got {}",
+                    self.meta.val_fraction
+                ),
+            ));
+        }
+        if self.meta.embedder == Embedder::Bidirectional && !self.meta.n_s.is_multiple_of(2) {
+            return Err(invalid(
+                "meta.n_s",
+                format!(
+                    "must be even with meta.embedder = \"bidirectional\" (n_s/2 per direction), got {}",
+                    self.meta.n_s
+                ),
+            ));
+        }
+        if !(0.0..=100.0).contains(&self.meta.obs_weight) {
+            return Err(invalid(
+                "meta.obs_weight",
+                format!("must be in [0, 100], got {}", self.meta.obs_weight),
             ));
         }
         if !(self.meta.lr > 0.0 && self.meta.lr < 1.0) {

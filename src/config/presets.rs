@@ -5,8 +5,8 @@
 //! the paper's claims still hold. Departures from the paper are named in the comments.
 
 use super::{
-    BaseConfig, BaseMode, Config, ControlConfig, DataConfig, EnvConfig, MetaConfig, ObsEncoding,
-    ProbeConfig,
+    BaseConfig, BaseMode, Config, ControlConfig, DataConfig, Embedder, EnvConfig, MetaConfig,
+    ObsEncoding, ProbeConfig,
 };
 use serde::{Deserialize, Serialize};
 
@@ -126,6 +126,9 @@ fn paper() -> Config {
             switch_hidden: 32,       // not given (open question 3)
             n_h: 32,                 // Table A9: GRU n_h
             n_s: 32,                 // Table A9: sequence embedding n_s
+            embedder: Embedder::Last, // open question 2: final-state pooling
+            embedder_layers: 1,      // open question 2: L_emb not given
+            obs_weight: 0.0,         // Table A9: λ = 0
             rank: 16,                // Table A9: low-rank (16) linear controller
             steps: 64_000,           // Table A9
             batch: 512,              // Table A9

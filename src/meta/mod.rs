@@ -3,9 +3,12 @@
 //! ê_{t,l} = e_{t,l} + U_t e_{t,l} (Eq. 11).
 //!
 //! Per step t (all on the tape, batched over trajectories):
-//! * s = f_emb(e_{1:T}): a GRU over the whole sequence whose state at the last real step is the
-//!   non-causal sequence embedding (n_s; Eq. 13). One layer, final-state pooling: our answer to
-//!   PAPER.md open question 2 (`meta.n_s` sets its size).
+//! * s = f_emb(e_{1:T}): the non-causal sequence embedding (n_s; Eq. 13), one vector per
+//!   trajectory, from a stack of `meta.embedder_layers` GRUs over the whole sequence. Our answer to
+//!   PAPER.md open question 2 is one layer and its state at the last real step
+//!   (`meta.embedder = "last"`); `mean` pools the outputs over the real steps instead,
+//!   `bidirectional` joins a forward and a backward stack's final states (n_s/2 each), and `none`
+//!   drops s (a causal metacontroller, to measure what the non-causal embedding buys).
 //! * h_t = GRU(e_t, h_{t−1}) (n_h; Eq. 12), the causal history.
 //! * (μ_t, log σ²_t) = f_enc(e_t, h_{t−1}, s): a one-hidden-layer MLP (Eq. 15); z̃_t = μ_t + σ_t ⊙ ε
 //!   (reparameterised, Eq. 14).
@@ -21,7 +24,7 @@
 
 pub mod stage;
 
-use crate::config::MetaConfig;
+use crate::config::{Embedder, MetaConfig};
 use crate::tensor::{GruWeights, Init, ParamError, ParamId, ParamStore, Tape, Var};
 use rand::Rng;
 
@@ -45,7 +48,9 @@ pub struct Metacontroller {
     pub cfg: MetaConfig,
     /// Residual width n_e.
     pub width: usize,
-    embedder: Gru,
+    /// The embedder's forward GRU stack (empty for `none`) and, when bidirectional, its backward one.
+    embedder: Vec<Gru>,
+    embedder_reverse: Vec<Gru>,
     history: Gru,
     enc_hidden: Lin,
     enc_out: Lin,
@@ -174,13 +179,44 @@ impl Metacontroller {
     ) -> Result<Self, ParamError> {
         let (d, c) = (width, cfg);
         let he = Init::fan_in(1.0);
+        let (directions, n_s) = match c.embedder {
+            Embedder::None => (0, 0),
+            Embedder::Last | Embedder::Mean => (1, c.n_s),
+            Embedder::Bidirectional => (2, c.n_s),
+        };
+        // Layer k of a stack is `meta.embedder[.reverse][.l<k>]`: the default single forward
+        // layer keeps the name `meta.embedder`.
+        let mut stacks = [vec![], vec![]];
+        for (dir, stack) in stacks.iter_mut().enumerate().take(directions) {
+            let hidden = n_s / directions;
+            for k in 0..c.embedder_layers {
+                let name = format!(
+                    "meta.embedder{}{}",
+                    if dir == 1 { ".reverse" } else { "" },
+                    if k > 0 {
+                        format!(".l{k}")
+                    } else {
+                        String::new()
+                    }
+                );
+                stack.push(gru(
+                    store,
+                    &name,
+                    if k == 0 { d } else { hidden },
+                    hidden,
+                    rng,
+                )?);
+            }
+        }
+        let [embedder, embedder_reverse] = stacks;
         Ok(Metacontroller {
-            embedder: gru(store, "meta.embedder", d, c.n_s, rng)?,
+            embedder,
+            embedder_reverse,
             history: gru(store, "meta.history", d, c.n_h, rng)?,
             enc_hidden: lin(
                 store,
                 "meta.encoder.hidden",
-                [c.encoder_hidden, d + c.n_h + c.n_s],
+                [c.encoder_hidden, d + c.n_h + n_s],
                 he,
                 rng,
             )?,
@@ -256,17 +292,7 @@ impl Metacontroller {
         let c = &self.cfg;
         let s = t.shape(e);
         let (b, steps, d) = (s.dim(0), s.dim(1), s.dim(2));
-        // s = the embedder's state at each trajectory's last real step, broadcast over time.
-        let emb_w = Self::gru_weights(t, self.embedder);
-        let emb = t.gru(e, None, emb_w);
-        let mut select = vec![0.0; b * steps];
-        for (i, &l) in last.iter().enumerate() {
-            select[i * steps + l] = 1.0;
-        }
-        let select = t.input(&select, [b, 1, steps]);
-        let seq = t.bmm(select, emb, false, false);
-        let ones = t.input(&vec![1.0; b * steps], [b, steps, 1]);
-        let seq = t.bmm(ones, seq, false, false);
+        let seq = self.embed(t, e, last);
         // h_{t−1}: the history GRU's states shifted by one step, zeros first.
         let hist_w = Self::gru_weights(t, self.history);
         let h = t.gru(e, None, hist_w);
@@ -278,7 +304,10 @@ impl Metacontroller {
             zeros_h
         };
         // Encoder → μ, log σ², and z̃ = μ + σ ⊙ ε.
-        let enc_in = t.concat(&[e, h_prev, seq], 2);
+        let enc_in = match seq {
+            Some(seq) => t.concat(&[e, h_prev, seq], 2),
+            None => t.concat(&[e, h_prev], 2),
+        };
         let enc = Self::mlp(t, enc_in, self.enc_hidden, self.enc_out);
         let mu = t.slice(enc, 2, 0, c.n_z);
         let logvar = t.slice(enc, 2, c.n_z, c.n_z);
@@ -332,6 +361,54 @@ impl Metacontroller {
             beta,
             z,
         }
+    }
+
+    /// The sequence embedding s `[B, T, n_s]` (one vector per trajectory, repeated over time) of
+    /// `e [B, T, d]`, from the real steps `0..=last[b]` only; `None` without an embedder.
+    fn embed(&self, t: &mut Tape, e: Var, last: &[usize]) -> Option<Var> {
+        let s = t.shape(e);
+        let (b, steps) = (s.dim(0), s.dim(1));
+        let stack = |t: &mut Tape, x: Var, layers: &[Gru]| {
+            layers.iter().fold(x, |h, &g| {
+                let w = Self::gru_weights(t, g);
+                t.gru(h, None, w)
+            })
+        };
+        // pool(x) = P x for a `[B, 1, T]` weighting P of each trajectory's steps.
+        let pool = |t: &mut Tape, x: Var, weight: &dyn Fn(usize, usize) -> f32| {
+            let p: Vec<f32> = (0..b * steps)
+                .map(|i| weight(last[i / steps], i % steps))
+                .collect();
+            let p = t.input(&p, [b, 1, steps]);
+            t.bmm(p, x, false, false)
+        };
+        let at_last = |l: usize, s: usize| if s == l { 1.0 } else { 0.0 };
+        let forward = stack(t, e, &self.embedder);
+        let pooled = match self.cfg.embedder {
+            Embedder::None => return None,
+            Embedder::Last => pool(t, forward, &at_last),
+            Embedder::Mean => pool(t, forward, &|l, s| {
+                if s <= l { 1.0 / (l + 1) as f32 } else { 0.0 }
+            }),
+            Embedder::Bidirectional => {
+                // Each trajectory's real steps in reverse order (R e with R[s, l − s] = 1 for
+                // s ≤ l), padding after them, so the backward stack also ends at step `last`.
+                let mut r = vec![0.0; b * steps * steps];
+                for (i, &l) in last.iter().enumerate() {
+                    for s in 0..=l {
+                        r[(i * steps + s) * steps + l - s] = 1.0;
+                    }
+                }
+                let r = t.input(&r, [b, steps, steps]);
+                let reversed = t.bmm(r, e, false, false);
+                let backward = stack(t, reversed, &self.embedder_reverse);
+                let f = pool(t, forward, &at_last);
+                let bw = pool(t, backward, &at_last);
+                t.concat(&[f, bw], 2)
+            }
+        };
+        let ones = t.input(&vec![1.0; b * steps], [b, steps, 1]);
+        Some(t.bmm(ones, pooled, false, false))
     }
 
     /// ê = e + up(z) · (down(z) · e) for `e [B, T, d]` and codes `z [B, T, n_z]`.

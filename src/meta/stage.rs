@@ -2,17 +2,19 @@
 //! stage.
 //!
 //! Loss per batch: the action NLL plus α times the KL of every step's posterior to N(0, I), both
-//! averaged over real steps; the KL is not weighted by β (App. E.1). λ = 0 (Table A9), so no
-//! observation term. Metrics on held-out D* trajectories, with the switch thresholded at 0.5 and
+//! averaged over real steps; the KL is not weighted by β (App. E.1); `meta.obs_weight` (λ, 0 in
+//! Table A9) adds the observation NLL through a base trained with an observation head. Metrics on held-out D* trajectories, with the switch thresholded at 0.5 and
 //! without sampling noise (z̃ = μ): distortion (action NLL per step), rate (KL per step and per
 //! trajectory), switches per trajectory (β_t > 0.5 at any t, so a single initial switch counts
 //! one), the fraction of β in [0.1, 0.9], boundary precision/recall/F1 against ground-truth subgoal
-//! changes (t ≥ 1, ± `meta.tolerance` steps), and the accuracy of a nearest-centroid classifier
-//! of the subgoal from the code active at the middle of each ground-truth segment (the middle, so
-//! that a switch a step early or late does not hand the next segment's code to this one).
+//! changes (t ≥ 1, ± `meta.tolerance` steps), the mean code per subgoal, and the accuracy of a
+//! nearest-centroid classifier of the subgoal from the code active at the middle of each
+//! ground-truth segment (the middle, so that a switch a step early or late does not hand the next
+//! segment's code to this one), fit on the first half of the held-out trajectories and scored on
+//! the other half.
 
 use super::{MetaOutput, Metacontroller, Noise};
-use crate::analysis::boundaries::{BoundaryCounts, nearest_centroid_accuracy};
+use crate::analysis::boundaries::{BoundaryCounts, centroids, nearest_centroid_accuracy};
 use crate::config::{BaseMode, Config};
 use crate::data::Dataset;
 use crate::data::batch::{Sampler, SeqBatch, split};
@@ -37,6 +39,8 @@ pub struct MetaModel {
 #[derive(Clone, Copy, Debug, Default, Serialize)]
 pub struct MetaParts {
     pub nll: f32,
+    /// Observation NLL per step (0 when the base has no observation head).
+    pub obs: f32,
     pub kl: f32,
 }
 
@@ -44,6 +48,13 @@ impl MetaModel {
     /// Attaches a fresh metacontroller to `base`. Frozen mode freezes every base parameter;
     /// co-training leaves them trainable.
     pub fn new(config: &Config, mut base: BaseModel) -> Result<MetaModel> {
+        if config.meta.obs_weight > 0.0 && base.cfg.obs_weight == 0.0 {
+            bail!(
+                "meta.obs_weight = {} needs a base model with an observation head: train the \
+                 base with base.obs_weight > 0, or set meta.obs_weight = 0",
+                config.meta.obs_weight
+            );
+        }
         let frozen = config.meta.base == BaseMode::Frozen;
         let ids: Vec<_> = base.store.iter().map(|(id, _)| id).collect();
         for id in ids {
@@ -78,7 +89,7 @@ impl MetaModel {
         (logits, out.expect("the intervention ran"))
     }
 
-    /// Eq. 3 per real step: NLL + α KL (α = `kl_weight`, which the warm-up varies).
+    /// Eq. 3 per real step: NLL + λ obs NLL + α KL (α = `kl_weight`, which the warm-up varies).
     pub fn loss(
         &self,
         t: &mut Tape,
@@ -87,7 +98,9 @@ impl MetaModel {
         kl_weight: f32,
     ) -> (Var, MetaParts, MetaOutput) {
         let (logits, out) = self.forward(t, batch, noise);
-        let (nll, parts) = self.base.loss(t, logits, batch);
+        let (nll, parts) = self
+            .base
+            .loss_weighted(t, logits, batch, self.meta.cfg.obs_weight);
         let kl = t.kl_std_normal(out.mu, out.logvar);
         let mask = t.input(&batch.mask, [batch.batch, batch.steps]);
         let kl = t.mul(kl, mask);
@@ -95,6 +108,7 @@ impl MetaModel {
         let kl = t.scale(kl, 1.0 / batch.real_steps().max(1) as f32);
         let parts = MetaParts {
             nll: parts.action_nll,
+            obs: parts.obs_nll,
             kl: t.value(kl)[0],
         };
         let weighted = t.scale(kl, kl_weight);
@@ -175,8 +189,11 @@ pub struct MetaMetrics {
     pub recall: f64,
     pub f1: f64,
     /// Nearest-centroid accuracy of the subgoal from the code at the middle of each true segment
-    /// (fit on the first half of the segments, scored on the second).
+    /// (fit on the first half of the trajectories, scored on the second).
     pub code_accuracy: f64,
+    /// The mean code at the middle of the true segments of each subgoal (empty where a subgoal
+    /// never occurs): the z active at each ground-truth subgoal.
+    pub code_centroids: Vec<Vec<f64>>,
 }
 
 /// One trajectory's evaluation record: β and z per real step, with labels.
@@ -230,8 +247,12 @@ pub fn evaluate(
         }
     }
     let mut codes = Vec::new();
+    let mut fit_len = 0;
     let mut switches = 0;
-    for tr in &traces {
+    for (i, tr) in traces.iter().enumerate() {
+        if i == traces.len() / 2 {
+            fit_len = codes.len();
+        }
         let predicted: Vec<usize> = (1..tr.beta.len()).filter(|&s| tr.beta[s] > 0.5).collect();
         let truth: Vec<usize> = (1..tr.switches.len()).filter(|&s| tr.switches[s]).collect();
         switches += tr.beta.iter().filter(|&&b| b > 0.5).count();
@@ -242,7 +263,7 @@ pub fn evaluate(
         }
     }
     let n = traces.len().max(1) as f64;
-    let (fit, score) = codes.split_at(codes.len() / 2);
+    let (fit, score) = codes.split_at(fit_len);
     m.trajectories = traces.len();
     m.distortion = nll_sum / steps.max(1) as f64;
     m.rate = kl_sum / steps.max(1) as f64;
@@ -254,6 +275,10 @@ pub fn evaluate(
     m.recall = m.boundaries.recall();
     m.f1 = m.boundaries.f1();
     m.code_accuracy = nearest_centroid_accuracy(fit, score, SUBGOALS);
+    m.code_centroids = centroids(&codes, SUBGOALS)
+        .into_iter()
+        .map(Option::unwrap_or_default)
+        .collect();
     (m, traces)
 }
 
@@ -286,6 +311,19 @@ pub fn run_stage(
         config.meta.val_fraction,
         config.meta.seed,
     );
+    if val_idx.is_empty() || train_idx.is_empty() {
+        bail!(
+            "{}: meta.val_fraction = {} of {} trajectories leaves {} held out and {} to train on; \
+             both need at least one (raise data.star_episodes_per_task or change meta.val_fraction)",
+            data_dir
+                .join(crate::data::Kind::DStar.file_name())
+                .display(),
+            config.meta.val_fraction,
+            data.trajectories.len(),
+            val_idx.len(),
+            train_idx.len()
+        );
+    }
     std::fs::create_dir_all(out)?;
     let final_train = train(
         config,

@@ -130,8 +130,20 @@ impl BaseModel {
     }
 
     /// Eq. 5 on a batch: the scalar loss −ln p(a_t|·) − λ ln p(o_{t+1}|·) averaged over real
-    /// steps, and its parts as numbers.
+    /// steps (λ = `base.obs_weight`), and its parts as numbers.
     pub fn loss(&self, t: &mut Tape, logits: Var, batch: &SeqBatch) -> (Var, LossParts) {
+        self.loss_weighted(t, logits, batch, self.cfg.obs_weight)
+    }
+
+    /// [`BaseModel::loss`] with the observation term weighted by `obs_weight` instead (the
+    /// metacontroller's λ of Eq. 3); the term is left out at 0.
+    pub fn loss_weighted(
+        &self,
+        t: &mut Tape,
+        logits: Var,
+        batch: &SeqBatch,
+        obs_weight: f64,
+    ) -> (Var, LossParts) {
         let classes = t.shape(logits).last();
         let actions = t.slice(logits, 2, 0, ACTIONS);
         let targets: Vec<u32> = batch.actions.iter().map(|&a| a as u32).collect();
@@ -149,7 +161,10 @@ impl BaseModel {
         let next: Vec<u32> = batch.next_cells.iter().map(|&c| c as u32).collect();
         let obs = t.cross_entropy(cells, &next, Some(&batch.mask));
         parts.obs_nll = t.value(obs)[0];
-        let weighted = t.scale(obs, self.cfg.obs_weight as f32);
+        if obs_weight == 0.0 {
+            return (nll, parts);
+        }
+        let weighted = t.scale(obs, obs_weight as f32);
         (t.add(nll, weighted), parts)
     }
 
