@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use tempo::cli::ConfigArgs;
 
 /// Reproduce and extend "Emergent temporal abstractions in autoregressive models enable
@@ -142,6 +142,23 @@ enum BenchCmd {
     },
 }
 
+/// Resolves a stage command's configuration and prepares its run folder `out`: refuses one that
+/// holds a finished run (its summary.json), so no result is overwritten, and records the
+/// resolved configuration as `out/config.toml`.
+fn run_dir(config: &ConfigArgs, out: &Path) -> Result<tempo::config::Config> {
+    let resolved = config.resolve()?;
+    let summary = out.join("summary.json");
+    anyhow::ensure!(
+        !summary.exists(),
+        "{} already holds a finished run ({}): choose another --out or remove it",
+        out.display(),
+        summary.display()
+    );
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    tempo::model::train::atomic_write(&out.join("config.toml"), resolved.to_toml().as_bytes())?;
+    Ok(resolved)
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
@@ -169,23 +186,23 @@ fn main() -> Result<()> {
             );
         }
         Command::Base(BaseCmd::Train { config, data, out }) => {
-            let resolved = config.resolve()?;
-            std::fs::create_dir_all(&out)?;
-            std::fs::write(out.join("config.toml"), resolved.to_toml())?;
+            let resolved = run_dir(&config, &out)?;
             let r = tempo::model::stage::run_stage(&resolved, &data, &out)?;
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Probe(a) => {
-            let r = tempo::probe::run_stage(&a.config.resolve()?, &a.base, &a.data, &a.out)?;
+            let resolved = run_dir(&a.config, &a.out)?;
+            let r = tempo::probe::run_stage(&resolved, &a.base, &a.data, &a.out)?;
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Control(a) => {
-            let r =
-                tempo::probe::control::run_stage(&a.config.resolve()?, &a.base, &a.data, &a.out)?;
+            let resolved = run_dir(&a.config, &a.out)?;
+            let r = tempo::probe::control::run_stage(&resolved, &a.base, &a.data, &a.out)?;
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Meta(MetaCmd::Train(a)) => {
-            let r = tempo::meta::stage::run_stage(&a.config.resolve()?, &a.base, &a.data, &a.out)?;
+            let resolved = run_dir(&a.config, &a.out)?;
+            let r = tempo::meta::stage::run_stage(&resolved, &a.base, &a.data, &a.out)?;
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Env(EnvCmd::Show {

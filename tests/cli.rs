@@ -74,3 +74,48 @@ fn env_show_prints_an_episode_to_success() {
     let s = String::from_utf8_lossy(&o.stdout);
     assert!(s.contains("Success") && s.contains('@'), "{s}");
 }
+
+#[test]
+fn stage_commands_record_their_config_and_refuse_a_finished_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, run) = (dir.path().join("d"), dir.path().join("meta"));
+    let o = tempo(&[
+        "data",
+        "--preset",
+        "ci",
+        "--set",
+        "data.episodes_per_task=1",
+        "--set",
+        "data.star_episodes_per_task=2",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Co-training starts from a fresh base, so no base run is needed.
+    let args = [
+        "meta",
+        "train",
+        "--preset",
+        "ci",
+        "--set",
+        "meta.base=cotrain",
+        "--set",
+        "meta.steps=2",
+        "--data",
+        data.to_str().unwrap(),
+        "--base",
+        "unused",
+        "--out",
+        run.to_str().unwrap(),
+    ];
+    let o = tempo(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(config.contains("base = \"cotrain\""), "{config}");
+    let summary = std::fs::read(run.join("summary.json")).unwrap();
+    let o = tempo(&args);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("already holds a finished run"), "{err}");
+    assert_eq!(std::fs::read(run.join("summary.json")).unwrap(), summary);
+}

@@ -3,8 +3,10 @@
 //!
 //! Loss per batch: the action NLL plus α times the KL of every step's posterior to N(0, I), both
 //! averaged over real steps; the KL is not weighted by β (App. E.1); `meta.obs_weight` (λ, 0 in
-//! Table A9) adds the observation NLL through a base trained with an observation head. Metrics on held-out D* trajectories, with the switch thresholded at 0.5 and
-//! without sampling noise (z̃ = μ): distortion (action NLL per step), rate (KL per step and per
+//! Table A9) adds the observation NLL through a base trained with an observation head.
+//!
+//! Metrics on held-out D* trajectories, with the switch thresholded at 0.5 and without sampling
+//! noise (z̃ = μ): distortion (action NLL per step), rate (KL per step and per
 //! trajectory), switches per trajectory (β_t > 0.5 at any t, so a single initial switch counts
 //! one), the fraction of β in [0.1, 0.9], boundary precision/recall/F1 against ground-truth subgoal
 //! changes (t ≥ 1, ± `meta.tolerance` steps), the mean code per subgoal, and the accuracy of a
@@ -325,13 +327,12 @@ pub fn run_stage(
         );
     }
     std::fs::create_dir_all(out)?;
-    let final_train = train(
-        config,
-        &mut model,
-        &data,
-        train_idx,
-        Some(&out.join("metrics.jsonl")),
-    )?;
+    // Training has no checkpoint, so an unfinished run in `out` starts over, log included.
+    let log = out.join("metrics.jsonl");
+    if log.exists() {
+        std::fs::remove_file(&log)?;
+    }
+    let final_train = train(config, &mut model, &data, train_idx, Some(&log))?;
     let (metrics, traces) = evaluate(config, &model, &data, &val_idx);
     crate::tensor::io::save(&model.base.store, &out.join("meta.safetensors"))?;
     write_traces(
