@@ -14,6 +14,7 @@ pub mod data;
 pub mod env;
 pub mod eval;
 pub mod expert;
+pub mod fsio;
 pub mod meta;
 pub mod model;
 pub mod probe;

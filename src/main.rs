@@ -155,7 +155,7 @@ fn run_dir(config: &ConfigArgs, out: &Path) -> Result<tempo::config::Config> {
         summary.display()
     );
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    tempo::model::train::atomic_write(&out.join("config.toml"), resolved.to_toml().as_bytes())?;
+    tempo::fsio::write_atomic(&out.join("config.toml"), resolved.to_toml().as_bytes())?;
     Ok(resolved)
 }
 

@@ -108,8 +108,17 @@ fn stage_commands_record_their_config_and_refuse_a_finished_run() {
         "--out",
         run.to_str().unwrap(),
     ];
+    // An unfinished run's log is started over, not appended to.
+    std::fs::create_dir_all(&run).unwrap();
+    std::fs::write(
+        run.join("metrics.jsonl"),
+        "{\"step\": 100, \"stale\": true}\n",
+    )
+    .unwrap();
     let o = tempo(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let log = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap_or_default();
+    assert!(!log.contains("stale"), "{log}");
     let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
     assert!(config.contains("base = \"cotrain\""), "{config}");
     let summary = std::fs::read(run.join("summary.json")).unwrap();

@@ -108,6 +108,7 @@ fn out_of_range_values_are_named() {
         ("meta.val_fraction=0", "meta.val_fraction"),
         ("meta.embedder_layers=0", "meta.embedder_layers"),
         ("meta.obs_weight=-1", "meta.obs_weight"),
+        ("meta.obs_weight=0.5", "base.obs_weight"),
     ] {
         let err = set(&[o]).unwrap_err();
         assert!(err.to_string().contains(key), "{o}: {err}");

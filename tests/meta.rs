@@ -82,6 +82,18 @@ fn set_param(model: &mut MetaModel, name: &str, value: f32) {
     model.base.store.value_mut(id).fill(value);
 }
 
+/// Random weights in the decoder's up head (which starts at zero), so that U ≠ 0 and the action
+/// distribution depends on the metacontroller.
+fn perturb_up(model: &mut MetaModel, seed: u64) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    for name in ["meta.decoder.up.weight", "meta.decoder.up.bias"] {
+        let id = model.base.store.id(name).unwrap();
+        for v in model.base.store.value_mut(id) {
+            *v = 0.3 * tempo::tensor::params::normal(&mut rng);
+        }
+    }
+}
+
 #[test]
 fn a_closed_switch_holds_the_first_code_and_an_open_one_takes_each_proposal() {
     let c = config();
@@ -172,7 +184,8 @@ fn the_sequence_embedder_reads_the_whole_trajectory_unless_it_is_off() {
 #[test]
 fn padding_changes_no_trajectorys_outputs_or_per_step_losses() {
     for c in embedders() {
-        let (d, model, _) = setup(&c);
+        let (d, mut model, _) = setup(&c);
+        perturb_up(&mut model, 4);
         let lens: Vec<usize> = d.trajectories.iter().map(|t| t.len()).collect();
         let short = (0..lens.len()).min_by_key(|&i| lens[i]).unwrap();
         let long = (0..lens.len()).max_by_key(|&i| lens[i]).unwrap();
@@ -209,6 +222,93 @@ fn padding_changes_no_trajectorys_outputs_or_per_step_losses() {
                 (both - want).abs() <= 1e-5 * want.abs().max(1.0),
                 "{both} vs {want}"
             );
+        }
+    }
+}
+
+#[test]
+fn the_bidirectional_embedding_is_both_directions_final_states() {
+    let mut c = config();
+    c.meta.n_s = 6;
+    c.meta.embedder = Embedder::Bidirectional;
+    let (d, model, _) = setup(&c);
+    let lens: Vec<usize> = d.trajectories.iter().map(|t| t.len()).collect();
+    let rows = [
+        (0..lens.len()).min_by_key(|&i| lens[i]).unwrap(),
+        (0..lens.len()).max_by_key(|&i| lens[i]).unwrap(),
+    ];
+    let batch = SeqBatch::new(&d, &rows, &model.base.input);
+    let store = &model.base.store;
+    let mut t = Tape::new(store);
+    let x = model.base.inputs(&mut t, &batch);
+    let e = model.base.residuals(&mut t, x)[c.meta.layer];
+    let last: Vec<usize> = rows.iter().map(|&i| lens[i] - 1).collect();
+    let s = model.meta.embed(&mut t, e, &last).unwrap();
+    let s = t.value(s).to_vec();
+    let gru = |t: &mut Tape, prefix: &str| tempo::tensor::GruWeights {
+        wih: t.param(store.id(&format!("{prefix}.weight_ih")).unwrap()),
+        whh: t.param(store.id(&format!("{prefix}.weight_hh")).unwrap()),
+        bih: t.param(store.id(&format!("{prefix}.bias_ih")).unwrap()),
+        bhh: t.param(store.id(&format!("{prefix}.bias_hh")).unwrap()),
+    };
+    for (row, &len) in last
+        .iter()
+        .map(|l| l + 1)
+        .collect::<Vec<_>>()
+        .iter()
+        .enumerate()
+    {
+        // Reference: the forward GRU over the real steps, the backward one over them reversed.
+        let er = t.slice(e, 0, row, 1);
+        let real = t.slice(er, 1, 0, len);
+        let steps: Vec<_> = (0..len).rev().map(|s| t.slice(real, 1, s, 1)).collect();
+        let reversed = t.concat(&steps, 1);
+        let (wf, wb) = (
+            gru(&mut t, "meta.embedder"),
+            gru(&mut t, "meta.embedder.reverse"),
+        );
+        let (f, b) = (t.gru(real, None, wf), t.gru(reversed, None, wb));
+        let want: Vec<f32> = [f, b]
+            .iter()
+            .flat_map(|&v| t.value(v)[(len - 1) * 3..len * 3].to_vec())
+            .collect();
+        for step in [0, len - 1] {
+            let got = &s[(row * batch.steps + step) * 6..][..6];
+            for (g, w) in got.iter().zip(&want) {
+                assert!(
+                    (g - w).abs() < 1e-5,
+                    "row {row}, step {step}: {got:?} vs {want:?}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn the_code_centroids_are_the_mean_mid_segment_code_per_subgoal() {
+    let c = config();
+    let (d, mut model, _) = setup(&c);
+    perturb_up(&mut model, 5);
+    let (m, traces) = tempo::meta::stage::evaluate(&c, &model, &d, &[0, 1, 2, 3, 4, 5]);
+    let n = c.meta.n_z;
+    let mut sums = vec![(vec![0.0f64; n], 0usize); m.code_centroids.len()];
+    for tr in &traces {
+        for (start, end) in tr.segments() {
+            let (sum, count) = &mut sums[tr.subgoals[end] as usize];
+            for (s, &v) in sum.iter_mut().zip(&tr.z[(start + end) / 2]) {
+                *s += v as f64;
+            }
+            *count += 1;
+        }
+    }
+    assert!(sums.iter().filter(|(_, k)| *k > 0).count() >= 2);
+    for ((sum, count), centroid) in sums.iter().zip(&m.code_centroids) {
+        if *count == 0 {
+            assert!(centroid.is_empty());
+            continue;
+        }
+        for (s, c) in sum.iter().zip(centroid) {
+            assert!((s / *count as f64 - c).abs() < 1e-9);
         }
     }
 }
@@ -322,14 +422,7 @@ fn a_fresh_metacontroller_leaves_the_base_model_unchanged() {
 fn the_low_rank_controller_equals_its_dense_matrix() {
     let c = config();
     let (_, mut model, _) = setup(&c);
-    // Give the up head some weight so U is not zero.
-    let mut rng = ChaCha8Rng::seed_from_u64(3);
-    for name in ["meta.decoder.up.weight", "meta.decoder.up.bias"] {
-        let id = model.base.store.id(name).unwrap();
-        for v in model.base.store.value_mut(id) {
-            *v = 0.3 * tempo::tensor::params::normal(&mut rng);
-        }
-    }
+    perturb_up(&mut model, 3);
     let (n, w, nz) = (5, model.meta.width, c.meta.n_z);
     let e: Vec<f32> = (0..n * w)
         .map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.1)

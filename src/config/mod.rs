@@ -220,8 +220,9 @@ pub struct MetaConfig {
     pub embedder: Embedder,
     /// L_emb: stacked GRU layers of the embedder (per direction).
     pub embedder_layers: usize,
-    /// λ: weight of the observation NLL −ln p(o_{t+1} | ·) in Eq. 3 (0 in Table A9); needs a base
-    /// with an observation head (`base.obs_weight` > 0).
+    /// λ: weight of the observation NLL −ln p(o_{t+1} | ·) in Eq. 3 (0 in Table A9), whatever
+    /// `base.obs_weight` was in pretraining; needs a base with an observation head
+    /// (`base.obs_weight` > 0).
     pub obs_weight: f64,
     /// Rank of the controller U = up(z) · down(z).
     pub rank: usize,
@@ -480,6 +481,12 @@ impl Config {
             return Err(invalid(
                 "meta.obs_weight",
                 format!("must be in [0, 100], got {}", self.meta.obs_weight),
+            ));
+        }
+        if self.meta.obs_weight > 0.0 && b.obs_weight == 0.0 {
+            return Err(invalid(
+                "meta.obs_weight",
+                "needs a base with an observation head: set base.obs_weight > 0 too".into(),
             ));
         }
         if !(self.meta.lr > 0.0 && self.meta.lr < 1.0) {

@@ -179,11 +179,12 @@ impl Metacontroller {
     ) -> Result<Self, ParamError> {
         let (d, c) = (width, cfg);
         let he = Init::fan_in(1.0);
-        let (directions, n_s) = match c.embedder {
-            Embedder::None => (0, 0),
-            Embedder::Last | Embedder::Mean => (1, c.n_s),
-            Embedder::Bidirectional => (2, c.n_s),
+        let directions = match c.embedder {
+            Embedder::None => 0,
+            Embedder::Last | Embedder::Mean => 1,
+            Embedder::Bidirectional => 2,
         };
+        let n_s = if directions > 0 { c.n_s } else { 0 };
         // Layer k of a stack is `meta.embedder[.reverse][.l<k>]`: the default single forward
         // layer keeps the name `meta.embedder`.
         let mut stacks = [vec![], vec![]];
@@ -365,7 +366,10 @@ impl Metacontroller {
 
     /// The sequence embedding s `[B, T, n_s]` (one vector per trajectory, repeated over time) of
     /// `e [B, T, d]`, from the real steps `0..=last[b]` only; `None` without an embedder.
-    fn embed(&self, t: &mut Tape, e: Var, last: &[usize]) -> Option<Var> {
+    /// The two stacks of `bidirectional` are independent (the backward one reads e, not the
+    /// forward one's outputs); its reversal is a `[B, T, T]` permutation product, B·T²·d
+    /// multiply-adds that only this mode pays.
+    pub fn embed(&self, t: &mut Tape, e: Var, last: &[usize]) -> Option<Var> {
         let s = t.shape(e);
         let (b, steps) = (s.dim(0), s.dim(1));
         let stack = |t: &mut Tape, x: Var, layers: &[Gru]| {

@@ -306,7 +306,8 @@ pub fn run_stage(
         BaseMode::Frozen => crate::probe::load_base(config, base_dir)?,
         BaseMode::Cotrain => BaseModel::new(&config.env, &config.base)?,
     };
-    let data = crate::data::read_mcap(&data_dir.join(crate::data::Kind::DStar.file_name()))?;
+    let data_path = data_dir.join(crate::data::Kind::DStar.file_name());
+    let data = crate::data::read_mcap(&data_path)?;
     let mut model = MetaModel::new(config, base)?;
     let (train_idx, val_idx) = split(
         data.trajectories.len(),
@@ -317,9 +318,7 @@ pub fn run_stage(
         bail!(
             "{}: meta.val_fraction = {} of {} trajectories leaves {} held out and {} to train on; \
              both need at least one (raise data.star_episodes_per_task or change meta.val_fraction)",
-            data_dir
-                .join(crate::data::Kind::DStar.file_name())
-                .display(),
+            data_path.display(),
             config.meta.val_fraction,
             data.trajectories.len(),
             val_idx.len(),

@@ -116,7 +116,7 @@ pub fn fit(model: &mut BaseModel, data: &Dataset, run_dir: &Path) -> Result<Trai
                 state.best_val_nll = Some(val.action_nll);
                 state.best_step = state.step;
                 state.stale = 0;
-                atomic_write(
+                crate::fsio::write_atomic(
                     &run_dir.join("best.safetensors"),
                     &crate::tensor::io::to_bytes(&model.store)?,
                 )?;
@@ -136,7 +136,7 @@ pub fn fit(model: &mut BaseModel, data: &Dataset, run_dir: &Path) -> Result<Trai
     if best.exists() {
         crate::tensor::io::load(&mut model.store, &best)?;
     }
-    atomic_write(
+    crate::fsio::write_atomic(
         &run_dir.join(WEIGHTS),
         &crate::tensor::io::to_bytes(&model.store)?,
     )?;
@@ -263,16 +263,8 @@ pub fn append_jsonl(path: &Path, value: &impl Serialize) -> Result<()> {
 /// Writes a stage's report as `out/summary.json` (creating `out`), atomically.
 pub fn write_summary(out: &Path, report: &impl Serialize) -> Result<()> {
     std::fs::create_dir_all(out)?;
-    atomic_write(
+    crate::fsio::write_atomic(
         &out.join("summary.json"),
         serde_json::to_string_pretty(report)?.as_bytes(),
     )
-}
-
-/// Writes `bytes` to `path` through a temporary file and a rename, so `path` is never partial.
-pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("moving {} into place", tmp.display()))?;
-    Ok(())
 }

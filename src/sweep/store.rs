@@ -23,10 +23,10 @@
 
 use super::plan::{Job, Plan};
 use super::stage::Metrics;
+use crate::fsio::write_atomic;
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
 use std::fs::{self, File, TryLockError};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// A sweep's result folder.
@@ -371,15 +371,6 @@ impl Store {
         fs::write(work.join("config.toml"), job.config.to_toml())?;
         Ok(())
     }
-}
-
-/// Writes a file by renaming a complete temporary file over it, so readers never see half.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    let mut f = File::create(&tmp).with_context(|| format!("cannot write {}", tmp.display()))?;
-    f.write_all(bytes)?;
-    drop(f);
-    fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// Numbers, strings and booleans of a metrics tree as `KEY.SUBKEY` paths (lists are skipped:
