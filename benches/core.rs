@@ -14,8 +14,8 @@ use std::time::Instant;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tempo::tensor::reference::{LowRankController, Transformer, TransformerConfig};
-use tempo::tensor::{AdamW, ParamStore, Tape, Unary, params::normal};
+use tempo::nn::{LowRank, Transformer, TransformerConfig};
+use tempo::tensor::{AdamW, Init, ParamStore, Tape, Unary, params::normal};
 
 const OBS: usize = 32;
 const LAYERS: usize = 4;
@@ -133,8 +133,14 @@ fn run(a: &Args) -> String {
         }
         "controller" => {
             store.set_frozen_prefix("", true);
-            let ctrl =
-                LowRankController::new(&mut store, a.d, CTRL_RANK, &mut rng).expect("controller");
+            let ctrl = LowRank::new(
+                &mut store,
+                "controller",
+                [a.d, CTRL_RANK],
+                [Init::fan_in(0.1); 2],
+                &mut rng,
+            )
+            .expect("controller");
             let mut opt = AdamW::new(1e-3, 0.03);
             let sps = time(a.seconds, || {
                 let mut t = Tape::new(&store);

@@ -17,6 +17,7 @@ pub mod expert;
 pub mod fsio;
 pub mod meta;
 pub mod model;
+pub mod nn;
 pub mod probe;
 pub mod progress;
 pub mod seed;

@@ -5,9 +5,9 @@
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use tempo::nn::{LowRank, Transformer, TransformerConfig};
 use tempo::tensor::gradcheck::{Input, check_params};
 use tempo::tensor::infer::{KvCache, gru_step, scan_step};
-use tempo::tensor::reference::{LowRankController, Transformer, TransformerConfig};
 use tempo::tensor::{
     AdamW, GruRefs, GruWeights, Init, ParamStore, RelBias, Tape, Unary, clip_grad_norm, io, pool,
     t5_buckets,
@@ -145,7 +145,14 @@ fn gru_stack_matches_finite_differences() {
 fn frozen_parameters_get_no_gradient_and_do_not_move() {
     let (mut store, m) = model(2, 6, 7);
     let mut rng = ChaCha8Rng::seed_from_u64(8);
-    let ctrl = LowRankController::new(&mut store, 8, 3, &mut rng).unwrap();
+    let ctrl = LowRank::new(
+        &mut store,
+        "controller",
+        [8, 3],
+        [Init::fan_in(0.1); 2],
+        &mut rng,
+    )
+    .unwrap();
     let frozen = store.set_frozen_prefix("", true) - 2;
     store.set_frozen_prefix("controller.", false);
     assert!(frozen > 10);

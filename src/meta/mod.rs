@@ -25,22 +25,9 @@
 pub mod stage;
 
 use crate::config::{Embedder, MetaConfig};
-use crate::tensor::{GruWeights, Init, ParamError, ParamId, ParamStore, Tape, Var};
+use crate::nn::{Gru, Linear, Mlp};
+use crate::tensor::{Init, ParamError, ParamStore, Tape, Var};
 use rand::Rng;
-
-#[derive(Clone, Copy, Debug)]
-struct Lin {
-    w: ParamId,
-    b: ParamId,
-}
-
-#[derive(Clone, Copy, Debug)]
-struct Gru {
-    wih: ParamId,
-    whh: ParamId,
-    bih: ParamId,
-    bhh: ParamId,
-}
 
 /// The metacontroller's parameters (names under `meta.`, in the base model's store).
 #[derive(Clone, Debug)]
@@ -52,13 +39,11 @@ pub struct Metacontroller {
     embedder: Vec<Gru>,
     embedder_reverse: Vec<Gru>,
     history: Gru,
-    enc_hidden: Lin,
-    enc_out: Lin,
-    switch_hidden: Lin,
-    switch_out: Lin,
-    dec_hidden: Lin,
-    dec_up: Lin,
-    dec_down: Lin,
+    encoder: Mlp,
+    switch: Mlp,
+    dec_hidden: Linear,
+    dec_up: Linear,
+    dec_down: Linear,
 }
 
 /// What one forward pass over a batch produces, on the tape.
@@ -110,55 +95,6 @@ impl Noise {
     }
 }
 
-fn lin(
-    s: &mut ParamStore,
-    name: &str,
-    [out, inp]: [usize; 2],
-    init: Init,
-    rng: &mut impl Rng,
-) -> Result<Lin, ParamError> {
-    Ok(Lin {
-        w: s.add(&format!("{name}.weight"), [out, inp], init, rng)?,
-        b: s.add(&format!("{name}.bias"), [out], Init::Constant(0.0), rng)?,
-    })
-}
-
-fn gru(
-    s: &mut ParamStore,
-    name: &str,
-    inp: usize,
-    hidden: usize,
-    rng: &mut impl Rng,
-) -> Result<Gru, ParamError> {
-    let k = 1.0 / (hidden as f32).sqrt(); // PyTorch's GRU initialisation
-    Ok(Gru {
-        wih: s.add(
-            &format!("{name}.weight_ih"),
-            [3 * hidden, inp],
-            Init::Uniform(-k, k),
-            rng,
-        )?,
-        whh: s.add(
-            &format!("{name}.weight_hh"),
-            [3 * hidden, hidden],
-            Init::Uniform(-k, k),
-            rng,
-        )?,
-        bih: s.add(
-            &format!("{name}.bias_ih"),
-            [3 * hidden],
-            Init::Uniform(-k, k),
-            rng,
-        )?,
-        bhh: s.add(
-            &format!("{name}.bias_hh"),
-            [3 * hidden],
-            Init::Uniform(-k, k),
-            rng,
-        )?,
-    })
-}
-
 /// Temporal integration (Eq. 17): z_t = β_t z̃_t + (1 − β_t) z_{t−1}, computed as
 /// z_{t−1} + β_t (z̃_t − z_{t−1}) for `beta [B, 1]` and codes `[B, n_z]`; `ones [n_z, 1]` (a constant
 /// input of ones) broadcasts β over the code.
@@ -200,7 +136,7 @@ impl Metacontroller {
                         String::new()
                     }
                 );
-                stack.push(gru(
+                stack.push(Gru::new(
                     store,
                     &name,
                     if k == 0 { d } else { hidden },
@@ -210,53 +146,40 @@ impl Metacontroller {
             }
         }
         let [embedder, embedder_reverse] = stacks;
+        let small = Init::fan_in(0.1);
         Ok(Metacontroller {
             embedder,
             embedder_reverse,
-            history: gru(store, "meta.history", d, c.n_h, rng)?,
-            enc_hidden: lin(
+            history: Gru::new(store, "meta.history", d, c.n_h, rng)?,
+            encoder: Mlp::relu(
                 store,
-                "meta.encoder.hidden",
-                [c.encoder_hidden, d + c.n_h + n_s],
-                he,
+                "meta.encoder",
+                [d + c.n_h + n_s, c.encoder_hidden, 2 * c.n_z],
+                [he, small],
                 rng,
             )?,
-            enc_out: lin(
+            switch: Mlp::relu(
                 store,
-                "meta.encoder.out",
-                [2 * c.n_z, c.encoder_hidden],
-                Init::fan_in(0.1),
+                "meta.switch",
+                [d + c.n_h + c.n_z, c.switch_hidden, 1],
+                [he, small],
                 rng,
             )?,
-            switch_hidden: lin(
-                store,
-                "meta.switch.hidden",
-                [c.switch_hidden, d + c.n_h + c.n_z],
-                he,
-                rng,
-            )?,
-            switch_out: lin(
-                store,
-                "meta.switch.out",
-                [1, c.switch_hidden],
-                Init::fan_in(0.1),
-                rng,
-            )?,
-            dec_hidden: lin(
+            dec_hidden: Linear::new(
                 store,
                 "meta.decoder.hidden",
                 [c.decoder_hidden, c.n_z],
                 he,
                 rng,
             )?,
-            dec_up: lin(
+            dec_up: Linear::new(
                 store,
                 "meta.decoder.up",
                 [d * c.rank, c.decoder_hidden],
                 Init::Constant(0.0),
                 rng,
             )?,
-            dec_down: lin(
+            dec_down: Linear::new(
                 store,
                 "meta.decoder.down",
                 [c.rank * d, c.decoder_hidden],
@@ -268,26 +191,6 @@ impl Metacontroller {
         })
     }
 
-    fn linear(t: &mut Tape, x: Var, l: Lin) -> Var {
-        let (w, b) = (t.param(l.w), t.param(l.b));
-        t.linear(x, w, Some(b))
-    }
-
-    fn mlp(t: &mut Tape, x: Var, hidden: Lin, out: Lin) -> Var {
-        let h = Self::linear(t, x, hidden);
-        let h = t.relu(h);
-        Self::linear(t, h, out)
-    }
-
-    fn gru_weights(t: &mut Tape, g: Gru) -> GruWeights {
-        GruWeights {
-            wih: t.param(g.wih),
-            whh: t.param(g.whh),
-            bih: t.param(g.bih),
-            bhh: t.param(g.bhh),
-        }
-    }
-
     /// The metacontroller over `e [B, T, d]`; `last[b]` is the last real step of trajectory b.
     pub fn forward(&self, t: &mut Tape, e: Var, last: &[usize], noise: &Noise) -> MetaOutput {
         let c = &self.cfg;
@@ -295,8 +198,7 @@ impl Metacontroller {
         let (b, steps, d) = (s.dim(0), s.dim(1), s.dim(2));
         let seq = self.embed(t, e, last);
         // h_{t−1}: the history GRU's states shifted by one step, zeros first.
-        let hist_w = Self::gru_weights(t, self.history);
-        let h = t.gru(e, None, hist_w);
+        let h = self.history.forward(t, e, None);
         let zeros_h = t.input(&vec![0.0; b * c.n_h], [b, 1, c.n_h]);
         let h_prev = if steps > 1 {
             let head = t.slice(h, 1, 0, steps - 1);
@@ -309,7 +211,7 @@ impl Metacontroller {
             Some(seq) => t.concat(&[e, h_prev, seq], 2),
             None => t.concat(&[e, h_prev], 2),
         };
-        let enc = Self::mlp(t, enc_in, self.enc_hidden, self.enc_out);
+        let enc = self.encoder.forward(t, enc_in);
         let mu = t.slice(enc, 2, 0, c.n_z);
         let logvar = t.slice(enc, 2, c.n_z, c.n_z);
         let half = t.scale(logvar, 0.5);
@@ -334,7 +236,7 @@ impl Metacontroller {
                 let ht = t.slice(h_prev, 1, step, 1);
                 let ht = t.reshape(ht, [b, c.n_h]);
                 let sw_in = t.concat(&[et, ht, z_prev], 1);
-                let mut logit = Self::mlp(t, sw_in, self.switch_hidden, self.switch_out);
+                let mut logit = self.switch.forward(t, sw_in);
                 if c.gumbel {
                     let g: Vec<f32> = (0..b).map(|i| noise.logistic[i * steps + step]).collect();
                     let g = t.input(&g, [b, 1]);
@@ -373,10 +275,7 @@ impl Metacontroller {
         let s = t.shape(e);
         let (b, steps) = (s.dim(0), s.dim(1));
         let stack = |t: &mut Tape, x: Var, layers: &[Gru]| {
-            layers.iter().fold(x, |h, &g| {
-                let w = Self::gru_weights(t, g);
-                t.gru(h, None, w)
-            })
+            layers.iter().fold(x, |h, g| g.forward(t, h, None))
         };
         // pool(x) = P x for a `[B, 1, T]` weighting P of each trajectory's steps.
         let pool = |t: &mut Tape, x: Var, weight: &dyn Fn(usize, usize) -> f32| {
@@ -419,11 +318,11 @@ impl Metacontroller {
     pub fn control(&self, t: &mut Tape, e: Var, z: Var) -> Var {
         let s = t.shape(e);
         let (n, d, r) = (s.dim(0) * s.dim(1), self.width, self.cfg.rank);
-        let h = Self::linear(t, z, self.dec_hidden);
+        let h = self.dec_hidden.forward(t, z);
         let h = t.relu(h);
-        let up = Self::linear(t, h, self.dec_up);
+        let up = self.dec_up.forward(t, h);
         let up = t.reshape(up, [n, d, r]);
-        let down = Self::linear(t, h, self.dec_down);
+        let down = self.dec_down.forward(t, h);
         let down = t.reshape(down, [n, r, d]);
         let col = t.reshape(e, [n, d, 1]);
         let y = t.bmm(down, col, false, false);
@@ -437,10 +336,10 @@ impl Metacontroller {
         let mut t = Tape::new(store);
         t.set_grad_enabled(false);
         let zv = t.input(z, [1, self.cfg.n_z]);
-        let h = Self::linear(&mut t, zv, self.dec_hidden);
+        let h = self.dec_hidden.forward(&mut t, zv);
         let h = t.relu(h);
-        let up = Self::linear(&mut t, h, self.dec_up);
-        let down = Self::linear(&mut t, h, self.dec_down);
+        let up = self.dec_up.forward(&mut t, h);
+        let down = self.dec_down.forward(&mut t, h);
         let up = t.reshape(up, [1, self.width, self.cfg.rank]);
         let down = t.reshape(down, [1, self.cfg.rank, self.width]);
         let u = t.bmm(up, down, false, false);

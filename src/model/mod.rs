@@ -14,7 +14,7 @@ pub mod train;
 use crate::config::{BaseConfig, EnvConfig};
 use crate::data::batch::{InputSpec, SeqBatch};
 use crate::env::grid_pinpad::ACTIONS;
-use crate::tensor::reference::{Transformer, TransformerConfig};
+use crate::nn::{Transformer, TransformerConfig};
 use crate::tensor::{ParamStore, Tape, Unary, Var};
 use anyhow::{Context, Result};
 use rand::SeedableRng;

@@ -5,7 +5,7 @@
 use super::{BaseModel, argmax};
 use crate::env::grid_pinpad::{ACTIONS, GridPinpad};
 use crate::eval::Policy;
-use crate::tensor::reference::StepState;
+use crate::nn::StepState;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -17,7 +17,8 @@ use crate::env::tasks::GRID_POST;
 use crate::eval::{RolloutSpec, RolloutStats, rollout};
 use crate::model::BaseModel;
 use crate::model::policy::{Intervention, ModelPolicy};
-use crate::tensor::{AdamW, Init, ParamId, Tape, Var};
+use crate::nn::LowRank;
+use crate::tensor::{AdamW, Init, Tape, Var};
 use anyhow::{Result, bail};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -27,9 +28,7 @@ use serde::Serialize;
 #[derive(Clone, Debug)]
 pub struct SubgoalControllers {
     pub layer: usize,
-    pub rank: usize,
-    down: Vec<ParamId>,
-    up: Vec<ParamId>,
+    controllers: Vec<LowRank>,
     width: usize,
 }
 
@@ -47,27 +46,20 @@ impl SubgoalControllers {
         {
             model.store.set_frozen(id, !p.starts_with("control."));
         }
-        let mut down = Vec::new();
-        let mut up = Vec::new();
-        for g in 0..SUBGOALS {
-            down.push(model.store.add(
-                &format!("control.{g}.down.weight"),
-                [rank, w],
-                Init::fan_in(1.0),
-                &mut rng,
-            )?);
-            up.push(model.store.add(
-                &format!("control.{g}.up.weight"),
-                [w, rank],
-                Init::Constant(0.0),
-                &mut rng,
-            )?);
-        }
+        let controllers = (0..SUBGOALS)
+            .map(|g| {
+                LowRank::new(
+                    &mut model.store,
+                    &format!("control.{g}"),
+                    [w, rank],
+                    [Init::fan_in(1.0), Init::Constant(0.0)],
+                    &mut rng,
+                )
+            })
+            .collect::<Result<_, _>>()?;
         Ok(SubgoalControllers {
             layer,
-            rank,
-            down,
-            up,
+            controllers,
             width: w,
         })
     }
@@ -76,14 +68,12 @@ impl SubgoalControllers {
     pub fn apply(&self, t: &mut Tape, e: Var, labels: &[u8]) -> Var {
         let shape = t.shape(e);
         let mut out = e;
-        for g in 0..SUBGOALS {
+        for (g, c) in self.controllers.iter().enumerate() {
             let mask: Vec<f32> = labels
                 .iter()
                 .flat_map(|&l| std::iter::repeat_n((l as usize == g) as u8 as f32, self.width))
                 .collect();
-            let (down, up) = (t.param(self.down[g]), t.param(self.up[g]));
-            let z = t.linear(e, down, None);
-            let u = t.linear(z, up, None);
+            let u = c.delta(t, e);
             let m = t.input(&mask, shape);
             let u = t.mul(u, m);
             out = t.add(out, u);
@@ -104,19 +94,9 @@ impl Intervention for GroundTruthSwitching<'_> {
     }
     fn reset(&mut self, _batch: usize) {}
     fn apply(&mut self, env: &GridPinpad, e: &mut [f32], width: usize) {
-        let c = self.controllers;
-        let r = c.rank;
-        let mut z = vec![0.0; r];
         for (i, row) in e.chunks_mut(width).enumerate() {
             let g = env.episode(i).subgoal() as usize;
-            let down = self.model.store.value(c.down[g]);
-            let up = self.model.store.value(c.up[g]);
-            for (k, zk) in z.iter_mut().enumerate() {
-                *zk = (0..width).map(|j| down[k * width + j] * row[j]).sum();
-            }
-            for (j, x) in row.iter_mut().enumerate() {
-                *x += (0..r).map(|k| up[j * r + k] * z[k]).sum::<f32>();
-            }
+            self.controllers.controllers[g].apply_row(&self.model.store, row);
         }
     }
 }

@@ -8,6 +8,7 @@ use crate::config::Config;
 use crate::data::Dataset;
 use crate::data::batch::{SeqBatch, split};
 use crate::model::{BaseModel, accuracy};
+use crate::nn::Linear;
 use crate::tensor::{AdamW, Init, ParamStore, Tape};
 use anyhow::Result;
 use rand::{Rng, SeedableRng};
@@ -108,8 +109,7 @@ pub fn run(config: &Config, model: &BaseModel, data: &Dataset) -> Result<ProbeRe
 /// A softmax-regression classifier of the subgoal from `width` features (Eqs. 6–7).
 pub struct LinearProbe {
     store: ParamStore,
-    weight: crate::tensor::ParamId,
-    bias: crate::tensor::ParamId,
+    linear: Linear,
     width: usize,
 }
 
@@ -124,13 +124,13 @@ impl LinearProbe {
     ) -> Result<Self> {
         let mut store = ParamStore::new();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let weight = store.add(
-            "probe.weight",
+        let linear = Linear::new(
+            &mut store,
+            "probe",
             [SUBGOALS, width],
             Init::fan_in(1.0),
             &mut rng,
         )?;
-        let bias = store.add("probe.bias", [SUBGOALS], Init::Constant(0.0), &mut rng)?;
         let mut adam = AdamW::new(p.lr as f32, p.weight_decay as f32);
         let mut xb = vec![0.0; p.batch * width];
         let mut yb = vec![0u32; p.batch];
@@ -143,8 +143,7 @@ impl LinearProbe {
             let grads = {
                 let mut t = Tape::new(&store);
                 let xv = t.input(&xb, [p.batch, width]);
-                let (wv, bv) = (t.param(weight), t.param(bias));
-                let logits = t.linear(xv, wv, Some(bv));
+                let logits = linear.forward(&mut t, xv);
                 let loss = t.cross_entropy(logits, &yb, None);
                 t.backward(loss)?
             };
@@ -152,8 +151,7 @@ impl LinearProbe {
         }
         Ok(LinearProbe {
             store,
-            weight,
-            bias,
+            linear,
             width,
         })
     }
@@ -163,8 +161,7 @@ impl LinearProbe {
         let mut t = Tape::new(&self.store);
         t.set_grad_enabled(false);
         let xv = t.input(x, [y.len(), self.width]);
-        let (wv, bv) = (t.param(self.weight), t.param(self.bias));
-        let logits = t.linear(xv, wv, Some(bv));
+        let logits = self.linear.forward(&mut t, xv);
         accuracy(t.value(logits), y, &vec![1.0; y.len()], SUBGOALS)
     }
 }

@@ -35,7 +35,6 @@ pub mod ops;
 pub mod optim;
 pub mod params;
 pub mod pool;
-pub mod reference;
 pub mod shape;
 pub mod tape;
 pub mod vecmath;

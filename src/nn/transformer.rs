@@ -1,19 +1,17 @@
-//! The reference model of the core's benchmark and tests: a pre-LN causal transformer
-//! (observation → Linear → learned positions → L blocks of [LN → causal MHA (+ optional T5
-//! relative-position bias) → residual; LN → MLP → residual] → LN → Linear to classes),
-//! with a low-rank linear controller `ê = e + U·D·e` that can be inserted after any block (the
-//! metacontroller's intervention), and tape-free incremental stepping for rollouts.
-//! `benches/core_torch.py` is the same model in PyTorch. The model issues build their own models
-//! in `src/nn` from the same ops.
+//! The pre-norm causal transformer (the grid's base network): observation → Linear → optional
+//! learned positions → L blocks of [LN → causal MHA with optional T5 relative-position bias →
+//! residual; LN → MLP → residual] → LN → Linear to the output classes. Blocks can run in ranges
+//! (`blocks(t, e, from, to)`), which is how a stage reads and rewrites the residual stream
+//! between them, and every part has a tape-free incremental step with key/value caches for
+//! rollouts. `benches/core_torch.py` is the same network in PyTorch.
 
 use std::sync::Arc;
 
 use rand::Rng;
 
-use super::infer::{KvCache, layer_norm_forward, linear_forward, unary_inplace};
-use super::ops::attention::{RelBias, t5_buckets};
-use super::params::{Init, ParamError, ParamId, ParamStore};
-use super::tape::{Tape, Unary, Var};
+use super::{LayerNorm, Linear, Mlp};
+use crate::tensor::infer::{KvCache, layer_norm_forward, linear_forward, unary_inplace};
+use crate::tensor::{Init, ParamError, ParamId, ParamStore, RelBias, Tape, Unary, Var, t5_buckets};
 
 /// Layer-norm ε (PyTorch's default).
 pub const LN_EPS: f32 = 1e-5;
@@ -46,58 +44,26 @@ pub struct TransformerConfig {
 }
 
 #[derive(Clone, Copy, Debug)]
-struct Lin {
-    w: ParamId,
-    b: ParamId,
-}
-
-#[derive(Clone, Copy, Debug)]
 struct Block {
-    ln1: Lin,
-    qkv: Lin,
+    ln1: LayerNorm,
+    qkv: Linear,
     rel: Option<ParamId>,
-    out: Lin,
-    ln2: Lin,
-    fc1: Lin,
-    fc2: Lin,
+    out: Linear,
+    ln2: LayerNorm,
+    mlp: Mlp,
 }
 
-/// The reference transformer: parameter ids into a [`ParamStore`].
+/// The transformer: parameter ids into a [`ParamStore`].
 #[derive(Clone, Debug)]
 pub struct Transformer {
     /// Sizes.
     pub cfg: TransformerConfig,
-    embed: Lin,
+    embed: Linear,
     pos: Option<ParamId>,
     blocks: Vec<Block>,
-    ln_f: Lin,
-    head: Lin,
+    ln_f: LayerNorm,
+    head: Linear,
     buckets: Arc<[u32]>,
-}
-
-fn lin(
-    s: &mut ParamStore,
-    name: &str,
-    [out, inp]: [usize; 2],
-    scale: f32,
-    rng: &mut impl Rng,
-) -> Result<Lin, ParamError> {
-    Ok(Lin {
-        w: s.add(
-            &format!("{name}.weight"),
-            [out, inp],
-            Init::fan_in(scale),
-            rng,
-        )?,
-        b: s.add(&format!("{name}.bias"), [out], Init::Constant(0.0), rng)?,
-    })
-}
-
-fn norm(s: &mut ParamStore, name: &str, d: usize, rng: &mut impl Rng) -> Result<Lin, ParamError> {
-    Ok(Lin {
-        w: s.add(&format!("{name}.weight"), [d], Init::Constant(1.0), rng)?,
-        b: s.add(&format!("{name}.bias"), [d], Init::Constant(0.0), rng)?,
-    })
 }
 
 impl Transformer {
@@ -107,8 +73,8 @@ impl Transformer {
         cfg: TransformerConfig,
         rng: &mut impl Rng,
     ) -> Result<Self, ParamError> {
-        let (d, sc) = (cfg.d, cfg.init_scale);
-        let embed = lin(store, "embed", [d, cfg.obs], sc, rng)?;
+        let (d, init) = (cfg.d, Init::fan_in(cfg.init_scale));
+        let embed = Linear::new(store, "embed", [d, cfg.obs], init, rng)?;
         let pos = if cfg.abs_pos {
             Some(store.add("pos", [cfg.max_len, d], Init::Normal(0.02), rng)?)
         } else {
@@ -127,30 +93,22 @@ impl Transformer {
             } else {
                 None
             };
+            let hidden = cfg.mlp_mult * d;
             blocks.push(Block {
-                ln1: norm(store, &format!("{p}.ln1"), d, rng)?,
-                qkv: lin(store, &format!("{p}.attn.qkv"), [3 * d, d], sc, rng)?,
+                ln1: LayerNorm::new(store, &format!("{p}.ln1"), d, rng)?,
+                qkv: Linear::new(store, &format!("{p}.attn.qkv"), [3 * d, d], init, rng)?,
                 rel,
-                out: lin(store, &format!("{p}.attn.out"), [d, d], sc, rng)?,
-                ln2: norm(store, &format!("{p}.ln2"), d, rng)?,
-                fc1: lin(
-                    store,
-                    &format!("{p}.mlp.fc1"),
-                    [cfg.mlp_mult * d, d],
-                    sc,
-                    rng,
-                )?,
-                fc2: lin(
-                    store,
-                    &format!("{p}.mlp.fc2"),
-                    [d, cfg.mlp_mult * d],
-                    sc,
-                    rng,
-                )?,
+                out: Linear::new(store, &format!("{p}.attn.out"), [d, d], init, rng)?,
+                ln2: LayerNorm::new(store, &format!("{p}.ln2"), d, rng)?,
+                mlp: Mlp {
+                    hidden: Linear::new(store, &format!("{p}.mlp.fc1"), [hidden, d], init, rng)?,
+                    out: Linear::new(store, &format!("{p}.mlp.fc2"), [d, hidden], init, rng)?,
+                    act: cfg.act,
+                },
             });
         }
-        let ln_f = norm(store, "ln_f", d, rng)?;
-        let head = lin(store, "head", [cfg.classes, d], sc, rng)?;
+        let ln_f = LayerNorm::new(store, "ln_f", d, rng)?;
+        let head = Linear::new(store, "head", [cfg.classes, d], init, rng)?;
         let buckets = t5_buckets(cfg.max_len, cfg.rel_buckets.max(1), 128);
         Ok(Self {
             cfg,
@@ -163,20 +121,10 @@ impl Transformer {
         })
     }
 
-    fn linear(t: &mut Tape, x: Var, l: Lin) -> Var {
-        let (w, b) = (t.param(l.w), t.param(l.b));
-        t.linear(x, w, Some(b))
-    }
-
-    fn ln(t: &mut Tape, x: Var, l: Lin) -> Var {
-        let (g, b) = (t.param(l.w), t.param(l.b));
-        t.layer_norm(x, g, b, LN_EPS)
-    }
-
     /// The residual stream after embedding `obs [B, T, obs]` (before block 0), `[B, T, d]`.
     pub fn embed(&self, t: &mut Tape, obs: Var) -> Var {
         let len = t.shape(obs).dim(1);
-        let e = Self::linear(t, obs, self.embed);
+        let e = self.embed.forward(t, obs);
         match self.pos {
             Some(pos) => {
                 let pos = t.param(pos);
@@ -190,19 +138,17 @@ impl Transformer {
     /// Blocks `from..to` applied to the residual stream `e [B, T, d]`.
     pub fn blocks(&self, t: &mut Tape, mut e: Var, from: usize, to: usize) -> Var {
         for blk in &self.blocks[from..to] {
-            let h = Self::ln(t, e, blk.ln1);
-            let qkv = Self::linear(t, h, blk.qkv);
+            let h = blk.ln1.forward(t, e);
+            let qkv = blk.qkv.forward(t, h);
             let bias = blk.rel.map(|r| RelBias {
                 table: t.param(r),
                 buckets: self.buckets.clone(),
             });
             let a = t.attention(qkv, self.cfg.heads, bias);
-            let a = Self::linear(t, a, blk.out);
+            let a = blk.out.forward(t, a);
             e = t.add(e, a);
-            let h = Self::ln(t, e, blk.ln2);
-            let h = Self::linear(t, h, blk.fc1);
-            let h = t.unary(h, self.cfg.act);
-            let h = Self::linear(t, h, blk.fc2);
+            let h = blk.ln2.forward(t, e);
+            let h = blk.mlp.forward(t, h);
             e = t.add(e, h);
         }
         e
@@ -210,8 +156,8 @@ impl Transformer {
 
     /// Final norm and head: logits `[B, T, classes]`.
     pub fn head(&self, t: &mut Tape, e: Var) -> Var {
-        let h = Self::ln(t, e, self.ln_f);
-        Self::linear(t, h, self.head)
+        let h = self.ln_f.forward(t, e);
+        self.head.forward(t, h)
     }
 
     /// The whole model on `obs [B, T, obs]`: logits `[B, T, classes]`.
@@ -280,15 +226,23 @@ impl Transformer {
         let [h, qkv, a, m] = &mut st.bufs;
         let hm = self.cfg.mlp_mult * d;
         for (blk, cache) in self.blocks[from..to].iter().zip(&mut st.caches[from..to]) {
-            layer_norm_forward(h, e, v(blk.ln1.w), v(blk.ln1.b), LN_EPS, None);
+            layer_norm_forward(h, e, v(blk.ln1.g), v(blk.ln1.b), LN_EPS, None);
             linear_forward(qkv, h, v(blk.qkv.w), Some(v(blk.qkv.b)), b, d, 3 * d);
             cache.step(qkv, blk.rel.map(|r| (v(r), &self.buckets[..])), a);
             linear_forward(h, a, v(blk.out.w), Some(v(blk.out.b)), b, d, d);
             e.iter_mut().zip(h.iter()).for_each(|(x, y)| *x += y);
-            layer_norm_forward(h, e, v(blk.ln2.w), v(blk.ln2.b), LN_EPS, None);
-            linear_forward(m, h, v(blk.fc1.w), Some(v(blk.fc1.b)), b, d, hm);
-            unary_inplace(m, self.cfg.act);
-            linear_forward(h, m, v(blk.fc2.w), Some(v(blk.fc2.b)), b, hm, d);
+            layer_norm_forward(h, e, v(blk.ln2.g), v(blk.ln2.b), LN_EPS, None);
+            linear_forward(
+                m,
+                h,
+                v(blk.mlp.hidden.w),
+                Some(v(blk.mlp.hidden.b)),
+                b,
+                d,
+                hm,
+            );
+            unary_inplace(m, blk.mlp.act);
+            linear_forward(h, m, v(blk.mlp.out.w), Some(v(blk.mlp.out.b)), b, hm, d);
             e.iter_mut().zip(h.iter()).for_each(|(x, y)| *x += y);
         }
     }
@@ -298,7 +252,7 @@ impl Transformer {
         let (b, d) = (st.b, self.cfg.d);
         let v = |id: ParamId| store.value(id);
         let h = &mut st.bufs[0];
-        layer_norm_forward(h, e, v(self.ln_f.w), v(self.ln_f.b), LN_EPS, None);
+        layer_norm_forward(h, e, v(self.ln_f.g), v(self.ln_f.b), LN_EPS, None);
         linear_forward(
             logits,
             h,
@@ -337,35 +291,5 @@ impl StepState {
     /// Whether no step has been taken.
     pub fn is_empty(&self) -> bool {
         self.t == 0
-    }
-}
-
-/// A low-rank linear controller on the residual stream: `ê = e + up·(down·e)`, rank `r`.
-#[derive(Clone, Copy, Debug)]
-pub struct LowRankController {
-    down: ParamId,
-    up: ParamId,
-}
-
-impl LowRankController {
-    /// Registers `controller.down.weight [r, d]` and `controller.up.weight [d, r]`.
-    pub fn new(
-        store: &mut ParamStore,
-        d: usize,
-        r: usize,
-        rng: &mut impl Rng,
-    ) -> Result<Self, ParamError> {
-        Ok(Self {
-            down: store.add("controller.down.weight", [r, d], Init::fan_in(0.1), rng)?,
-            up: store.add("controller.up.weight", [d, r], Init::fan_in(0.1), rng)?,
-        })
-    }
-
-    /// `e + up·(down·e)` over the last dimension.
-    pub fn apply(&self, t: &mut Tape, e: Var) -> Var {
-        let (down, up) = (t.param(self.down), t.param(self.up));
-        let z = t.linear(e, down, None);
-        let u = t.linear(z, up, None);
-        t.add(e, u)
     }
 }
