@@ -6,14 +6,12 @@
 //! [`env`] and [`expert`] make demonstrations, [`data`] stores them as MCAP, [`tensor`] is the
 //! differentiable core every model is built on, [`eval`] scores policies in the environment.
 
-pub mod analysis;
 pub mod bench;
 pub mod cli;
 pub mod config;
 pub mod data;
 pub mod env;
 pub mod eval;
-pub mod expert;
 pub mod fsio;
 pub mod meta;
 pub mod model;

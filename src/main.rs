@@ -212,27 +212,23 @@ fn main() -> Result<()> {
             epsilon,
         }) => {
             let resolved = config.resolve()?;
+            let rules = resolved.env.rules();
             let task = match task {
-                Some(text) => tempo::env::tasks::TaskSet::parse(&text, resolved.env.colours)
+                Some(text) => rules
+                    .tasks(&text)
                     .map_err(anyhow::Error::msg)
                     .context("--task")?
-                    .tasks
                     .remove(0),
-                None => {
-                    tempo::env::tasks::TaskSet::parse(&resolved.data.tasks, resolved.env.colours)
-                        .map_err(anyhow::Error::msg)?
-                        .tasks
-                        .remove(0)
-                }
+                None => rules
+                    .tasks(&resolved.data.tasks)
+                    .map_err(anyhow::Error::msg)?
+                    .remove(0),
             };
             anyhow::ensure!(
                 (0.0..1.0).contains(&epsilon),
                 "--epsilon must be in [0, 1), got {epsilon}"
             );
-            print!(
-                "{}",
-                tempo::env::render::episode_text(&resolved.env, task, seed, epsilon)?
-            );
+            print!("{}", rules.episode_text(task, seed, epsilon)?);
         }
         Command::Config(ConfigCmd::Show(args)) => print!("{}", args.resolve()?),
         Command::Config(ConfigCmd::Keys(args)) => {

@@ -7,7 +7,6 @@
 use tempo::config::{Config, Preset};
 use tempo::data::batch::split;
 use tempo::data::{self, Kind};
-use tempo::env::tasks::TaskSet;
 use tempo::eval::{RandomPolicy, RolloutSpec, rollout};
 use tempo::meta::stage::{MetaModel, evaluate, train};
 
@@ -19,19 +18,15 @@ fn ci_models_reproduce_the_paper_claims() {
     let (model, summary) = tempo::model::train::train(&config, &d, dir.path()).unwrap();
 
     // Base model: task-agnostic success on the pretraining tasks, against random play.
-    let tasks = TaskSet::parse(&config.data.tasks, config.env.colours)
-        .unwrap()
-        .tasks;
+    let tasks = config.env.rules().tasks(&config.data.tasks).unwrap();
     let base = tempo::model::stage::measure(&config, &model, tasks.clone(), true, 7).unwrap();
     let spec = RolloutSpec {
-        env: config.env.clone(),
+        input: model.input.clone(),
         tasks,
         task_agnostic: true,
         episodes: config.base.eval_episodes,
         batch: 256,
         seed: 7,
-        encoding: config.base.obs,
-        prev_action: config.base.prev_action,
     };
     let random = rollout(&spec, &mut RandomPolicy::new(7)).unwrap();
     println!(

@@ -1,9 +1,19 @@
-//! Datasets D and D*: generation invariants and exact MCAP round-trips (PAPER.md §2).
+//! Datasets D and D*: generation invariants and exact MCAP round-trips.
 
 use tempo::config::{Config, ObsEncoding, Preset};
-use tempo::data::{self, Kind, Outcome, read_mcap, write_mcap};
-use tempo::env::grid_pinpad::{Episode, Grid, Layout};
-use tempo::env::obs;
+use tempo::data::{self, Kind, read_mcap, write_mcap};
+use tempo::env::grid::{Episode, Grid, Layout, WRONG_COLOUR, obs};
+use tempo::env::{Rules, Status, Trajectory};
+
+/// Observations o_1 … o_{L+1} of a recorded trajectory as the dataset expands them.
+fn observations(rules: &dyn Rules, t: &Trajectory) -> Vec<f32> {
+    let dim = rules.obs_dim(ObsEncoding::Paper);
+    let mut out = vec![0.0; dim * t.positions.len()];
+    for (s, row) in out.chunks_mut(dim).enumerate() {
+        rules.write_obs(t, s, ObsEncoding::Paper, row);
+    }
+    out
+}
 
 fn small() -> Config {
     let mut c = Config::preset(Preset::Ci);
@@ -142,7 +152,7 @@ fn trajectories_replay_and_expand_to_the_env_observations() {
             let task = d.meta.tasks[t.task as usize].clone();
             let layout = Layout::from_cells(&grid, t.cells.clone(), t.positions[0]).unwrap();
             let mut ep = Episode::new(layout, task);
-            let o = t.observations(&cfg.env, ObsEncoding::Paper);
+            let o = observations(&grid, t);
             let dim = obs::obs_dim(ObsEncoding::Paper, &grid);
             let mut expect = vec![0.0; dim];
             let mut switches = 0;
@@ -156,17 +166,17 @@ fn trajectories_replay_and_expand_to_the_env_observations() {
             }
             assert!(ep.done());
             assert!(!t.switches[0]);
-            if t.outcome == Outcome::Success {
+            if t.outcome == Status::Success {
                 assert_eq!(switches, 2, "three subgoals, two switches");
             }
             if kind == Kind::DStar {
                 assert_eq!(
                     t.outcome,
-                    Outcome::Success,
+                    Status::Success,
                     "the clean expert always succeeds"
                 );
             }
-            assert_ne!(t.outcome, Outcome::WrongColour);
+            assert_ne!(t.outcome, Status::Failed(WRONG_COLOUR));
         }
     }
 }
@@ -181,7 +191,7 @@ fn batches_pad_mask_and_feed_the_previous_action() {
     let mut all: Vec<usize> = train.iter().chain(&val).copied().collect();
     all.sort();
     assert_eq!(all, (0..96).collect::<Vec<_>>(), "a partition");
-    let spec = InputSpec::new(&cfg.env, ObsEncoding::Paper, true);
+    let spec = InputSpec::new(cfg.env.rules(), ObsEncoding::Paper, true);
     assert_eq!(spec.dim(), 637 + 4);
     let idx = [3, 10, 50];
     let b = SeqBatch::new(&d, &idx, &spec);
@@ -193,7 +203,7 @@ fn batches_pad_mask_and_feed_the_previous_action() {
     );
     for (row, &i) in idx.iter().enumerate() {
         let t = &d.trajectories[i];
-        let o = t.observations(&cfg.env, ObsEncoding::Paper);
+        let o = observations(spec.rules.as_ref(), t);
         for s in 0..b.steps {
             let at = row * b.steps + s;
             let x = &b.inputs[at * spec.dim()..(at + 1) * spec.dim()];
@@ -203,7 +213,10 @@ fn batches_pad_mask_and_feed_the_previous_action() {
                     .map(|a| (s > 0 && t.actions[s - 1] as usize == a) as u8 as f32)
                     .collect();
                 assert_eq!(&x[637..], &prev[..]);
-                assert_eq!((b.actions[at], b.mask[at]), (t.actions[s] as usize, 1.0));
+                assert_eq!(
+                    (b.actions.class(at), b.mask[at]),
+                    (t.actions[s] as usize, 1.0)
+                );
             } else {
                 assert!(x.iter().all(|&v| v == 0.0) && b.mask[at] == 0.0);
             }

@@ -2,20 +2,28 @@
 //! scoring is what makes a task-blind imitator measurable.
 
 use tempo::config::{Config, Preset};
+use tempo::data::batch::InputSpec;
 use tempo::env::tasks::{GRID_POST, GRID_PRETRAIN};
-use tempo::eval::{ExpertPolicy, RandomPolicy, RolloutSpec, rollout};
+use tempo::env::{ObsEncoding, Policy};
+use tempo::eval::{RandomPolicy, RolloutSpec, rollout};
 
 fn spec(tasks: Vec<Vec<u8>>, task_agnostic: bool) -> RolloutSpec {
     RolloutSpec {
-        env: Config::preset(Preset::Paper).env,
+        input: InputSpec::new(
+            Config::preset(Preset::Paper).env.rules(),
+            ObsEncoding::Paper,
+            true,
+        ),
         tasks,
         task_agnostic,
         episodes: 300,
         batch: 128,
         seed: 4,
-        encoding: tempo::config::ObsEncoding::Paper,
-        prev_action: true,
     }
+}
+
+fn expert(seed: u64) -> Box<dyn Policy> {
+    Config::preset(Preset::Paper).env.rules().expert(0.0, seed)
 }
 
 fn pretrain() -> Vec<Vec<u8>> {
@@ -24,23 +32,21 @@ fn pretrain() -> Vec<Vec<u8>> {
 
 #[test]
 fn expert_is_perfect_and_random_play_is_near_zero() {
-    let s = rollout(&spec(pretrain(), true), &mut ExpertPolicy::new(0)).unwrap();
+    let s = rollout(&spec(pretrain(), true), expert(0).as_mut()).unwrap();
     assert_eq!(s.success_rate, 1.0);
     assert_eq!(s.episodes, 300);
     for label in 0..4 {
         assert_eq!(s.pair_rate(label), Some(1.0));
     }
-    let post = rollout(
-        &spec(vec![GRID_POST.to_vec()], false),
-        &mut ExpertPolicy::new(0),
-    )
-    .unwrap();
+    let post = rollout(&spec(vec![GRID_POST.to_vec()], false), expert(0).as_mut()).unwrap();
     assert_eq!(post.success_rate, 1.0);
     assert_eq!(post.transitions.len(), 4, "01→23, 23→45, 45→67, 67→01");
     let r = rollout(&spec(pretrain(), true), &mut RandomPolicy::new(0)).unwrap();
     assert!(r.success_rate < 0.01, "{}", r.success_rate);
-    assert!(r.wrong_colour_rate > 0.5);
-    assert!((r.success_rate + r.wrong_colour_rate + r.truncated_rate - 1.0).abs() < 1e-12);
+    assert!(r.failure_rate("wrong_colour") > 0.5);
+    assert!(
+        (r.success_rate + r.failure_rate("wrong_colour") + r.truncated_rate - 1.0).abs() < 1e-12
+    );
 }
 
 #[test]

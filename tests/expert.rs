@@ -1,13 +1,13 @@
-//! The shortest-path expert (PAPER.md §2): optimal at ε = 0, never suicidal at ε > 0.
+//! The shortest-path expert (docs/paper.md, "Expert data"): optimal at ε = 0, never suicidal at
+//! ε > 0.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tempo::config::{Config, Preset};
-use tempo::data::Outcome;
-use tempo::data::generate::expert_episode;
-use tempo::env::grid_pinpad::{Episode, Grid, LayoutStats};
+use tempo::env::grid::expert::{GridExpert, demonstrate};
+use tempo::env::grid::{Episode, Grid, Layout, WRONG_COLOUR};
 use tempo::env::tasks::{GRID_POST, GRID_PRETRAIN};
-use tempo::expert::grid::GridExpert;
+use tempo::env::{LayoutStats, Status};
 
 fn grid() -> Grid {
     Grid::new(&Config::preset(Preset::Paper).env)
@@ -23,12 +23,10 @@ fn clean_expert_completes_every_task_along_a_shortest_path() {
         let mut rng = ChaCha8Rng::seed_from_u64(100 + k as u64);
         let mut stats = LayoutStats::default();
         for _ in 0..1000 {
-            let t = expert_episode(&grid, task, k as u16, expert, &mut rng, &mut stats).unwrap();
-            assert_eq!(t.outcome, Outcome::Success, "task {task:?}");
+            let t = demonstrate(&grid, task, k as u16, expert, &mut rng, &mut stats).unwrap();
+            assert_eq!(t.outcome, Status::Success, "task {task:?}");
             // Replay the layout to get the BFS length of the whole task.
-            let layout =
-                tempo::env::grid_pinpad::Layout::from_cells(&grid, t.cells.clone(), t.positions[0])
-                    .unwrap();
+            let layout = Layout::from_cells(&grid, t.cells.clone(), t.positions[0]).unwrap();
             assert_eq!(
                 t.len(),
                 grid.shortest_completion(&layout, task).unwrap(),
@@ -48,9 +46,9 @@ fn noisy_expert_never_enters_a_wrong_colour() {
         let mut noisy_longer = 0;
         for i in 0..800 {
             let task = GRID_PRETRAIN[i % 16].to_vec();
-            let t = expert_episode(&grid, &task, 0, expert, &mut rng, &mut stats).unwrap();
-            assert_ne!(t.outcome, Outcome::WrongColour, "ε = {epsilon}");
-            noisy_longer += (t.outcome == Outcome::Truncated) as usize;
+            let t = demonstrate(&grid, &task, 0, expert, &mut rng, &mut stats).unwrap();
+            assert_ne!(t.outcome, Status::Failed(WRONG_COLOUR), "ε = {epsilon}");
+            noisy_longer += (t.outcome == Status::Truncated) as usize;
         }
         if epsilon == 0.9 {
             assert!(noisy_longer > 0, "at ε = 0.9 some episodes run out of time");
@@ -69,7 +67,7 @@ fn ties_are_broken_uniformly_among_shortest_moves() {
     };
     let mut cells = vec![0u8; 16];
     cells[15] = 1;
-    let layout = tempo::env::grid_pinpad::Layout {
+    let layout = Layout {
         cells,
         colour_cells: vec![15],
         start: 0,

@@ -1,12 +1,11 @@
-//! Gridworld-pinpad invariants at the paper's settings (PAPER.md §1.1).
+//! Gridworld-pinpad invariants at the paper's settings (docs/environments.md).
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tempo::config::{Config, ObsEncoding, Preset};
-use tempo::env::BatchEnv;
-use tempo::env::grid_pinpad::{ACTIONS, Episode, Grid, GridPinpad, Layout, LayoutStats, Status};
-use tempo::env::obs;
+use tempo::env::grid::{ACTIONS, Episode, Grid, GridPinpad, Layout, WRONG_COLOUR, obs};
 use tempo::env::tasks::{GRID_POST, GRID_PRETRAIN};
+use tempo::env::{Actions, Environment, LayoutStats, Status};
 
 fn paper() -> Config {
     Config::preset(Preset::Paper)
@@ -57,7 +56,7 @@ fn paper_observation_is_637_one_hot_with_one_agent_bit() {
     let mut o = vec![0.0; 64 * 637];
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     for _ in 0..30 {
-        env.write_obs(&mut o);
+        env.write_all_obs(&mut o);
         for (slot, row) in o.chunks(637).enumerate() {
             assert!(row.iter().all(|&x| x == 0.0 || x == 1.0));
             let channel_sum = |c: usize| (0..49).map(|cell| row[cell * ch + c]).sum::<f32>();
@@ -80,7 +79,7 @@ fn paper_observation_is_637_one_hot_with_one_agent_bit() {
             .map(|_| rand::Rng::random_range(&mut rng, 0..ACTIONS))
             .collect();
         let done: Vec<usize> = env
-            .step(&actions)
+            .step(&Actions::Discrete(actions.clone()))
             .iter()
             .enumerate()
             .filter(|(_, s)| s.done)
@@ -100,7 +99,7 @@ fn egocentric_view_centres_the_agent() {
     let grid = env.grid.clone();
     assert_eq!(env.obs_dim(), 13 * 13 * 13);
     let mut o = vec![0.0; 16 * env.obs_dim()];
-    env.write_obs(&mut o);
+    env.write_all_obs(&mut o);
     for (slot, row) in o.chunks(env.obs_dim()).enumerate() {
         let ep = env.episode(slot);
         let (ar, ac) = (ep.agent as usize / 7, ep.agent as usize % 7);
@@ -158,7 +157,7 @@ fn a_wall_blocks_and_a_wrong_colour_ends_the_episode_without_reward() {
     assert!(!info.done);
     ep.step(&grid, DOWN);
     let info = ep.step(&grid, DOWN); // colour 1 while 0 is next
-    assert_eq!(ep.status, Status::WrongColour);
+    assert_eq!(ep.status, Status::Failed(WRONG_COLOUR));
     assert!(info.done && !info.success && info.reward == 0.0);
 }
 
@@ -186,7 +185,7 @@ fn reward_only_on_completion_under_random_play() {
         let actions: Vec<usize> = (0..256)
             .map(|_| rand::Rng::random_range(&mut rng, 0..ACTIONS))
             .collect();
-        let infos = env.step(&actions).to_vec();
+        let infos = env.step(&Actions::Discrete(actions.clone())).to_vec();
         for (i, info) in infos.iter().enumerate() {
             rewards += info.reward;
             assert_eq!(
@@ -292,9 +291,9 @@ fn same_seed_same_episodes_different_seed_different() {
             let actions: Vec<usize> = (0..32)
                 .map(|_| rand::Rng::random_range(&mut rng, 0..ACTIONS))
                 .collect();
-            let infos = env.step(&actions).to_vec();
+            let infos = env.step(&Actions::Discrete(actions.clone())).to_vec();
             env.reset_done().unwrap();
-            env.write_obs(&mut o);
+            env.write_all_obs(&mut o);
             trace.push((infos, o.clone()));
         }
         trace
@@ -313,7 +312,7 @@ fn subgoal_labels_follow_the_colour_pairs() {
         .sample_layout(&task, &mut rng, &mut LayoutStats::default())
         .unwrap();
     let mut ep = Episode::new(layout, task);
-    let expert = tempo::expert::grid::GridExpert { epsilon: 0.0 };
+    let expert = tempo::env::grid::expert::GridExpert { epsilon: 0.0 };
     let mut labels = Vec::new();
     let mut completed = 0;
     while !ep.done() {
@@ -359,11 +358,11 @@ fn task_agnostic_episodes_accept_any_candidate_and_end_on_the_rest() {
     // Colour 3 first continues no candidate.
     let mut ep = Episode::any_of(layout.clone(), vec![1, 0], candidates);
     ep.step(&grid, DOWN);
-    assert_eq!(ep.status, Status::WrongColour);
+    assert_eq!(ep.status, Status::Failed(WRONG_COLOUR));
     // Without candidates only the task itself counts.
     let mut ep = Episode::new(layout, vec![1, 0]);
     ep.step(&grid, RIGHT);
-    assert_eq!(ep.status, Status::WrongColour);
+    assert_eq!(ep.status, Status::Failed(WRONG_COLOUR));
 }
 
 #[test]
@@ -372,14 +371,18 @@ fn batch_env_can_score_task_agnostically() {
     let mut env = GridPinpad::new(&cfg.env, pretrain(), 64, 1).unwrap();
     env.set_task_agnostic(true);
     env.reset().unwrap();
-    let expert = tempo::expert::grid::GridExpert { epsilon: 0.0 };
+    let expert = tempo::env::grid::expert::GridExpert { epsilon: 0.0 };
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut successes = 0;
     for _ in 0..100 {
         let actions: Vec<usize> = (0..64)
             .map(|i| expert.act(&env.grid, env.episode(i), &mut rng))
             .collect();
-        successes += env.step(&actions).iter().filter(|s| s.success).count();
+        successes += env
+            .step(&Actions::Discrete(actions.clone()))
+            .iter()
+            .filter(|s| s.success)
+            .count();
         if (0..64).all(|i| env.episode(i).done()) {
             break;
         }

@@ -3,43 +3,44 @@
 
 use crate::config::Config;
 use crate::data::{self, Kind};
-use crate::env::BatchEnv;
-use crate::env::grid_pinpad::{ACTIONS, GridPinpad};
-use crate::env::tasks::TaskSet;
-use crate::expert::grid::GridExpert;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use crate::env::{Actions, Episodes, ObsEncoding, Policy};
+use crate::eval::RandomPolicy;
 use std::time::Instant;
 
 /// Prints env and data-generation throughput for `config`.
 pub fn run(config: &Config, batch: usize, steps: usize) -> anyhow::Result<()> {
+    let rules = config.env.rules();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     pool.install(|| -> anyhow::Result<()> {
-        let tasks = TaskSet::parse(&config.data.tasks, config.env.colours)
-            .map_err(|e| anyhow::anyhow!("data.tasks: {e}"))?
-            .tasks;
-        for policy in ["random", "expert"] {
-            let mut env = GridPinpad::new(&config.env, tasks.clone(), batch, config.data.seed)?;
-            let mut rng = ChaCha8Rng::seed_from_u64(config.data.seed);
+        let tasks = rules
+            .tasks(&config.data.tasks)
+            .map_err(|e| anyhow::anyhow!("data.tasks: {e}"))?;
+        for name in ["random", "expert"] {
+            let mut env = rules.make(&Episodes {
+                tasks: tasks.clone(),
+                batch,
+                seed: config.data.seed,
+                task_agnostic: false,
+                encoding: ObsEncoding::Paper,
+            })?;
+            let mut policy: Box<dyn Policy> = match name {
+                "random" => Box::new(RandomPolicy::new(config.data.seed)),
+                _ => rules.expert(0.0, config.data.seed),
+            };
             let mut obs = vec![0.0; env.batch() * env.obs_dim()];
-            let mut actions = vec![0; batch];
-            let expert = GridExpert { epsilon: 0.0 };
+            let mut actions = Actions::zeros(env.action_space(), batch);
+            let active = vec![true; batch];
             let start = Instant::now();
             let mut resets = 0;
             for _ in 0..steps {
-                for (i, a) in actions.iter_mut().enumerate() {
-                    *a = match policy {
-                        "random" => rng.random_range(0..ACTIONS),
-                        _ => expert.act(&env.grid, env.episode(i), &mut rng),
-                    };
-                }
+                policy.act(env.as_ref(), &[], &active, &mut actions);
                 env.step(&actions);
                 resets += env.reset_done()?;
-                env.write_obs(&mut obs);
+                env.write_all_obs(&mut obs);
             }
             let secs = start.elapsed().as_secs_f64();
             println!(
-                "env step ({policy:>6} actions, batch {batch}, paper obs {}): {:.2} M env-steps/s on 1 core \
+                "env step ({name:>6} actions, batch {batch}, paper obs {}): {:.2} M env-steps/s on 1 core \
                  ({resets} resets, observations written every step)",
                 env.obs_dim(),
                 (steps * batch) as f64 / secs / 1e6,

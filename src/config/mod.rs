@@ -12,7 +12,7 @@ use std::fmt;
 
 pub use presets::Preset;
 
-use crate::env::tasks::TaskSet;
+pub use crate::env::{EnvConfig, ObsEncoding};
 
 /// Everything a run needs, one section per stage (DESIGN.md, "Stages").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -30,31 +30,6 @@ pub struct Config {
     pub control: ControlConfig,
     /// The metacontroller (PAPER.md §5).
     pub meta: MetaConfig,
-}
-
-/// How an observation is laid out for the model.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum ObsEncoding {
-    /// The paper's G²(W+O+1) one-hot: per cell one channel per colour, per wall, and the agent bit.
-    Paper,
-    /// The same map shifted so the agent sits at the centre of a (2G−1)² window; the agent channel
-    /// is replaced by an "outside the grid" channel. Not the paper's: small models learn it faster.
-    Egocentric,
-}
-
-/// Gridworld-pinpad rules (App. A.1.2).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct EnvConfig {
-    /// G: the grid is G×G.
-    pub grid: usize,
-    /// O: number of uniquely coloured cells.
-    pub colours: usize,
-    /// W: number of wall cells.
-    pub walls: usize,
-    /// T: episodes are truncated after this many steps.
-    pub max_steps: usize,
 }
 
 /// Expert datasets D (ε-noisy) and D* (ε = 0).
@@ -367,7 +342,9 @@ impl Config {
             ));
         }
         let d = &self.data;
-        TaskSet::parse(&d.tasks, e.colours).map_err(|m| invalid("data.tasks", m))?;
+        e.rules()
+            .tasks(&d.tasks)
+            .map_err(|m| invalid("data.tasks", m))?;
         if !(0.0..1.0).contains(&d.epsilon) {
             return Err(invalid(
                 "data.epsilon",

@@ -2,33 +2,34 @@
 //! function that builds a step's input vector, shared by training batches and online rollouts so
 //! the two can never disagree.
 //!
-//! The input at step t is the observation o_t in the chosen encoding, optionally followed by a
-//! one-hot of the previous action a_{t−1} (all zeros at t = 0). Whether past actions are fed in is
-//! PAPER.md open question 6; it is a config switch, with the observation alone being the paper's
-//! notation p(a_t | o_{1:t}).
+//! The input at step t is the observation o_t in the chosen encoding, optionally followed by the
+//! previous action a_{t−1} (a one-hot for discrete actions; all zeros at t = 0). Whether past
+//! actions are fed in is one of the paper's open questions (docs/paper.md); it is a config
+//! switch, the observation alone being the paper's notation p(a_t | o_{1:t}).
 
-use super::{Dataset, Trajectory};
-use crate::config::{EnvConfig, ObsEncoding};
-use crate::env::grid_pinpad::{ACTIONS, Grid};
-use crate::env::obs;
+use super::Dataset;
+use crate::env::{Actions, Environment, ObsEncoding, Rules, Trajectory};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
+use std::sync::Arc;
 
 /// What goes into the model at each step.
 #[derive(Clone, Debug)]
 pub struct InputSpec {
-    pub grid: Grid,
+    /// The environment.
+    pub rules: Arc<dyn Rules>,
+    /// How observations are laid out.
     pub encoding: ObsEncoding,
-    /// Append a one-hot of the previous action.
+    /// Append the previous action (a one-hot, or the action vector).
     pub prev_action: bool,
 }
 
 impl InputSpec {
     /// The input layout for an environment.
-    pub fn new(env: &EnvConfig, encoding: ObsEncoding, prev_action: bool) -> InputSpec {
+    pub fn new(rules: Arc<dyn Rules>, encoding: ObsEncoding, prev_action: bool) -> InputSpec {
         InputSpec {
-            grid: Grid::new(env),
+            rules,
             encoding,
             prev_action,
         }
@@ -36,22 +37,46 @@ impl InputSpec {
 
     /// Length of the observation part.
     pub fn obs_dim(&self) -> usize {
-        obs::obs_dim(self.encoding, &self.grid)
+        self.rules.obs_dim(self.encoding)
     }
 
     /// Length of one input vector.
     pub fn dim(&self) -> usize {
-        self.obs_dim() + if self.prev_action { ACTIONS } else { 0 }
+        let prev = if self.prev_action {
+            self.rules.action_space().input_dim()
+        } else {
+            0
+        };
+        self.obs_dim() + prev
     }
 
-    /// Writes the input for an agent at `agent` on `cells`, after `prev` (None at t = 0).
-    pub fn write(&self, cells: &[u8], agent: u16, prev: Option<usize>, out: &mut [f32]) {
+    /// Writes the input at step `s` of a recorded trajectory (after action s − 1).
+    pub fn write_recorded(&self, t: &Trajectory, s: usize, out: &mut [f32]) {
         let (o, a) = out.split_at_mut(self.obs_dim());
-        obs::write(self.encoding, &self.grid, cells, agent, o);
+        self.rules.write_obs(t, s, self.encoding, o);
         if self.prev_action {
             a.fill(0.0);
-            if let Some(p) = prev {
-                a[p] = 1.0;
+            if s > 0 {
+                a[t.actions[s - 1] as usize] = 1.0;
+            }
+        }
+    }
+
+    /// Writes the input of slot `slot` of a running environment, whose previous actions are
+    /// `prev` (None at the first step).
+    pub fn write_live(
+        &self,
+        env: &dyn Environment,
+        slot: usize,
+        prev: Option<&Actions>,
+        out: &mut [f32],
+    ) {
+        let (o, a) = out.split_at_mut(self.obs_dim());
+        env.write_obs(slot, o);
+        if self.prev_action {
+            match prev {
+                Some(p) => p.write_input(slot, a),
+                None => a.fill(0.0),
             }
         }
     }
@@ -67,6 +92,25 @@ pub fn split(n: usize, val_fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>)
     (idx, val)
 }
 
+/// The target action of every step of a batch.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ActionTargets {
+    /// Action indices `[batch, steps]` (0 where padded).
+    Classes(Vec<usize>),
+    /// Action vectors `[batch, steps, dim]` (zeros where padded).
+    Vectors { dim: usize, values: Vec<f32> },
+}
+
+impl ActionTargets {
+    /// The action index at flat position `at`; panics for continuous actions.
+    pub fn class(&self, at: usize) -> usize {
+        match self {
+            ActionTargets::Classes(a) => a[at],
+            ActionTargets::Vectors { .. } => panic!("continuous action targets have no class"),
+        }
+    }
+}
+
 /// A padded minibatch of whole trajectories, time-major within each sequence ([batch, steps, …]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct SeqBatch {
@@ -76,12 +120,13 @@ pub struct SeqBatch {
     pub input_dim: usize,
     /// [batch, steps, input_dim]; zeros where padded.
     pub inputs: Vec<f32>,
-    /// [batch, steps] target actions a_t (0 where padded).
-    pub actions: Vec<usize>,
+    /// Target actions a_t.
+    pub actions: ActionTargets,
     /// [batch, steps]: 1 for real steps, 0 for padding.
     pub mask: Vec<f32>,
-    /// [batch, steps] the agent's cell after each action (the part of o_{t+1} that changes).
-    pub next_cells: Vec<usize>,
+    /// [batch, steps] the next-observation target after each action (the grid: the agent's
+    /// next cell, the part of o_{t+1} that changes).
+    pub next_obs: Vec<usize>,
     /// [batch, steps] ground-truth subgoal labels (evaluation only; 0 where padded).
     pub subgoals: Vec<u8>,
     /// [batch, steps] ground-truth switch flags (evaluation only).
@@ -94,34 +139,30 @@ impl SeqBatch {
         let trajs: Vec<&Trajectory> = indices.iter().map(|&i| &data.trajectories[i]).collect();
         let steps = trajs.iter().map(|t| t.len()).max().unwrap_or(0);
         let (b, d) = (trajs.len(), spec.dim());
+        let mut actions = vec![0; b * steps];
         let mut out = SeqBatch {
             batch: b,
             steps,
             input_dim: d,
             inputs: vec![0.0; b * steps * d],
-            actions: vec![0; b * steps],
+            actions: ActionTargets::Classes(Vec::new()),
             mask: vec![0.0; b * steps],
-            next_cells: vec![0; b * steps],
+            next_obs: vec![0; b * steps],
             subgoals: vec![0; b * steps],
             switches: vec![false; b * steps],
         };
         for (i, t) in trajs.iter().enumerate() {
             for s in 0..t.len() {
                 let at = i * steps + s;
-                let prev = s.checked_sub(1).map(|p| t.actions[p] as usize);
-                spec.write(
-                    &t.cells,
-                    t.positions[s],
-                    prev,
-                    &mut out.inputs[at * d..(at + 1) * d],
-                );
-                out.actions[at] = t.actions[s] as usize;
+                spec.write_recorded(t, s, &mut out.inputs[at * d..(at + 1) * d]);
+                actions[at] = t.actions[s] as usize;
                 out.mask[at] = 1.0;
-                out.next_cells[at] = t.positions[s + 1] as usize;
+                out.next_obs[at] = spec.rules.next_obs_class(t, s);
                 out.subgoals[at] = t.subgoals[s];
                 out.switches[at] = t.switches[s];
             }
         }
+        out.actions = ActionTargets::Classes(actions);
         out
     }
 

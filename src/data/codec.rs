@@ -2,26 +2,53 @@
 //!
 //! `/episodes` message (encoding `tempo.episode.v1`):
 //! `u32 index, u16 task, u8 outcome, u16 L, u16 n_cells, n_cells × u8 cell codes,
-//!  (L+1) × u16 agent cells, L × u8 actions`.
+//!  (L+1) × u16 agent cells, L × u8 actions`. The outcome byte is 0 success, 1 the environment's
+//! first failure kind (the grid's wrong colour), 2 truncated, 2 + k its failure kind k ≥ 1.
 //! `/labels` message (encoding `tempo.labels.v1`):
 //! `u32 index, u16 L, L × u8 subgoal labels, L × u8 switch flags (0 or 1)`.
 
-use super::{Outcome, Trajectory};
+use crate::env::{Status, Trajectory};
 
 /// Encoding name of the `/episodes` channel.
 pub const EPISODE_ENCODING: &str = "tempo.episode.v1";
 /// Encoding name of the `/labels` channel.
 pub const LABEL_ENCODING: &str = "tempo.labels.v1";
 
-pub fn encode_episode(index: u32, t: &Trajectory) -> Vec<u8> {
+/// The outcome byte of `status` among the environment's failure `kinds`.
+fn outcome_code(status: Status, kinds: &[&str]) -> u8 {
+    match status {
+        Status::Success => 0,
+        Status::Truncated | Status::Running => 2,
+        Status::Failed(kind) => match kinds.iter().position(|k| *k == kind) {
+            Some(0) => 1,
+            Some(k) => 2 + k as u8,
+            None => panic!("failure kind `{kind}` is not one of the environment's {kinds:?}"),
+        },
+    }
+}
+
+/// The status of an outcome byte, or an error for a byte no failure kind has.
+fn outcome_of(code: u8, kinds: &[&'static str]) -> Result<Status, String> {
+    let failure = |k: usize| {
+        kinds
+            .get(k)
+            .map(|&kind| Status::Failed(kind))
+            .ok_or_else(|| format!("unknown outcome code {code}"))
+    };
+    match code {
+        0 => Ok(Status::Success),
+        1 => failure(0),
+        2 => Ok(Status::Truncated),
+        k => failure(k as usize - 2),
+    }
+}
+
+/// The `/episodes` message of trajectory `index`.
+pub fn encode_episode(index: u32, t: &Trajectory, kinds: &[&str]) -> Vec<u8> {
     let mut b = Vec::with_capacity(13 + t.cells.len() + 3 * t.positions.len());
     b.extend_from_slice(&index.to_le_bytes());
     b.extend_from_slice(&t.task.to_le_bytes());
-    b.push(match t.outcome {
-        Outcome::Success => 0,
-        Outcome::WrongColour => 1,
-        Outcome::Truncated => 2,
-    });
+    b.push(outcome_code(t.outcome, kinds));
     b.extend_from_slice(&(t.len() as u16).to_le_bytes());
     b.extend_from_slice(&(t.cells.len() as u16).to_le_bytes());
     b.extend_from_slice(&t.cells);
@@ -32,6 +59,7 @@ pub fn encode_episode(index: u32, t: &Trajectory) -> Vec<u8> {
     b
 }
 
+/// The `/labels` message of trajectory `index`.
 pub fn encode_labels(index: u32, t: &Trajectory) -> Vec<u8> {
     let mut b = Vec::with_capacity(6 + 2 * t.len());
     b.extend_from_slice(&index.to_le_bytes());
@@ -42,16 +70,11 @@ pub fn encode_labels(index: u32, t: &Trajectory) -> Vec<u8> {
 }
 
 /// A trajectory without labels, and its index.
-pub fn decode_episode(data: &[u8]) -> Result<(u32, Trajectory), String> {
+pub fn decode_episode(data: &[u8], kinds: &[&'static str]) -> Result<(u32, Trajectory), String> {
     let mut r = Reader { data, at: 0 };
     let index = r.u32()?;
     let task = r.u16()?;
-    let outcome = match r.u8()? {
-        0 => Outcome::Success,
-        1 => Outcome::WrongColour,
-        2 => Outcome::Truncated,
-        other => return Err(format!("unknown outcome code {other}")),
-    };
+    let outcome = outcome_of(r.u8()?, kinds)?;
     let len = r.u16()? as usize;
     let n_cells = r.u16()? as usize;
     let cells = r.bytes(n_cells)?.to_vec();

@@ -1,17 +1,16 @@
-//! Generating D and D* with the grid expert (PAPER.md §2): the `data` stage.
+//! Generating D and D* with the environment's expert: the `data` stage.
 //!
 //! Every episode draws from its own random stream, derived from (data seed, dataset kind, task,
 //! episode), so a dataset is identical whatever the thread count.
 
-use super::{Dataset, DatasetMeta, Outcome, Trajectory};
+use super::{Dataset, DatasetMeta};
 use crate::config::Config;
-use crate::env::grid_pinpad::{Episode, Grid, LayoutStats, Status};
-use crate::env::tasks::{Task, TaskSet};
-use crate::expert::grid::GridExpert;
+use crate::env::{LayoutStats, Status, Trajectory};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
@@ -58,57 +57,16 @@ impl Kind {
     }
 }
 
-/// Runs the expert once on a fresh layout of `task`, recording everything a dataset keeps.
-pub fn expert_episode(
-    grid: &Grid,
-    task: &Task,
-    task_index: u16,
-    expert: GridExpert,
-    rng: &mut ChaCha8Rng,
-    stats: &mut LayoutStats,
-) -> anyhow::Result<Trajectory> {
-    let layout = grid.sample_layout(task, rng, stats)?;
-    let cells = layout.cells.clone();
-    let mut episode = Episode::new(layout, task.clone());
-    let mut t = Trajectory {
-        task: task_index,
-        cells,
-        positions: vec![episode.agent],
-        actions: Vec::new(),
-        subgoals: Vec::new(),
-        switches: Vec::new(),
-        outcome: Outcome::Truncated,
-    };
-    let mut previous = episode.subgoal_index();
-    while !episode.done() {
-        let action = expert.act(grid, &episode, rng);
-        let k = episode.subgoal_index();
-        t.subgoals.push(episode.subgoal());
-        t.switches.push(k != previous);
-        previous = k;
-        episode.step(grid, action);
-        t.actions.push(action as u8);
-        t.positions.push(episode.agent);
-    }
-    t.outcome = match episode.status {
-        Status::Success => Outcome::Success,
-        Status::WrongColour => Outcome::WrongColour,
-        Status::Truncated | Status::Running => Outcome::Truncated,
-    };
-    Ok(t)
-}
-
 /// Generates dataset `kind` for `config`, in parallel over episodes.
 pub fn generate(config: &Config, kind: Kind) -> anyhow::Result<Dataset> {
-    let grid = Grid::new(&config.env);
-    let tasks = TaskSet::parse(&config.data.tasks, grid.colours)
-        .map_err(|e| anyhow::anyhow!("data.tasks: {e}"))?
-        .tasks;
+    let rules = config.env.rules();
+    let tasks = rules
+        .tasks(&config.data.tasks)
+        .map_err(|e| anyhow::anyhow!("data.tasks: {e}"))?;
     let (per_task, epsilon) = match kind {
         Kind::D => (config.data.episodes_per_task, config.data.epsilon),
         Kind::DStar => (config.data.star_episodes_per_task, 0.0),
     };
-    let expert = GridExpert { epsilon };
     let total = tasks.len() * per_task;
     let pb = crate::progress::bar(total as u64, kind.label());
     let seed = config.data.seed;
@@ -119,14 +77,7 @@ pub fn generate(config: &Config, kind: Kind) -> anyhow::Result<Dataset> {
             let stream = crate::seed::derive(seed, &[kind.stream(), task as u64, ep as u64]);
             let mut rng = ChaCha8Rng::seed_from_u64(stream);
             let mut stats = LayoutStats::default();
-            let t = expert_episode(
-                &grid,
-                &tasks[task],
-                task as u16,
-                expert,
-                &mut rng,
-                &mut stats,
-            )?;
+            let t = rules.demonstrate(&tasks[task], task as u16, epsilon, &mut rng, &mut stats)?;
             pb.inc(1);
             Ok((t, stats))
         })
@@ -162,7 +113,9 @@ pub struct DatasetSummary {
     pub mean_length: f64,
     pub max_length: usize,
     pub success_rate: f64,
-    pub wrong_colour_rate: f64,
+    /// `KIND_rate` per failure kind of the environment (the grid: `wrong_colour_rate`).
+    #[serde(flatten)]
+    pub failure_rates: BTreeMap<String, f64>,
     pub truncated_rate: f64,
     /// Layouts rejected as blocked, per accepted layout.
     pub rejected_blocked: u64,
@@ -176,7 +129,7 @@ impl DatasetSummary {
     /// The summary of `d`, which took `seconds` to make and `bytes` on disk.
     pub fn of(d: &Dataset, seconds: f64, bytes: u64) -> Self {
         let n = d.trajectories.len().max(1) as f64;
-        let rate = |o: Outcome| d.trajectories.iter().filter(|t| t.outcome == o).count() as f64 / n;
+        let rate = |o: Status| d.trajectories.iter().filter(|t| t.outcome == o).count() as f64 / n;
         DatasetSummary {
             kind: d.meta.kind.label(),
             episodes: d.trajectories.len(),
@@ -188,9 +141,16 @@ impl DatasetSummary {
                 .map(Trajectory::len)
                 .max()
                 .unwrap_or(0),
-            success_rate: rate(Outcome::Success),
-            wrong_colour_rate: rate(Outcome::WrongColour),
-            truncated_rate: rate(Outcome::Truncated),
+            success_rate: rate(Status::Success),
+            failure_rates: d
+                .meta
+                .env
+                .rules()
+                .failure_kinds()
+                .iter()
+                .map(|k| (format!("{k}_rate"), rate(Status::Failed(k))))
+                .collect(),
+            truncated_rate: rate(Status::Truncated),
             rejected_blocked: d.meta.layouts.blocked,
             rejected_too_long: d.meta.layouts.too_long,
             seconds,
@@ -203,7 +163,7 @@ impl std::fmt::Display for DatasetSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "{:>2}: {} episodes, {} steps (mean {:.1}, max {}), success {:.3}, wrong colour {:.3}, \
+            "{:>2}: {} episodes, {} steps (mean {:.1}, max {}), success {:.3},{} \
              truncated {:.3}; layouts rejected: {} blocked, {} too long; {:.1} s, {:.1} MiB",
             self.kind,
             self.episodes,
@@ -211,7 +171,10 @@ impl std::fmt::Display for DatasetSummary {
             self.mean_length,
             self.max_length,
             self.success_rate,
-            self.wrong_colour_rate,
+            self.failure_rates
+                .iter()
+                .map(|(k, r)| format!(" {} {r:.3},", k.trim_end_matches("_rate").replace('_', " ")))
+                .collect::<String>(),
             self.truncated_rate,
             self.rejected_blocked,
             self.rejected_too_long,

@@ -8,10 +8,9 @@
 //! timeline. A metadata record `tempo.dataset` holds the config, seed, ε, tasks and episode count.
 
 use super::codec::{self, EPISODE_ENCODING, LABEL_ENCODING};
-use super::{Dataset, DatasetMeta, FORMAT_VERSION, Kind, Trajectory};
-use crate::config::EnvConfig;
-use crate::env::grid_pinpad::LayoutStats;
+use super::{Dataset, DatasetMeta, FORMAT_VERSION, Kind};
 use crate::env::tasks::{self, parse_task};
+use crate::env::{EnvConfig, LayoutStats, Rules, Trajectory};
 use anyhow::{Context, Result, anyhow, bail, ensure};
 use mcap::records::{MessageHeader, Metadata, Record};
 use std::collections::BTreeMap;
@@ -75,6 +74,7 @@ fn write_to<W: std::io::Write + std::io::Seek>(w: W, d: &Dataset, trace: usize) 
     let schema = out.add_schema("tempo.TraceStep", "jsonschema", TRACE_SCHEMA.as_bytes())?;
     let traces = out.add_channel(schema, "/trace", "json", &no_meta)?;
     let g = d.meta.env.grid as u16;
+    let kinds = d.meta.env.rules().failure_kinds();
     let episode_span = (d.meta.env.max_steps as u64 + 1) * STEP_NS;
     let mut sequence = 0u32;
     let mut header = |channel_id: u16, log_time: u64| {
@@ -90,7 +90,7 @@ fn write_to<W: std::io::Write + std::io::Seek>(w: W, d: &Dataset, trace: usize) 
         let start = i as u64 * episode_span;
         out.write_to_known_channel(
             &header(episodes, start),
-            &codec::encode_episode(i as u32, t),
+            &codec::encode_episode(i as u32, t, kinds),
         )?;
         out.write_to_known_channel(&header(labels, start), &codec::encode_labels(i as u32, t))?;
         if i < trace {
@@ -146,7 +146,8 @@ fn read_bytes(bytes: &[u8]) -> Result<Dataset> {
         mcap::read::Options::ValidateChunkCrcs.into(),
     )?;
     let mut topics = BTreeMap::new();
-    let mut meta = None;
+    let mut meta: Option<DatasetMeta> = None;
+    let mut rules: Option<std::sync::Arc<dyn Rules>> = None;
     let mut episodes: Vec<Option<Trajectory>> = Vec::new();
     let mut labels: Vec<Option<(Vec<u8>, Vec<bool>)>> = Vec::new();
     let mut saw_footer = false;
@@ -156,6 +157,7 @@ fn read_bytes(bytes: &[u8]) -> Result<Dataset> {
                 let parsed = parse_metadata(&m.metadata).context("bad `tempo.dataset` metadata")?;
                 episodes = vec![None; parsed.1];
                 labels = vec![None; parsed.1];
+                rules = Some(parsed.0.env.rules());
                 meta = Some(parsed.0);
             }
             Record::Channel(c) => {
@@ -165,13 +167,12 @@ fn read_bytes(bytes: &[u8]) -> Result<Dataset> {
                 let topic = topics
                     .get(&header.channel_id)
                     .ok_or_else(|| anyhow!("message on unknown channel {}", header.channel_id))?;
-                ensure!(
-                    meta.is_some(),
-                    "messages before the `tempo.dataset` metadata"
-                );
+                let Some(rules) = &rules else {
+                    bail!("messages before the `tempo.dataset` metadata")
+                };
                 match topic.as_str() {
                     "/episodes" => {
-                        let (i, t) = codec::decode_episode(&data)
+                        let (i, t) = codec::decode_episode(&data, rules.failure_kinds())
                             .map_err(|e| anyhow!("episode message {}: {e}", header.sequence))?;
                         *slot(&mut episodes, i)? = Some(t);
                     }
@@ -189,13 +190,14 @@ fn read_bytes(bytes: &[u8]) -> Result<Dataset> {
     }
     ensure!(saw_footer, "the file has no footer: it was truncated");
     let meta = meta.ok_or_else(|| anyhow!("no `{METADATA_NAME}` metadata record"))?;
+    let rules = meta.env.rules();
     let mut trajectories = Vec::with_capacity(episodes.len());
     for (i, (e, l)) in episodes.into_iter().zip(labels).enumerate() {
         let mut t = e.ok_or_else(|| anyhow!("episode {i} is missing"))?;
         let (subgoals, switches) = l.ok_or_else(|| anyhow!("labels of episode {i} are missing"))?;
         t.subgoals = subgoals;
         t.switches = switches;
-        check(&meta, &t).map_err(|e| anyhow!("episode {i}: {e}"))?;
+        check(&meta, rules.as_ref(), &t).map_err(|e| anyhow!("episode {i}: {e}"))?;
         trajectories.push(t);
     }
     Ok(Dataset { meta, trajectories })
@@ -210,10 +212,8 @@ fn slot<T>(v: &mut [Option<T>], index: u32) -> Result<&mut Option<T>> {
     Ok(s)
 }
 
-/// Checks that a decoded trajectory fits the dataset's grid and tasks.
-fn check(meta: &DatasetMeta, t: &Trajectory) -> Result<(), String> {
-    let cells = meta.env.grid * meta.env.grid;
-    let codes = 1 + meta.env.colours + meta.env.walls;
+/// Checks that a decoded trajectory fits the dataset's environment and tasks.
+fn check(meta: &DatasetMeta, rules: &dyn Rules, t: &Trajectory) -> Result<(), String> {
     if t.task as usize >= meta.tasks.len() {
         return Err(format!(
             "task index {} of {} tasks",
@@ -221,12 +221,7 @@ fn check(meta: &DatasetMeta, t: &Trajectory) -> Result<(), String> {
             meta.tasks.len()
         ));
     }
-    if t.cells.len() != cells || t.cells.iter().any(|&c| c as usize >= codes) {
-        return Err("cell codes do not fit the grid".into());
-    }
-    if t.positions.iter().any(|&p| p as usize >= cells) || t.actions.iter().any(|&a| a >= 4) {
-        return Err("agent cell or action out of range".into());
-    }
+    rules.check(t)?;
     if t.subgoals.len() != t.len() || t.switches.len() != t.len() {
         return Err(format!(
             "{} actions but {} labels",

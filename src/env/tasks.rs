@@ -1,4 +1,4 @@
-//! Task tables (PAPER.md §1.1 Table A1, §1.2 Table A2) and user-given colour sequences.
+//! Task tables (the paper's Tables A1 and A2) and user-given colour sequences.
 //!
 //! A task is an ordered list of colours to visit. Its *abstract subgoals* are consecutive chunks
 //! of `subgoal_len` colours: pairs on the grid (0-1, 2-3, …), single colours on the ant. The
@@ -57,36 +57,31 @@ pub const ANT_PRETRAIN: [[u8; 3]; 16] = [
 /// The ant post-training task.
 pub const ANT_POST: [u8; 4] = [0, 1, 2, 3];
 
-/// A named or explicit list of tasks.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct TaskSet {
-    /// Tasks in order; dataset episodes record an index into this list.
-    pub tasks: Vec<Task>,
-}
-
-impl TaskSet {
-    /// Parses `pretrain` (Table A1), `post` (the post-training task), or comma-separated colour
-    /// sequences such as `0-1-2-3,4-5-6-7`; every colour must be below `colours`.
-    pub fn parse(spec: &str, colours: usize) -> Result<TaskSet, String> {
-        let tasks: Vec<Task> = match spec.trim() {
-            "pretrain" => GRID_PRETRAIN.iter().map(|t| t.to_vec()).collect(),
-            "post" => vec![GRID_POST.to_vec()],
-            list => list
-                .split(',')
-                .map(|t| parse_task(t.trim()))
-                .collect::<Result<_, _>>()?,
-        };
-        for task in &tasks {
-            if let Some(&c) = task.iter().find(|&&c| c as usize >= colours) {
-                return Err(format!(
-                    "task {} uses colour {c}, but the environment has only {colours} colours (0..={})",
-                    format_task(task),
-                    colours.saturating_sub(1)
-                ));
-            }
+/// Parses a task list: a name that `named` knows (e.g. `pretrain`, `post`) or comma-separated
+/// colour sequences such as `0-1-2-3,4-5-6-7`; every colour must be below `colours`.
+pub fn parse_tasks(
+    spec: &str,
+    colours: usize,
+    named: impl Fn(&str) -> Option<Vec<Task>>,
+) -> Result<Vec<Task>, String> {
+    let spec = spec.trim();
+    let tasks: Vec<Task> = match named(spec) {
+        Some(tasks) => tasks,
+        None => spec
+            .split(',')
+            .map(|t| parse_task(t.trim()))
+            .collect::<Result<_, _>>()?,
+    };
+    for task in &tasks {
+        if let Some(&c) = task.iter().find(|&&c| c as usize >= colours) {
+            return Err(format!(
+                "task {} uses colour {c}, but the environment has only {colours} colours (0..={})",
+                format_task(task),
+                colours.saturating_sub(1)
+            ));
         }
-        Ok(TaskSet { tasks })
     }
+    Ok(tasks)
 }
 
 /// Parses one task written as `0-1-4-5`.
@@ -176,16 +171,16 @@ mod tests {
 
     #[test]
     fn parse_validates_colours() {
-        assert_eq!(TaskSet::parse("pretrain", 8).unwrap().tasks.len(), 16);
+        let named = |n: &str| (n == "post").then(|| vec![GRID_POST.to_vec()]);
         assert_eq!(
-            TaskSet::parse("post", 8).unwrap().tasks[0],
+            parse_tasks("post", 8, named).unwrap()[0],
             GRID_POST.to_vec()
         );
-        let t = TaskSet::parse("0-1-2-3, 6-7", 8).unwrap();
-        assert_eq!(t.tasks, vec![vec![0, 1, 2, 3], vec![6, 7]]);
-        let err = TaskSet::parse("0-1-8", 8).unwrap_err();
+        let t = parse_tasks("0-1-2-3, 6-7", 8, named).unwrap();
+        assert_eq!(t, vec![vec![0, 1, 2, 3], vec![6, 7]]);
+        let err = parse_tasks("0-1-8", 8, named).unwrap_err();
         assert!(err.contains("colour 8"), "{err}");
-        assert!(TaskSet::parse("0-x", 8).unwrap_err().contains("`x`"));
-        assert!(TaskSet::parse("post", 6).is_err(), "post uses colour 7");
+        assert!(parse_tasks("0-x", 8, named).unwrap_err().contains("`x`"));
+        assert!(parse_tasks("post", 6, named).is_err(), "post uses colour 7");
     }
 }

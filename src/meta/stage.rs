@@ -16,10 +16,10 @@
 //! the other half.
 
 use super::{MetaOutput, Metacontroller, Noise};
-use crate::analysis::boundaries::{BoundaryCounts, centroids, nearest_centroid_accuracy};
 use crate::config::{BaseMode, Config};
 use crate::data::Dataset;
 use crate::data::batch::{Sampler, SeqBatch, split};
+use crate::eval::boundaries::{BoundaryCounts, centroids, nearest_centroid_accuracy};
 use crate::model::BaseModel;
 use crate::model::train::append_jsonl;
 use crate::probe::SUBGOALS;
@@ -242,7 +242,7 @@ pub fn evaluate(
                     .map(|s| z[at(s) * c.n_z..(at(s) + 1) * c.n_z].to_vec())
                     .collect(),
                 beta: b,
-                actions: (0..len).map(|s| batch.actions[at(s)]).collect(),
+                actions: (0..len).map(|s| batch.actions.class(at(s))).collect(),
                 subgoals: (0..len).map(|s| batch.subgoals[at(s)]).collect(),
                 switches: (0..len).map(|s| batch.switches[at(s)]).collect(),
             });

@@ -12,8 +12,8 @@ pub mod stage;
 pub mod train;
 
 use crate::config::{BaseConfig, EnvConfig};
-use crate::data::batch::{InputSpec, SeqBatch};
-use crate::env::grid_pinpad::ACTIONS;
+use crate::data::batch::{ActionTargets, InputSpec, SeqBatch};
+use crate::env::ActionSpace;
 use crate::nn::{Transformer, TransformerConfig};
 use crate::tensor::{ParamStore, Tape, Unary, Var};
 use anyhow::{Context, Result};
@@ -40,27 +40,28 @@ pub struct LossParts {
     pub action_nll: f32,
     /// −ln p(o_{t+1} | ·) per real step (0 when λ = 0).
     pub obs_nll: f32,
-    /// Fraction of real steps whose arg-max action is the expert's.
-    pub action_acc: f32,
+    /// Fraction of real steps whose arg-max action is the expert's (discrete actions only).
+    pub action_acc: Option<f32>,
 }
 
 impl BaseModel {
     /// A freshly initialised model (seeded by `cfg.seed`).
     pub fn new(env: &EnvConfig, cfg: &BaseConfig) -> Result<BaseModel> {
-        let input = InputSpec::new(env, cfg.obs, cfg.prev_action);
-        let next_cells = if cfg.obs_weight > 0.0 {
-            input.grid.cells()
+        let rules = env.rules();
+        let next_obs = if cfg.obs_weight > 0.0 {
+            rules.next_obs_classes()
         } else {
             0
         };
+        let input = InputSpec::new(rules, cfg.obs, cfg.prev_action);
         let tcfg = TransformerConfig {
             obs: input.dim(),
             d: cfg.width,
             layers: cfg.layers,
             heads: cfg.heads,
             mlp_mult: cfg.mlp / cfg.width,
-            classes: ACTIONS + next_cells,
-            max_len: env.max_steps,
+            classes: input.rules.action_space().head_dim() + next_obs,
+            max_len: input.rules.max_steps(),
             rel_buckets: cfg.rel_buckets,
             abs_pos: cfg.abs_pos,
             init_scale: cfg.init_scale as f32,
@@ -145,27 +146,58 @@ impl BaseModel {
         obs_weight: f64,
     ) -> (Var, LossParts) {
         let classes = t.shape(logits).last();
-        let actions = t.slice(logits, 2, 0, ACTIONS);
-        let targets: Vec<u32> = batch.actions.iter().map(|&a| a as u32).collect();
-        let nll = t.cross_entropy(actions, &targets, Some(&batch.mask));
-        let action_acc = accuracy(t.value(actions), &batch.actions, &batch.mask, ACTIONS);
+        let head = self.action_space().head_dim();
+        let action_head = t.slice(logits, 2, 0, head);
+        let (nll, action_acc) = self.action_nll(t, action_head, batch);
         let mut parts = LossParts {
             action_nll: t.value(nll)[0],
             action_acc,
             obs_nll: 0.0,
         };
-        if classes == ACTIONS {
+        if classes == head {
             return (nll, parts);
         }
-        let cells = t.slice(logits, 2, ACTIONS, classes - ACTIONS);
-        let next: Vec<u32> = batch.next_cells.iter().map(|&c| c as u32).collect();
-        let obs = t.cross_entropy(cells, &next, Some(&batch.mask));
+        let obs_head = t.slice(logits, 2, head, classes - head);
+        let next: Vec<u32> = batch.next_obs.iter().map(|&c| c as u32).collect();
+        let obs = t.cross_entropy(obs_head, &next, Some(&batch.mask));
         parts.obs_nll = t.value(obs)[0];
         if obs_weight == 0.0 {
             return (nll, parts);
         }
         let weighted = t.scale(obs, obs_weight as f32);
         (t.add(nll, weighted), parts)
+    }
+
+    /// −ln p(a_t | ·) averaged over real steps, from the action head `[B, T, head]`: a softmax
+    /// over logits (and the arg-max accuracy) for discrete actions, a diagonal Gaussian with the
+    /// head's mean and log-variance for continuous ones (Eq. 5).
+    fn action_nll(&self, t: &mut Tape, head: Var, batch: &SeqBatch) -> (Var, Option<f32>) {
+        match (&batch.actions, self.action_space()) {
+            (ActionTargets::Classes(actions), ActionSpace::Discrete(n)) => {
+                let targets: Vec<u32> = actions.iter().map(|&a| a as u32).collect();
+                let nll = t.cross_entropy(head, &targets, Some(&batch.mask));
+                let acc = accuracy(t.value(head), actions, &batch.mask, n);
+                (nll, Some(acc))
+            }
+            (ActionTargets::Vectors { dim, values }, ActionSpace::Continuous(n)) => {
+                assert_eq!(*dim, n, "action targets of {dim} dimensions for {n}");
+                let mean = t.slice(head, 2, 0, n);
+                let logvar = t.slice(head, 2, n, n);
+                let x = t.input(values, [batch.batch, batch.steps, n]);
+                let ll = t.gaussian_loglik(x, mean, logvar);
+                let mask = t.input(&batch.mask, [batch.batch, batch.steps]);
+                let ll = t.mul(ll, mask);
+                let ll = t.sum(ll);
+                let nll = t.scale(ll, -1.0 / batch.real_steps().max(1) as f32);
+                (nll, None)
+            }
+            (targets, space) => panic!("{space:?} model given targets {targets:?}"),
+        }
+    }
+
+    /// The environment's actions (what the action head predicts).
+    pub fn action_space(&self) -> ActionSpace {
+        self.input.rules.action_space()
     }
 
     /// Saves the weights as safetensors.

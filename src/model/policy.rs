@@ -3,8 +3,7 @@
 //! controller, later a metacontroller).
 
 use super::{BaseModel, argmax};
-use crate::env::grid_pinpad::{ACTIONS, GridPinpad};
-use crate::eval::Policy;
+use crate::env::{Actions, Environment, Policy};
 use crate::nn::StepState;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -17,7 +16,7 @@ pub trait Intervention {
     fn reset(&mut self, batch: usize);
     /// Rewrites `e [batch, width]` in place; `env` gives the true state (for privileged
     /// interventions such as ground-truth-switched controllers).
-    fn apply(&mut self, env: &GridPinpad, e: &mut [f32], width: usize);
+    fn apply(&mut self, env: &dyn Environment, e: &mut [f32], width: usize);
 }
 
 /// Actions sampled from the base model (or its arg max), step by step.
@@ -62,7 +61,7 @@ impl Policy for ModelPolicy<'_> {
         }
     }
 
-    fn act(&mut self, env: &GridPinpad, inputs: &[f32], active: &[bool], out: &mut [usize]) {
+    fn act(&mut self, env: &dyn Environment, inputs: &[f32], active: &[bool], out: &mut Actions) {
         let (m, store) = (self.model, &self.model.store);
         let st = self.state.as_mut().expect("reset before act");
         let layers = m.layers();
@@ -75,14 +74,35 @@ impl Policy for ModelPolicy<'_> {
         m.net.step_blocks(store, st, &mut self.e, split, layers);
         m.net.step_head(store, st, &self.e, &mut self.logits);
         let classes = m.net.cfg.classes;
-        for (i, a) in out.iter_mut().enumerate() {
-            if active[i] {
-                let row = &self.logits[i * classes..i * classes + ACTIONS];
-                *a = if self.greedy {
-                    argmax(row)
-                } else {
-                    sample(row, &mut self.rng)
-                };
+        let rows = self.logits.chunks(classes);
+        match out {
+            Actions::Discrete(out) => {
+                let n = m.action_space().head_dim();
+                for ((a, row), &on) in out.iter_mut().zip(rows).zip(active) {
+                    if on {
+                        *a = if self.greedy {
+                            argmax(&row[..n])
+                        } else {
+                            sample(&row[..n], &mut self.rng)
+                        };
+                    }
+                }
+            }
+            Actions::Continuous { dim, values } => {
+                let n = *dim;
+                for ((a, row), &on) in values.chunks_mut(n).zip(rows).zip(active) {
+                    if on {
+                        // The head's mean and log-variance; greedy takes the mean.
+                        for (j, x) in a.iter_mut().enumerate() {
+                            let noise = if self.greedy {
+                                0.0
+                            } else {
+                                crate::tensor::params::normal(&mut self.rng)
+                            };
+                            *x = row[j] + (0.5 * row[n + j]).exp() * noise;
+                        }
+                    }
+                }
             }
         }
     }

@@ -6,7 +6,6 @@ use super::policy::ModelPolicy;
 use super::train::{TrainSummary, train};
 use crate::config::Config;
 use crate::data::{Kind, read_mcap};
-use crate::env::tasks::{GRID_POST, TaskSet};
 use crate::eval::{RolloutSpec, RolloutStats, rollout};
 use anyhow::Result;
 use serde::Serialize;
@@ -33,14 +32,12 @@ pub fn measure(
     seed: u64,
 ) -> Result<RolloutStats> {
     let spec = RolloutSpec {
-        env: config.env.clone(),
+        input: model.input.clone(),
         tasks,
         task_agnostic,
         episodes: config.base.eval_episodes,
         batch: 256,
         seed,
-        encoding: config.base.obs,
-        prev_action: config.base.prev_action,
     };
     rollout(
         &spec,
@@ -52,13 +49,14 @@ pub fn measure(
 pub fn run_stage(config: &Config, data_dir: &Path, run_dir: &Path) -> Result<BaseReport> {
     let data = read_mcap(&data_dir.join(Kind::D.file_name()))?;
     let (model, train) = train(config, &data, run_dir)?;
-    let pre_tasks = TaskSet::parse(&config.data.tasks, config.env.colours)
-        .map_err(anyhow::Error::msg)?
-        .tasks;
+    let rules = &model.input.rules;
+    let pre_tasks = rules
+        .tasks(&config.data.tasks)
+        .map_err(anyhow::Error::msg)?;
     let start = Instant::now();
     let seed = crate::seed::derive(config.base.seed, &[2]);
     let pretrain = measure(config, &model, pre_tasks, true, seed)?;
-    let post = measure(config, &model, vec![GRID_POST.to_vec()], false, seed)?;
+    let post = measure(config, &model, vec![rules.post_task()], false, seed)?;
     let steps = (pretrain.mean_length + post.mean_length) * config.base.eval_episodes as f64;
     let report = BaseReport {
         train,

@@ -93,7 +93,7 @@ pub fn fit(model: &mut BaseModel, data: &Dataset, run_dir: &Path) -> Result<Trai
         let (parts, norm) = train_step(model, &mut adam, &batch, state.step)?;
         state.step += 1;
         train_nll += parts.action_nll;
-        train_acc += parts.action_acc;
+        train_acc += parts.action_acc.unwrap_or(0.0);
         grad_norm += norm;
         window += 1;
         pb.inc(1);
@@ -105,7 +105,7 @@ pub fn fit(model: &mut BaseModel, data: &Dataset, run_dir: &Path) -> Result<Trai
                 train_nll: train_nll / window as f32,
                 train_acc: train_acc / window as f32,
                 val_nll: val.action_nll,
-                val_acc: val.action_acc,
+                val_acc: val.action_acc.unwrap_or(0.0),
                 val_obs_nll: val.obs_nll,
                 grad_norm: grad_norm / window as f32,
                 steps_per_s: (state.step - first) as f64 / start.elapsed().as_secs_f64(),
@@ -146,7 +146,7 @@ pub fn fit(model: &mut BaseModel, data: &Dataset, run_dir: &Path) -> Result<Trai
         steps: state.step,
         best_step: state.best_step,
         val_nll: val.action_nll,
-        val_acc: val.action_acc,
+        val_acc: val.action_acc.unwrap_or(0.0),
         early_stopped,
         seconds,
         steps_per_s: (state.step - first) as f64 / seconds.max(1e-9),
@@ -197,13 +197,13 @@ pub fn evaluate(model: &BaseModel, batches: &[SeqBatch]) -> LossParts {
         let w = b.real_steps() as f32;
         sum.action_nll += p.action_nll * w;
         sum.obs_nll += p.obs_nll * w;
-        sum.action_acc += p.action_acc * w;
+        sum.action_acc = Some(sum.action_acc.unwrap_or(0.0) + p.action_acc.unwrap_or(0.0) * w);
         n += w;
     }
     if n > 0.0 {
         sum.action_nll /= n;
         sum.obs_nll /= n;
-        sum.action_acc /= n;
+        sum.action_acc = sum.action_acc.map(|a| a / n);
     }
     sum
 }

@@ -12,8 +12,7 @@ use super::SUBGOALS;
 use crate::config::Config;
 use crate::data::Dataset;
 use crate::data::batch::{Sampler, SeqBatch};
-use crate::env::grid_pinpad::GridPinpad;
-use crate::env::tasks::GRID_POST;
+use crate::env::Environment;
 use crate::eval::{RolloutSpec, RolloutStats, rollout};
 use crate::model::BaseModel;
 use crate::model::policy::{Intervention, ModelPolicy};
@@ -93,9 +92,9 @@ impl Intervention for GroundTruthSwitching<'_> {
         self.controllers.layer
     }
     fn reset(&mut self, _batch: usize) {}
-    fn apply(&mut self, env: &GridPinpad, e: &mut [f32], width: usize) {
+    fn apply(&mut self, env: &dyn Environment, e: &mut [f32], width: usize) {
         for (i, row) in e.chunks_mut(width).enumerate() {
-            let g = env.episode(i).subgoal() as usize;
+            let g = env.subgoal(i) as usize;
             self.controllers.controllers[g].apply_row(&self.model.store, row);
         }
     }
@@ -130,14 +129,12 @@ pub fn run(config: &Config, base: &BaseModel, data: &Dataset) -> Result<ControlR
         c.layers.clone()
     };
     let spec = RolloutSpec {
-        env: config.env.clone(),
-        tasks: vec![GRID_POST.to_vec()],
+        input: base.input.clone(),
+        tasks: vec![base.input.rules.post_task()],
         task_agnostic: false,
         episodes: c.eval_episodes,
         batch: 256,
         seed: crate::seed::derive(c.seed, &[3]),
-        encoding: config.base.obs,
-        prev_action: config.base.prev_action,
     };
     let uncontrolled_post = rollout(
         &spec,

@@ -6,8 +6,8 @@
 //! the agent channel becomes an "outside the grid" channel. Neither shows which colours were
 //! visited: the model must infer progress from history, as in the paper.
 
-use super::grid_pinpad::Grid;
-use crate::config::ObsEncoding;
+use super::rules::Grid;
+use crate::env::ObsEncoding;
 
 /// Channels per cell: O colours, W walls, then the agent (paper) or off-grid (egocentric) bit.
 pub fn channels(grid: &Grid) -> usize {

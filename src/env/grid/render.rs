@@ -1,9 +1,9 @@
 //! Text rendering of a gridworld-pinpad episode, for `tempo env show`.
 
-use super::grid_pinpad::{ARROWS, Episode, Grid, LayoutStats};
-use super::tasks::{self, Task};
-use crate::config::EnvConfig;
-use crate::expert::grid::GridExpert;
+use super::expert::GridExpert;
+use super::rules::{ARROWS, Episode, Grid};
+use crate::env::LayoutStats;
+use crate::env::tasks::{self, Task};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -55,14 +55,8 @@ fn colour_char(colour: u8) -> char {
 
 /// One expert episode of `task` on a layout drawn from `seed`, as text: the grid before the
 /// first step and after every step, with the action, the subgoal pursued and the progress.
-pub fn episode_text(
-    env: &EnvConfig,
-    task: Task,
-    seed: u64,
-    epsilon: f64,
-) -> anyhow::Result<String> {
+pub fn episode_text(grid: &Grid, task: Task, seed: u64, epsilon: f64) -> anyhow::Result<String> {
     use std::fmt::Write;
-    let grid = Grid::new(env);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut stats = LayoutStats::default();
     let layout = grid.sample_layout(&task, &mut rng, &mut stats)?;
@@ -82,10 +76,10 @@ pub fn episode_text(
         progress_text(&episode),
         episode.subgoal()
     )?;
-    s.push_str(&grid_text(&grid, &episode));
+    s.push_str(&grid_text(grid, &episode));
     while !episode.done() {
-        let action = expert.act(&grid, &episode, &mut rng);
-        let info = episode.step(&grid, action);
+        let action = expert.act(grid, &episode, &mut rng);
+        let info = episode.step(grid, action);
         writeln!(
             s,
             "\nt = {:<3} {} {}   subgoal {}{}   reward {}",
@@ -100,7 +94,7 @@ pub fn episode_text(
             },
             info.reward
         )?;
-        s.push_str(&grid_text(&grid, &episode));
+        s.push_str(&grid_text(grid, &episode));
     }
     writeln!(s, "\nended after {} steps: {:?}", episode.t, episode.status)?;
     Ok(s)

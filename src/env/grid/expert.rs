@@ -9,8 +9,12 @@
 //! it just visited, a step into a pocket walled off by that colour would leave the next target
 //! unreachable (re-entering the colour would end the episode), so such steps are excluded too.
 
-use crate::env::grid_pinpad::{ACTIONS, Episode, Grid, UNREACHABLE};
-use rand::Rng;
+use super::batch::GridPinpad;
+use super::rules::{ACTIONS, Episode, Grid, UNREACHABLE};
+use crate::env::tasks::Task;
+use crate::env::{Actions, Environment, LayoutStats, Policy, Status, Trajectory};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 /// The shortest-path expert with ε-noise.
 #[derive(Clone, Copy, Debug)]
@@ -67,5 +71,77 @@ impl GridExpert {
             episode.target()
         );
         actions[rng.random_range(0..actions.len())]
+    }
+}
+
+/// Runs the expert once on a fresh layout of `task`, recording everything a dataset keeps; every
+/// draw (the layout, tie-breaking, ε-actions) comes from `rng`.
+pub fn demonstrate(
+    grid: &Grid,
+    task: &Task,
+    task_index: u16,
+    expert: GridExpert,
+    rng: &mut ChaCha8Rng,
+    stats: &mut LayoutStats,
+) -> anyhow::Result<Trajectory> {
+    let layout = grid.sample_layout(task, rng, stats)?;
+    let cells = layout.cells.clone();
+    let mut episode = Episode::new(layout, task.clone());
+    let mut t = Trajectory {
+        task: task_index,
+        cells,
+        positions: vec![episode.agent],
+        actions: Vec::new(),
+        subgoals: Vec::new(),
+        switches: Vec::new(),
+        outcome: Status::Truncated,
+    };
+    let mut previous = episode.subgoal_index();
+    while !episode.done() {
+        let action = expert.act(grid, &episode, rng);
+        let k = episode.subgoal_index();
+        t.subgoals.push(episode.subgoal());
+        t.switches.push(k != previous);
+        previous = k;
+        episode.step(grid, action);
+        t.actions.push(action as u8);
+        t.positions.push(episode.agent);
+    }
+    t.outcome = episode.status;
+    Ok(t)
+}
+
+/// The expert as a [`Policy`] in a [`GridPinpad`]: the ceiling every model is measured against.
+pub struct ExpertPolicy {
+    expert: GridExpert,
+    rng: ChaCha8Rng,
+}
+
+impl ExpertPolicy {
+    /// The expert with ε-noise and its own tie-breaking stream.
+    pub fn new(epsilon: f64, seed: u64) -> Self {
+        ExpertPolicy {
+            expert: GridExpert { epsilon },
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+}
+
+impl Policy for ExpertPolicy {
+    fn reset(&mut self, _batch: usize) {}
+
+    fn act(&mut self, env: &dyn Environment, _inputs: &[f32], active: &[bool], out: &mut Actions) {
+        let env = env
+            .as_any()
+            .downcast_ref::<GridPinpad>()
+            .expect("the grid expert acts in a gridworld-pinpad");
+        let Actions::Discrete(out) = out else {
+            panic!("the grid's actions are discrete")
+        };
+        for (i, a) in out.iter_mut().enumerate() {
+            if active[i] {
+                *a = self.expert.act(&env.grid, env.episode(i), &mut self.rng);
+            }
+        }
     }
 }

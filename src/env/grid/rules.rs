@@ -8,11 +8,9 @@
 //! (colours, walls, agent) are resampled every episode without overlap, and a layout in which the
 //! task cannot be completed within T steps is rejected and resampled (and counted).
 
-use super::{BatchEnv, StepInfo};
-use crate::config::EnvConfig;
 use crate::env::tasks::{self, Task};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use crate::env::{EnvConfig, LayoutStats, Status, StepInfo};
+use rand::Rng;
 use std::collections::VecDeque;
 use std::sync::Arc;
 
@@ -70,37 +68,8 @@ impl Layout {
     }
 }
 
-/// Why layouts were rejected at reset.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct LayoutStats {
-    /// Layouts handed out.
-    pub accepted: u64,
-    /// Rejected: walls or other colours block the path to some next colour.
-    pub blocked: u64,
-    /// Rejected: every leg is reachable but the shortest completion is longer than T.
-    pub too_long: u64,
-}
-
-impl LayoutStats {
-    /// Adds another counter's totals into this one.
-    pub fn merge(&mut self, other: &LayoutStats) {
-        self.accepted += other.accepted;
-        self.blocked += other.blocked;
-        self.too_long += other.too_long;
-    }
-}
-
-/// How an episode stands.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Status {
-    Running,
-    /// Every colour visited in order: reward 1.
-    Success,
-    /// A colour other than the next one was visited.
-    WrongColour,
-    /// T steps passed without finishing.
-    Truncated,
-}
+/// The failure kind of an episode that entered a colour other than the next one.
+pub const WRONG_COLOUR: &str = "wrong_colour";
 
 /// The rules of one grid, shared by every episode on it.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -399,7 +368,7 @@ impl Episode {
                     reward = 1.0;
                 }
             } else {
-                self.status = Status::WrongColour;
+                self.status = Status::Failed(WRONG_COLOUR);
             }
         }
         self.agent = next;
@@ -428,154 +397,5 @@ impl Episode {
                     .colour_of(self.layout.cells[next as usize])
                     .is_none_or(|c| c == self.target())
         })
-    }
-}
-
-/// Many gridworld-pinpad episodes stepped together. Each slot has its own random stream, so an
-/// episode's layouts do not depend on the batch size or on the other slots.
-pub struct GridPinpad {
-    pub grid: Grid,
-    /// The tasks slots are reset to.
-    pub tasks: Vec<Task>,
-    encoding: crate::config::ObsEncoding,
-    slots: Vec<Episode>,
-    rngs: Vec<ChaCha8Rng>,
-    infos: Vec<StepInfo>,
-    /// Set when episodes accept any of `tasks` (see [`Episode::any_of`]).
-    any_of: Option<Arc<[Task]>>,
-    /// Layout rejections so far, over every slot.
-    pub stats: LayoutStats,
-}
-
-impl GridPinpad {
-    /// `batch` episodes on the grid of `cfg`, every slot reset to a task drawn from `tasks`.
-    pub fn new(cfg: &EnvConfig, tasks: Vec<Task>, batch: usize, seed: u64) -> anyhow::Result<Self> {
-        anyhow::ensure!(!tasks.is_empty(), "GridPinpad needs at least one task");
-        anyhow::ensure!(
-            batch > 0,
-            "GridPinpad needs a batch of at least one episode"
-        );
-        let grid = Grid::new(cfg);
-        for task in &tasks {
-            anyhow::ensure!(!task.is_empty(), "empty task");
-            if let Some(&c) = task.iter().find(|&&c| c as usize >= grid.colours) {
-                anyhow::bail!(
-                    "task {} uses colour {c}, but env.colours = {}",
-                    tasks::format_task(task),
-                    grid.colours
-                );
-            }
-        }
-        let rngs = (0..batch)
-            .map(|i| ChaCha8Rng::seed_from_u64(crate::seed::derive(seed, &[i as u64])))
-            .collect();
-        let mut env = GridPinpad {
-            grid,
-            tasks,
-            encoding: crate::config::ObsEncoding::Paper,
-            slots: Vec::with_capacity(batch),
-            rngs,
-            infos: vec![StepInfo::default(); batch],
-            any_of: None,
-            stats: LayoutStats::default(),
-        };
-        for i in 0..batch {
-            let episode = env.fresh_episode(i)?;
-            env.slots.push(episode);
-        }
-        Ok(env)
-    }
-
-    fn fresh_episode(&mut self, slot: usize) -> anyhow::Result<Episode> {
-        let rng = &mut self.rngs[slot];
-        let task = self.tasks[rng.random_range(0..self.tasks.len())].clone();
-        let layout = self.grid.sample_layout(&task, rng, &mut self.stats)?;
-        Ok(match &self.any_of {
-            Some(all) => Episode::any_of(layout, task, all.clone()),
-            None => Episode::new(layout, task),
-        })
-    }
-
-    /// Chooses the encoding of [`BatchEnv::write_obs`] (the paper's one-hot by default).
-    pub fn set_encoding(&mut self, encoding: crate::config::ObsEncoding) {
-        self.encoding = encoding;
-    }
-
-    /// Makes episodes task-agnostic: from the next reset on, visiting the colours of *any* of
-    /// the env's tasks in order succeeds (how a model that is never told its task is scored).
-    pub fn set_task_agnostic(&mut self, on: bool) {
-        self.any_of = on.then(|| self.tasks.clone().into());
-    }
-
-    /// Starts a new episode in one slot.
-    pub fn reset_slot(&mut self, slot: usize) -> anyhow::Result<()> {
-        self.slots[slot] = self.fresh_episode(slot)?;
-        Ok(())
-    }
-
-    /// Starts new episodes in every slot whose episode has ended; returns how many.
-    pub fn reset_done(&mut self) -> anyhow::Result<usize> {
-        let mut n = 0;
-        for i in 0..self.slots.len() {
-            if self.slots[i].done() {
-                self.reset_slot(i)?;
-                n += 1;
-            }
-        }
-        Ok(n)
-    }
-
-    /// The episode in a slot.
-    pub fn episode(&self, slot: usize) -> &Episode {
-        &self.slots[slot]
-    }
-}
-
-impl BatchEnv for GridPinpad {
-    type Action = usize;
-
-    fn batch(&self) -> usize {
-        self.slots.len()
-    }
-
-    fn obs_dim(&self) -> usize {
-        super::obs::obs_dim(self.encoding, &self.grid)
-    }
-
-    fn reset(&mut self) -> anyhow::Result<()> {
-        for i in 0..self.slots.len() {
-            self.reset_slot(i)?;
-        }
-        Ok(())
-    }
-
-    /// Steps every running slot; slots whose episode has ended are left alone (their info says done).
-    fn step(&mut self, actions: &[usize]) -> &[StepInfo] {
-        assert_eq!(actions.len(), self.slots.len(), "one action per slot");
-        for ((episode, info), &a) in self.slots.iter_mut().zip(&mut self.infos).zip(actions) {
-            if episode.done() {
-                *info = StepInfo {
-                    done: true,
-                    ..StepInfo::default()
-                };
-            } else {
-                *info = episode.step(&self.grid, a);
-            }
-        }
-        &self.infos
-    }
-
-    fn write_obs(&self, out: &mut [f32]) {
-        let dim = self.obs_dim();
-        assert_eq!(out.len(), dim * self.slots.len(), "observation buffer size");
-        for (episode, chunk) in self.slots.iter().zip(out.chunks_mut(dim)) {
-            super::obs::write(
-                self.encoding,
-                &self.grid,
-                &episode.layout.cells,
-                episode.agent,
-                chunk,
-            );
-        }
     }
 }

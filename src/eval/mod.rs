@@ -1,0 +1,193 @@
+//! Evaluation: rollouts of any [`Policy`] in any environment, batched, with the measures that mean
+//! something for a model never told its task, and the switch-boundary metrics of [`boundaries`].
+//!
+//! * success: the task completed. With `task_agnostic`, an episode succeeds when the visited
+//!   subgoals complete *any* of the tasks (a perfect imitator of the pretraining table that cannot
+//!   know which task it is in succeeds at about 1/16 on one fixed task, but at ~1
+//!   task-agnostically);
+//! * failures, by kind (the grid: entering a wrong colour), and truncation;
+//! * per subgoal: how often a subgoal, once started, is completed;
+//! * per subgoal transition g → g′: how often g′ is completed once g is done (the post-training
+//!   task consists only of transitions absent from pretraining).
+
+pub mod boundaries;
+
+use crate::data::batch::InputSpec;
+use crate::env::{Actions, Environment, Episodes, Policy, Status, Task};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::collections::BTreeMap;
+
+/// Where and how to evaluate.
+#[derive(Clone, Debug)]
+pub struct RolloutSpec {
+    /// The inputs the policy expects (and through them, the environment).
+    pub input: InputSpec,
+    /// Tasks episodes are drawn from (and, task-agnostic, the tasks that count as success).
+    pub tasks: Vec<Task>,
+    /// Score success against any of `tasks`.
+    pub task_agnostic: bool,
+    /// Episodes in all.
+    pub episodes: usize,
+    /// Episodes stepped together.
+    pub batch: usize,
+    /// Seed of the initial states.
+    pub seed: u64,
+}
+
+/// What a rollout measured.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct RolloutStats {
+    pub episodes: usize,
+    pub success_rate: f64,
+    /// `KIND_rate` per failure kind of the environment (the grid: `wrong_colour_rate`).
+    #[serde(flatten)]
+    pub failure_rates: BTreeMap<String, f64>,
+    pub truncated_rate: f64,
+    pub mean_length: f64,
+    /// Subgoal label → (started, completed).
+    pub pairs: BTreeMap<u8, (usize, usize)>,
+    /// "g->h" → (subgoal h started right after subgoal g was completed, then completed).
+    pub transitions: BTreeMap<String, (usize, usize)>,
+}
+
+impl RolloutStats {
+    /// Completed / started for a subgoal (None if never started).
+    pub fn pair_rate(&self, label: u8) -> Option<f64> {
+        self.pairs
+            .get(&label)
+            .filter(|p| p.0 > 0)
+            .map(|&(s, c)| c as f64 / s as f64)
+    }
+
+    /// The fraction of episodes that failed by `kind` (0 for a kind that never occurred).
+    pub fn failure_rate(&self, kind: &str) -> f64 {
+        self.failure_rates
+            .get(&format!("{kind}_rate"))
+            .copied()
+            .unwrap_or(0.0)
+    }
+}
+
+/// Runs `spec.episodes` episodes of `policy` and measures them.
+pub fn rollout(spec: &RolloutSpec, policy: &mut dyn Policy) -> anyhow::Result<RolloutStats> {
+    let input = &spec.input;
+    let rules = &input.rules;
+    let dim = input.dim();
+    let mut stats = RolloutStats::default();
+    let kinds = rules.failure_kinds();
+    let (mut successes, mut truncated, mut steps) = (0, 0, 0);
+    let mut failures = vec![0usize; kinds.len()];
+    let mut remaining = spec.episodes;
+    let mut round = 0u64;
+    while remaining > 0 {
+        let batch = remaining.min(spec.batch);
+        let mut env = rules.make(&Episodes {
+            tasks: spec.tasks.clone(),
+            batch,
+            seed: crate::seed::derive(spec.seed, &[round]),
+            task_agnostic: spec.task_agnostic,
+            encoding: input.encoding,
+        })?;
+        policy.reset(batch);
+        let mut inputs = vec![0.0; batch * dim];
+        let space = rules.action_space();
+        let mut actions = Actions::zeros(space, batch);
+        let mut prev = Actions::zeros(space, batch);
+        let mut has_prev = vec![false; batch];
+        let mut active = vec![true; batch];
+        while active.iter().any(|&a| a) {
+            for i in 0..batch {
+                let row = &mut inputs[i * dim..(i + 1) * dim];
+                input.write_live(env.as_ref(), i, has_prev[i].then_some(&prev), row);
+            }
+            policy.act(env.as_ref(), &inputs, &active, &mut actions);
+            let infos = env.step(&actions).to_vec();
+            for i in 0..batch {
+                if active[i] {
+                    prev.copy_slot(&actions, i);
+                    has_prev[i] = true;
+                    active[i] = !infos[i].done;
+                }
+            }
+        }
+        for i in 0..batch {
+            steps += env.steps(i);
+            match env.status(i) {
+                Status::Success => successes += 1,
+                Status::Failed(kind) => match kinds.iter().position(|k| *k == kind) {
+                    Some(k) => failures[k] += 1,
+                    None => anyhow::bail!(
+                        "the environment failed an episode by an undeclared kind `{kind}`"
+                    ),
+                },
+                Status::Truncated | Status::Running => truncated += 1,
+            }
+            count_subgoals(env.as_ref(), i, &mut stats);
+        }
+        remaining -= batch;
+        round += 1;
+    }
+    let n = spec.episodes.max(1) as f64;
+    stats.episodes = spec.episodes;
+    stats.success_rate = successes as f64 / n;
+    stats.failure_rates = kinds
+        .iter()
+        .zip(&failures)
+        .map(|(k, &f)| (format!("{k}_rate"), f as f64 / n))
+        .collect();
+    stats.truncated_rate = truncated as f64 / n;
+    stats.mean_length = steps as f64 / n;
+    Ok(stats)
+}
+
+/// Adds one episode's subgoals to the per-subgoal and transition counts.
+fn count_subgoals(env: &dyn Environment, slot: usize, stats: &mut RolloutStats) {
+    let progress = env.subgoal_progress(slot);
+    for (k, &(label, done)) in progress.iter().enumerate() {
+        let e = stats.pairs.entry(label).or_default();
+        e.0 += 1;
+        e.1 += done as usize;
+        if k > 0 {
+            let from = progress[k - 1].0;
+            let t = stats
+                .transitions
+                .entry(format!("{from}->{label}"))
+                .or_default();
+            t.0 += 1;
+            t.1 += done as usize;
+        }
+    }
+}
+
+/// Uniformly random actions: the floor (discrete action spaces; continuous ones draw each
+/// component uniformly from [−1, 1]).
+pub struct RandomPolicy {
+    rng: ChaCha8Rng,
+}
+
+impl RandomPolicy {
+    /// Random actions from the stream `seed`.
+    pub fn new(seed: u64) -> Self {
+        RandomPolicy {
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+}
+
+impl Policy for RandomPolicy {
+    fn reset(&mut self, _batch: usize) {}
+
+    fn act(&mut self, env: &dyn Environment, _inputs: &[f32], _active: &[bool], out: &mut Actions) {
+        match (out, env.action_space()) {
+            (Actions::Discrete(a), crate::env::ActionSpace::Discrete(n)) => {
+                a.iter_mut().for_each(|a| *a = self.rng.random_range(0..n))
+            }
+            (Actions::Continuous { values, .. }, _) => values
+                .iter_mut()
+                .for_each(|v| *v = self.rng.random_range(-1.0..1.0)),
+            (Actions::Discrete(_), space) => panic!("discrete actions for {space:?}"),
+        }
+    }
+}
