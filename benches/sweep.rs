@@ -7,12 +7,15 @@
 //!    small pipeline (data → base → probe, control, four metacontrollers).
 
 use std::path::Path;
+use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
-use tempo::config::Config;
+use tempo::Config;
+use tempo::job::JobContext;
+use tempo::stages::{Metrics, Registry, Stage};
 use tempo::sweep::local::{LocalOptions, Report, run_local};
 use tempo::sweep::plan::plan;
-use tempo::sweep::{JobContext, Metrics, Registry, Stage, Store, SweepSpec};
+use tempo::sweep::{Store, SweepSpec};
 
 /// A stage that does nothing: what is left is the framework's own cost.
 struct Noop;
@@ -21,13 +24,16 @@ impl Stage for Noop {
     fn name(&self) -> &'static str {
         "noop"
     }
-    fn upstream(&self, _: &Config) -> Vec<&'static str> {
-        vec![]
+    fn about(&self) -> &'static str {
+        "does nothing"
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &[]
     }
     fn section(&self, config: &Config) -> toml::Value {
         config.get("data").expect("every config has data")
     }
-    fn run(&self, _: &JobContext) -> anyhow::Result<Metrics> {
+    fn run(&self, _: &Config, _: &JobContext) -> anyhow::Result<Metrics> {
         Ok(Metrics::new())
     }
 }
@@ -68,14 +74,26 @@ fn main() -> anyhow::Result<()> {
         let store = Store::open(&dir.path().join("store"))?;
         let opts = quiet(jobs, cores);
         let t = Instant::now();
-        let s = run_local(&p, &store, &registry, &opts, &AtomicBool::new(false))?;
+        let s = run_local(
+            &p,
+            &store,
+            &registry,
+            &opts,
+            &Arc::new(AtomicBool::new(false)),
+        )?;
         let run = t.elapsed().as_secs_f64();
         assert_eq!(s.ran.len(), n);
         let t = Instant::now();
         store.write_index(&p)?;
         let index = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let again = run_local(&p, &store, &registry, &opts, &AtomicBool::new(false))?;
+        let again = run_local(
+            &p,
+            &store,
+            &registry,
+            &opts,
+            &Arc::new(AtomicBool::new(false)),
+        )?;
         let resume = t.elapsed().as_secs_f64();
         assert_eq!(again.already_done, n);
         println!(
@@ -134,7 +152,7 @@ fn speedup(what: &str, text: String, cores: usize) -> anyhow::Result<()> {
             &store,
             &standard,
             &quiet(jobs, cores),
-            &AtomicBool::new(false),
+            &Arc::new(AtomicBool::new(false)),
         )?;
         let secs = t.elapsed().as_secs_f64();
         assert_eq!(s.ran.len(), k, "{:?}", s.failed);

@@ -4,10 +4,13 @@ mod common;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tempo::config::{Config, ObsEncoding, Preset};
+use tempo::Config;
+use tempo::config::Preset;
+use tempo::data::Kind;
 use tempo::data::batch::SeqBatch;
-use tempo::data::{self, Kind};
-use tempo::model::BaseModel;
+use tempo::env::ObsEncoding;
+use tempo::job::JobContext;
+use tempo::stages::base::BaseModel;
 use tempo::tensor::Tape;
 
 fn config() -> Config {
@@ -43,7 +46,7 @@ fn incremental_stepping_equals_the_full_forward_at_every_split() {
     for obs in [ObsEncoding::Paper, ObsEncoding::Egocentric] {
         let mut cfg = config();
         cfg.base.obs = obs;
-        let d = data::generate(&cfg, Kind::DStar).unwrap();
+        let d = tempo::stages::data::generate(&cfg, Kind::DStar).unwrap();
         let model = BaseModel::new(&cfg.env, &cfg.base).unwrap();
         let idx: Vec<usize> = (0..5).collect();
         let batch = SeqBatch::new(&d, &idx, &model.input);
@@ -98,7 +101,7 @@ fn incremental_stepping_equals_the_full_forward_at_every_split() {
 #[test]
 fn an_identity_intervention_leaves_the_outputs_unchanged() {
     let cfg = config();
-    let d = data::generate(&cfg, Kind::DStar).unwrap();
+    let d = tempo::stages::data::generate(&cfg, Kind::DStar).unwrap();
     let model = BaseModel::new(&cfg.env, &cfg.base).unwrap();
     let batch = SeqBatch::new(&d, &[0, 1, 2], &model.input);
     let run = |layer: Option<usize>| {
@@ -122,9 +125,14 @@ fn an_identity_intervention_leaves_the_outputs_unchanged() {
 #[test]
 fn saved_weights_reload_to_identical_outputs() {
     let cfg = config();
-    let d = data::generate(&cfg, Kind::DStar).unwrap();
+    let d = tempo::stages::data::generate(&cfg, Kind::DStar).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let (model, _) = tempo::model::train::train(&small_training(&cfg, 3), &d, dir.path()).unwrap();
+    let (model, _) = tempo::stages::base::train::train(
+        &small_training(&cfg, 3),
+        &d,
+        &JobContext::detached(dir.path()),
+    )
+    .unwrap();
     let path = dir.path().join("m.safetensors");
     model.save(&path).unwrap();
     let back = BaseModel::load(&cfg.env, &cfg.base, &path).unwrap();
@@ -156,12 +164,27 @@ fn small_training(cfg: &Config, steps: usize) -> Config {
 #[test]
 fn training_resumes_from_its_checkpoint_exactly() {
     let cfg = config();
-    let d = data::generate(&cfg, Kind::D).unwrap();
+    let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();
     let straight = tempfile::tempdir().unwrap();
-    let (a, _) = tempo::model::train::train(&small_training(&cfg, 6), &d, straight.path()).unwrap();
+    let (a, _) = tempo::stages::base::train::train(
+        &small_training(&cfg, 6),
+        &d,
+        &JobContext::detached(straight.path()),
+    )
+    .unwrap();
     let resumed = tempfile::tempdir().unwrap();
-    tempo::model::train::train(&small_training(&cfg, 4), &d, resumed.path()).unwrap();
-    let (b, s) = tempo::model::train::train(&small_training(&cfg, 6), &d, resumed.path()).unwrap();
+    tempo::stages::base::train::train(
+        &small_training(&cfg, 4),
+        &d,
+        &JobContext::detached(resumed.path()),
+    )
+    .unwrap();
+    let (b, s) = tempo::stages::base::train::train(
+        &small_training(&cfg, 6),
+        &d,
+        &JobContext::detached(resumed.path()),
+    )
+    .unwrap();
     assert_eq!(s.steps, 6);
     // Identical checkpoints: same weights (the best model) after 6 steps either way.
     let bytes =
@@ -176,14 +199,15 @@ fn training_resumes_from_its_checkpoint_exactly() {
 #[test]
 fn a_nan_loss_stops_training_naming_the_step() {
     let cfg = config();
-    let d = data::generate(&cfg, Kind::D).unwrap();
+    let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();
     let mut model = BaseModel::new(&cfg.env, &cfg.base).unwrap();
     let id = model.store.id("head.bias").unwrap();
     model.store.value_mut(id)[0] = f32::NAN;
     let dir = tempfile::tempdir().unwrap();
     let mut m2 = model;
     m2.cfg = small_training(&cfg, 5).base;
-    let err = tempo::model::train::fit(&mut m2, &d, dir.path()).unwrap_err();
+    let err = tempo::stages::base::train::fit_model(&mut m2, &d, &JobContext::detached(dir.path()))
+        .unwrap_err();
     let msg = err.to_string();
     assert!(msg.contains("step 0") && msg.contains("NaN"), "{msg}");
 }
@@ -193,10 +217,10 @@ fn controller_training_moves_only_the_controllers() {
     let mut cfg = config();
     cfg.control.steps = 3;
     cfg.control.batch = 4;
-    let d = data::generate(&cfg, Kind::DStar).unwrap();
+    let d = tempo::stages::data::generate(&cfg, Kind::DStar).unwrap();
     let base = BaseModel::new(&cfg.env, &cfg.base).unwrap();
     let mut model = base.clone();
-    let ctrl = tempo::probe::control::SubgoalControllers::attach(&mut model, 1, 4, 0).unwrap();
+    let ctrl = tempo::stages::control::SubgoalControllers::attach(&mut model, 1, 4, 0).unwrap();
     // With up = 0 the controlled model is the base model.
     let batch = SeqBatch::new(&d, &[0, 1], &model.input);
     let out = |m: &BaseModel, controlled: bool| {
@@ -211,7 +235,15 @@ fn controller_training_moves_only_the_controllers() {
     };
     assert_eq!(out(&model, true), out(&base, false));
     let before = model.store.clone();
-    tempo::probe::control::train(&cfg, &mut model, &ctrl, &d).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    tempo::stages::control::train(
+        &cfg,
+        &mut model,
+        &ctrl,
+        &d,
+        &JobContext::detached(dir.path()),
+    )
+    .unwrap();
     let moved = common::changed_only_under(&before, &model.store, "control.");
     assert!(moved >= 4, "the controllers learn ({moved} tensors moved)");
     assert_ne!(out(&model, true), out(&base, false));
@@ -219,7 +251,8 @@ fn controller_training_moves_only_the_controllers() {
 
 #[test]
 fn probes_find_linearly_encoded_labels_and_not_random_ones() {
-    use tempo::probe::LinearProbe;
+    use tempo::stages::probe::{LinearProbe, Rows};
+    let job = JobContext::detached(std::path::Path::new("probe-test"));
     let mut p = Config::preset(Preset::Ci).probe;
     p.steps = 300;
     p.batch = 64;
@@ -236,11 +269,20 @@ fn probes_find_linearly_encoded_labels_and_not_random_ones() {
         })
         .collect();
     let (tr, te) = (n * 3 / 4, n / 4);
-    let probe = LinearProbe::fit(&x[..tr * w], &y[..tr], w, &p, 1).unwrap();
+    let rows = Rows {
+        x: &x[..tr * w],
+        y: &y[..tr],
+        width: w,
+    };
+    let probe = LinearProbe::fit(rows, 4, &p, 1, "probe", &job).unwrap();
     let acc = probe.accuracy(&x[tr * w..], &y[tr..]);
     assert!(acc > 0.95, "{acc}");
     let shuffled: Vec<usize> = (0..n).map(|_| rng.random_range(0..4)).collect();
-    let probe = LinearProbe::fit(&x[..tr * w], &shuffled[..tr], w, &p, 1).unwrap();
+    let rows = Rows {
+        y: &shuffled[..tr],
+        ..rows
+    };
+    let probe = LinearProbe::fit(rows, 4, &p, 1, "probe", &job).unwrap();
     let acc = probe.accuracy(&x[tr * w..], &shuffled[tr..]);
     assert!(
         acc < 0.4,

@@ -4,22 +4,27 @@
 //! embedding (Fig. 3), and a metacontroller on the frozen base discovers switches aligned with the
 //! ground-truth subgoal changes (Fig. 6/A3).
 
-use tempo::config::{Config, Preset};
+use tempo::Config;
+use tempo::config::Preset;
+use tempo::data::Kind;
 use tempo::data::batch::split;
-use tempo::data::{self, Kind};
 use tempo::eval::{RandomPolicy, RolloutSpec, rollout};
-use tempo::meta::stage::{MetaModel, evaluate, train};
+use tempo::job::JobContext;
+use tempo::stages::meta::metrics::evaluate;
+use tempo::stages::meta::train::{MetaModel, train};
 
 #[test]
 fn ci_models_reproduce_the_paper_claims() {
     let config = Config::preset(Preset::Ci);
-    let d = data::generate(&config, Kind::D).unwrap();
+    let d = tempo::stages::data::generate(&config, Kind::D).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let (model, summary) = tempo::model::train::train(&config, &d, dir.path()).unwrap();
+    let job = JobContext::detached(dir.path());
+    let (model, summary) = tempo::stages::base::train::train(&config, &d, &job).unwrap();
+    let val_acc = summary.val_acc.expect("discrete actions have an accuracy");
 
     // Base model: task-agnostic success on the pretraining tasks, against random play.
     let tasks = config.env.rules().tasks(&config.data.tasks).unwrap();
-    let base = tempo::model::stage::measure(&config, &model, tasks.clone(), true, 7).unwrap();
+    let base = tempo::stages::base::measure(&config, &model, tasks.clone(), true, 7).unwrap();
     let spec = RolloutSpec {
         input: model.input.clone(),
         tasks,
@@ -31,7 +36,7 @@ fn ci_models_reproduce_the_paper_claims() {
     let random = rollout(&spec, &mut RandomPolicy::new(7)).unwrap();
     println!(
         "ci base: val acc {:.3}, task-agnostic success {:.3} (random {:.3})",
-        summary.val_acc, base.success_rate, random.success_rate
+        val_acc, base.success_rate, random.success_rate
     );
     assert!(
         random.success_rate < 0.02,
@@ -43,15 +48,11 @@ fn ci_models_reproduce_the_paper_claims() {
         "the ci base model succeeds task-agnostically: {}",
         base.success_rate
     );
-    assert!(
-        summary.val_acc > 0.7,
-        "held-out action accuracy {}",
-        summary.val_acc
-    );
+    assert!(val_acc > 0.7, "held-out action accuracy {}", val_acc);
 
     // Probes (Fig. 3): the subgoal is decodable above chance, better past the embedding.
-    let dstar = data::generate(&config, Kind::DStar).unwrap();
-    let probes = tempo::probe::run(&config, &model, &dstar).unwrap();
+    let dstar = tempo::stages::data::generate(&config, Kind::DStar).unwrap();
+    let probes = tempo::stages::probe::run(&config, &model, &dstar, &job).unwrap();
     let acc: Vec<f32> = probes.layers.iter().map(|l| l.val_acc).collect();
     println!("ci probes per layer: {acc:?} (chance {})", probes.chance);
     let best_upper = acc[1..].iter().cloned().fold(0.0, f32::max);
@@ -65,7 +66,7 @@ fn ci_models_reproduce_the_paper_claims() {
         config.meta.val_fraction,
         config.meta.seed,
     );
-    train(&config, &mut meta, &dstar, train_idx, None).unwrap();
+    train(&config, &mut meta, &dstar, train_idx, None, &job).unwrap();
     let (m, _) = evaluate(&config, &meta, &dstar, &val_idx);
     println!(
         "ci metacontroller (α = {}): switches/trajectory {:.2} (true changes {:.2} + the first \

@@ -28,18 +28,20 @@ fn data_writes_both_datasets_and_refuses_to_overwrite() {
     ];
     let o = tempo(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let stdout = String::from_utf8_lossy(&o.stdout);
+    let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(
-        stdout.contains("64 episodes") && stdout.contains("32 episodes"),
-        "{stdout}"
+        stderr.contains("64 episodes") && stderr.contains("32 episodes"),
+        "{stderr}"
     );
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(summary["d"]["episodes"], 64);
     for f in ["D.mcap", "Dstar.mcap", "config.toml", "summary.json"] {
         assert!(out.join(f).exists(), "{f}");
     }
     let d = std::fs::read(out.join("D.mcap")).unwrap();
     let o = tempo(&args);
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("refusing to overwrite"));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("already holds a finished run"));
     assert_eq!(
         std::fs::read(out.join("D.mcap")).unwrap(),
         d,
@@ -94,17 +96,18 @@ fn stage_commands_record_their_config_and_refuse_a_finished_run() {
     // Co-training starts from a fresh base, so no base run is needed.
     let args = [
         "meta",
-        "train",
         "--preset",
         "ci",
+        "--set",
+        "data.episodes_per_task=1",
+        "--set",
+        "data.star_episodes_per_task=2",
         "--set",
         "meta.base=cotrain",
         "--set",
         "meta.steps=2",
         "--data",
         data.to_str().unwrap(),
-        "--base",
-        "unused",
         "--out",
         run.to_str().unwrap(),
     ];

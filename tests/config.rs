@@ -1,6 +1,8 @@
 //! Configuration: presets, `--set` overrides, and errors that name the key.
 
-use tempo::config::{Config, ConfigError, ObsEncoding, Preset};
+use tempo::Config;
+use tempo::config::{ConfigError, Preset};
+use tempo::env::ObsEncoding;
 
 fn set(overrides: &[&str]) -> Result<Config, ConfigError> {
     Config::resolve(
@@ -133,6 +135,9 @@ fn a_bidirectional_embedder_needs_an_even_embedding() {
     let err = set(&["meta.embedder=bidirectional", "meta.n_s=33"]).unwrap_err();
     assert!(err.to_string().contains("meta.n_s"), "{err}");
     let c = set(&["meta.embedder=bidirectional", "meta.embedder_layers=2"]).unwrap();
-    assert_eq!(c.meta.embedder, tempo::config::Embedder::Bidirectional);
+    assert_eq!(
+        c.meta.embedder,
+        tempo::stages::meta::Embedder::Bidirectional
+    );
     assert!(set(&["meta.embedder=pooled"]).is_err());
 }

@@ -1,7 +1,9 @@
 //! Datasets D and D*: generation invariants and exact MCAP round-trips.
 
-use tempo::config::{Config, ObsEncoding, Preset};
-use tempo::data::{self, Kind, read_mcap, write_mcap};
+use tempo::Config;
+use tempo::config::Preset;
+use tempo::data::{Kind, read_mcap, write_mcap};
+use tempo::env::ObsEncoding;
 use tempo::env::grid::{Episode, Grid, Layout, WRONG_COLOUR, obs};
 use tempo::env::{Rules, Status, Trajectory};
 
@@ -29,7 +31,7 @@ fn small() -> Config {
 fn mcap_round_trip_is_exact() {
     let dir = tempfile::tempdir().unwrap();
     for kind in [Kind::D, Kind::DStar] {
-        let d = data::generate(&small(), kind).unwrap();
+        let d = tempo::stages::data::generate(&small(), kind).unwrap();
         let path = dir.path().join(kind.file_name());
         write_mcap(&path, &d, 3).unwrap();
         let back = read_mcap(&path).unwrap();
@@ -44,7 +46,7 @@ fn mcap_round_trip_is_exact() {
 #[test]
 fn trace_channel_is_json_per_step() {
     let dir = tempfile::tempdir().unwrap();
-    let d = data::generate(&small(), Kind::DStar).unwrap();
+    let d = tempo::stages::data::generate(&small(), Kind::DStar).unwrap();
     let path = dir.path().join("x.mcap");
     write_mcap(&path, &d, 2).unwrap();
     let bytes = std::fs::read(&path).unwrap();
@@ -67,7 +69,7 @@ fn trace_channel_is_json_per_step() {
 #[test]
 fn damaged_files_give_errors_not_panics() {
     let dir = tempfile::tempdir().unwrap();
-    let d = data::generate(&small(), Kind::D).unwrap();
+    let d = tempo::stages::data::generate(&small(), Kind::D).unwrap();
     let path = dir.path().join("D.mcap");
     write_mcap(&path, &d, 3).unwrap();
     let bytes = std::fs::read(&path).unwrap();
@@ -109,14 +111,14 @@ fn damaged_files_give_errors_not_panics() {
 #[test]
 fn writing_never_overwrites() {
     let dir = tempfile::tempdir().unwrap();
-    let d = data::generate(&small(), Kind::DStar).unwrap();
+    let d = tempo::stages::data::generate(&small(), Kind::DStar).unwrap();
     let path = dir.path().join("Dstar.mcap");
     write_mcap(&path, &d, 0).unwrap();
     let before = std::fs::read(&path).unwrap();
     let err = write_mcap(&path, &d, 0).unwrap_err();
     assert!(err.to_string().contains("already exists"), "{err}");
     assert_eq!(std::fs::read(&path).unwrap(), before);
-    let err = data::run_stage(&small(), dir.path()).unwrap_err();
+    let err = tempo::stages::data::run(&small(), dir.path()).unwrap_err();
     assert!(err.to_string().contains("refusing to overwrite"), "{err}");
 }
 
@@ -131,13 +133,15 @@ fn generation_is_deterministic_whatever_the_thread_count() {
         .num_threads(2)
         .build()
         .unwrap();
-    let a = one.install(|| data::generate(&cfg, Kind::D).unwrap());
-    let b = two.install(|| data::generate(&cfg, Kind::D).unwrap());
+    let a = one.install(|| tempo::stages::data::generate(&cfg, Kind::D).unwrap());
+    let b = two.install(|| tempo::stages::data::generate(&cfg, Kind::D).unwrap());
     assert_eq!(a, b);
     let mut other = cfg.clone();
     other.data.seed += 1;
     assert_ne!(
-        data::generate(&other, Kind::D).unwrap().trajectories,
+        tempo::stages::data::generate(&other, Kind::D)
+            .unwrap()
+            .trajectories,
         a.trajectories
     );
 }
@@ -147,7 +151,7 @@ fn trajectories_replay_and_expand_to_the_env_observations() {
     let cfg = small();
     let grid = Grid::new(&cfg.env);
     for kind in [Kind::D, Kind::DStar] {
-        let d = data::generate(&cfg, kind).unwrap();
+        let d = tempo::stages::data::generate(&cfg, kind).unwrap();
         for t in &d.trajectories {
             let task = d.meta.tasks[t.task as usize].clone();
             let layout = Layout::from_cells(&grid, t.cells.clone(), t.positions[0]).unwrap();
@@ -185,7 +189,7 @@ fn trajectories_replay_and_expand_to_the_env_observations() {
 fn batches_pad_mask_and_feed_the_previous_action() {
     use tempo::data::batch::{InputSpec, Sampler, SeqBatch, split};
     let cfg = small();
-    let d = data::generate(&cfg, Kind::DStar).unwrap();
+    let d = tempo::stages::data::generate(&cfg, Kind::DStar).unwrap();
     let (train, val) = split(d.trajectories.len(), 0.25, 1);
     assert_eq!(val.len(), 24);
     let mut all: Vec<usize> = train.iter().chain(&val).copied().collect();

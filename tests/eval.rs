@@ -1,7 +1,8 @@
 //! Evaluation rollouts: the expert is the ceiling, random play the floor, and task-agnostic
 //! scoring is what makes a task-blind imitator measurable.
 
-use tempo::config::{Config, Preset};
+use tempo::Config;
+use tempo::config::Preset;
 use tempo::data::batch::InputSpec;
 use tempo::env::tasks::{GRID_POST, GRID_PRETRAIN};
 use tempo::env::{ObsEncoding, Policy};

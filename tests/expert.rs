@@ -3,7 +3,8 @@
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tempo::config::{Config, Preset};
+use tempo::Config;
+use tempo::config::Preset;
 use tempo::env::grid::expert::{GridExpert, demonstrate};
 use tempo::env::grid::{Episode, Grid, Layout, WRONG_COLOUR};
 use tempo::env::tasks::{GRID_POST, GRID_PRETRAIN};

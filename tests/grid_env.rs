@@ -2,7 +2,9 @@
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tempo::config::{Config, ObsEncoding, Preset};
+use tempo::Config;
+use tempo::config::Preset;
+use tempo::env::ObsEncoding;
 use tempo::env::grid::{ACTIONS, Episode, Grid, GridPinpad, Layout, WRONG_COLOUR, obs};
 use tempo::env::tasks::{GRID_POST, GRID_PRETRAIN};
 use tempo::env::{Actions, Environment, LayoutStats, Status};

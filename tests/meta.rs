@@ -5,12 +5,15 @@ mod common;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tempo::config::{BaseMode, Config, Embedder, Preset};
+use tempo::Config;
+use tempo::config::Preset;
 use tempo::data::batch::SeqBatch;
-use tempo::data::{self, Dataset, Kind};
-use tempo::meta::stage::{MetaModel, MetaParts, train};
-use tempo::meta::{Noise, integrate};
-use tempo::model::BaseModel;
+use tempo::data::{Dataset, Kind};
+use tempo::job::JobContext;
+use tempo::stages::base::BaseModel;
+use tempo::stages::meta::model::{Noise, integrate};
+use tempo::stages::meta::train::{MetaModel, MetaParts, train};
+use tempo::stages::meta::{BaseMode, Embedder};
 use tempo::tensor::Tape;
 
 fn config() -> Config {
@@ -34,7 +37,7 @@ fn config() -> Config {
 }
 
 fn setup(c: &Config) -> (Dataset, MetaModel, BaseModel) {
-    let d = data::generate(c, Kind::DStar).unwrap();
+    let d = tempo::stages::data::generate(c, Kind::DStar).unwrap();
     let base = BaseModel::new(&c.env, &c.base).unwrap();
     (d, MetaModel::new(c, base.clone()).unwrap(), base)
 }
@@ -44,8 +47,9 @@ fn train_on_all(
     c: &Config,
     model: &mut MetaModel,
     d: &Dataset,
-) -> anyhow::Result<tempo::meta::stage::MetaParts> {
-    train(c, model, d, (0..d.trajectories.len()).collect(), None)
+) -> anyhow::Result<tempo::stages::meta::train::MetaParts> {
+    let job = JobContext::detached(std::path::Path::new("meta-test"));
+    train(c, model, d, (0..d.trajectories.len()).collect(), None, &job)
 }
 
 fn logits(model: &BaseModel, batch: &SeqBatch) -> Vec<f32> {
@@ -289,7 +293,7 @@ fn the_code_centroids_are_the_mean_mid_segment_code_per_subgoal() {
     let c = config();
     let (d, mut model, _) = setup(&c);
     perturb_up(&mut model, 5);
-    let (m, traces) = tempo::meta::stage::evaluate(&c, &model, &d, &[0, 1, 2, 3, 4, 5]);
+    let (m, traces) = tempo::stages::meta::metrics::evaluate(&c, &model, &d, &[0, 1, 2, 3, 4, 5]);
     let n = c.meta.n_z;
     let mut sums = vec![(vec![0.0f64; n], 0usize); m.code_centroids.len()];
     for tr in &traces {
@@ -317,7 +321,7 @@ fn the_code_centroids_are_the_mean_mid_segment_code_per_subgoal() {
 fn the_observation_term_needs_its_head_and_adds_lambda_times_its_nll() {
     let mut c = config();
     c.meta.obs_weight = 0.5;
-    let d = data::generate(&c, Kind::DStar).unwrap();
+    let d = tempo::stages::data::generate(&c, Kind::DStar).unwrap();
     let base = BaseModel::new(&c.env, &c.base).unwrap();
     let Err(err) = MetaModel::new(&c, base) else {
         panic!("a base without an observation head was accepted")
@@ -346,14 +350,13 @@ fn the_observation_term_needs_its_head_and_adds_lambda_times_its_nll() {
 fn the_meta_stage_refuses_a_run_without_held_out_trajectories() {
     let mut c = config();
     c.meta.base = BaseMode::Cotrain;
-    let mut d = data::generate(&c, Kind::DStar).unwrap();
+    let mut d = tempo::stages::data::generate(&c, Kind::DStar).unwrap();
     d.trajectories.truncate(3); // 3 × 0.1 rounds to no held-out trajectory
     let dir = tempfile::tempdir().unwrap();
     tempo::data::write_mcap(&dir.path().join(Kind::DStar.file_name()), &d, 0).unwrap();
     let out = dir.path().join("meta");
-    let err = tempo::meta::stage::run_stage(&c, dir.path(), dir.path(), &out)
-        .unwrap_err()
-        .to_string();
+    let job = JobContext::detached(&out).with_upstream("data", dir.path());
+    let err = tempo::stages::meta::run(&c, &job).unwrap_err().to_string();
     assert!(
         err.contains("meta.val_fraction") && err.contains("0 held out"),
         "{err}"
@@ -464,7 +467,7 @@ fn forced_switching_switches_every_step() {
         t.value(out.mu),
         "β ≡ 1 and no noise: z_t = z̃_t = μ_t"
     );
-    let (m, _) = tempo::meta::stage::evaluate(&c, &model, &d, &[0, 1, 2, 3]);
+    let (m, _) = tempo::stages::meta::metrics::evaluate(&c, &model, &d, &[0, 1, 2, 3]);
     let mean_len = (0..4).map(|i| d.trajectories[i].len()).sum::<usize>() as f64 / 4.0;
     assert_eq!(m.switches_per_trajectory, mean_len);
 }
@@ -496,7 +499,7 @@ fn the_first_step_always_takes_a_fresh_code() {
 
 #[test]
 fn kl_warmup_holds_the_weight_at_zero_then_ramps_to_alpha() {
-    use tempo::meta::stage::kl_ramp;
+    use tempo::stages::meta::train::kl_ramp;
     assert_eq!(kl_ramp(0, 0), 1.0, "no warm-up: α from the first step");
     assert_eq!(kl_ramp(0, 100), 0.0);
     assert_eq!(kl_ramp(100, 100), 0.0);
@@ -563,11 +566,13 @@ fn a_nan_loss_stops_meta_training_naming_the_step() {
 fn traces_round_trip_through_mcap_and_render_the_switches() {
     let c = config();
     let (d, model, _) = setup(&c);
-    let (_, traces) = tempo::meta::stage::evaluate(&c, &model, &d, &[0, 1, 2]);
+    let (_, traces) = tempo::stages::meta::metrics::evaluate(&c, &model, &d, &[0, 1, 2]);
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("traces.mcap");
-    tempo::meta::stage::write_traces(&path, &traces).unwrap();
-    let back = tempo::meta::stage::read_traces(&path).unwrap().unwrap();
+    tempo::stages::meta::traces::write_traces(&path, &traces).unwrap();
+    let back = tempo::stages::meta::traces::read_traces(&path)
+        .unwrap()
+        .unwrap();
     assert_eq!(back.len(), traces.len());
     for (a, b) in traces.iter().zip(&back) {
         assert_eq!(a.index, b.index);
@@ -588,8 +593,32 @@ fn traces_round_trip_through_mcap_and_render_the_switches() {
     let data_path = dir.path().join("Dstar.mcap");
     tempo::data::write_mcap(&data_path, &d, 0).unwrap();
     assert!(
-        tempo::meta::stage::read_traces(&data_path)
+        tempo::stages::meta::traces::read_traces(&data_path)
             .unwrap()
             .is_none()
     );
+}
+
+#[test]
+fn metacontroller_training_resumes_from_its_checkpoint_exactly() {
+    let mut c = config();
+    c.meta.gumbel = true; // the noise stream has both parts to replay
+    c.meta.steps = 6;
+    let d = tempo::stages::data::generate(&c, Kind::DStar).unwrap();
+    let all: Vec<usize> = (0..d.trajectories.len()).collect();
+    let fit = |steps: usize, dir: &std::path::Path| {
+        let mut c = c.clone();
+        c.meta.steps = steps;
+        let base = BaseModel::new(&c.env, &c.base).unwrap();
+        let mut m = MetaModel::new(&c, base).unwrap();
+        let job = JobContext::detached(dir);
+        train(&c, &mut m, &d, all.clone(), Some(dir), &job).unwrap();
+        tempo::tensor::io::to_bytes(&m.base.store).unwrap()
+    };
+    let (straight, resumed) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let a = fit(6, straight.path());
+    // The loop checkpoints at its last step: a 4-step fit is a checkpoint at step 4.
+    fit(4, resumed.path());
+    let b = fit(6, resumed.path());
+    assert_eq!(a, b);
 }

@@ -208,7 +208,7 @@ fn failing_sweep_exits_nonzero_and_status_shows_the_error() {
 }
 
 #[test]
-fn ctrl_c_finishes_the_running_job_and_stops_cleanly() {
+fn ctrl_c_lets_a_stage_without_checkpoints_finish_and_stops_cleanly() {
     let dir = tempfile::tempdir().unwrap();
     write_sweep(dir.path(), 5, 400);
     let store = dir.path().join("results/s");
@@ -235,8 +235,9 @@ fn ctrl_c_finishes_the_running_job_and_stops_cleanly() {
         !out.status.success(),
         "a stopped sweep is not a finished one"
     );
-    assert!(String::from_utf8_lossy(&out.stderr).contains("stopping after the running jobs"));
-    // The running job was finished and stored, nothing else started, no work folder is left.
+    assert!(String::from_utf8_lossy(&out.stderr).contains("stopping"));
+    // The running job (a stage without a training loop) was finished and stored, nothing else
+    // started, no work folder is left.
     assert_eq!(done_jobs(&store).len(), 2);
     assert_eq!(counts(dir.path(), "start ").len(), 2);
     assert!(

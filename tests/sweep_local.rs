@@ -3,10 +3,12 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
+use tempo::stages::Registry;
 use tempo::sweep::local::{LocalOptions, Report, run_local};
 use tempo::sweep::plan::plan;
-use tempo::sweep::{JobState, Plan, Registry, Store, SweepSpec};
+use tempo::sweep::{JobState, Plan, Store, SweepSpec, registry_for};
 
 fn spec(text: &str) -> SweepSpec {
     SweepSpec::parse(Path::new("test.toml"), text.to_string()).unwrap()
@@ -14,7 +16,7 @@ fn spec(text: &str) -> SweepSpec {
 
 fn planned(text: &str) -> (SweepSpec, Registry, Plan) {
     let s = spec(text);
-    let r = Registry::for_spec(&s);
+    let r = registry_for(&s);
     let p = plan(&s, &r, &[]).unwrap();
     (s, r, p)
 }
@@ -85,7 +87,14 @@ fn shared_upstream_job_is_planned_and_run_once() {
     assert_eq!(p.jobs.iter().filter(|j| j.stage == "beta").count(), 4);
 
     let store = Store::open(&dir.path().join("store")).unwrap();
-    let s = run_local(&p, &store, &registry, &opts(2, 0), &AtomicBool::new(false)).unwrap();
+    let s = run_local(
+        &p,
+        &store,
+        &registry,
+        &opts(2, 0),
+        &Arc::new(AtomicBool::new(false)),
+    )
+    .unwrap();
     assert_eq!(s.ran.len(), 5);
     let n = starts(&log);
     assert_eq!(n[&alphas[0].id], 1);
@@ -96,7 +105,14 @@ fn shared_upstream_job_is_planned_and_run_once() {
         assert!(out.contains(&alphas[0].id), "{out}");
     }
     // Resume: a second run finds everything done and runs nothing.
-    let s = run_local(&p, &store, &registry, &opts(2, 0), &AtomicBool::new(false)).unwrap();
+    let s = run_local(
+        &p,
+        &store,
+        &registry,
+        &opts(2, 0),
+        &Arc::new(AtomicBool::new(false)),
+    )
+    .unwrap();
     assert!(s.ran.is_empty());
     assert_eq!(s.already_done, 5);
     assert_eq!(starts(&log).values().sum::<usize>(), 5);
@@ -113,7 +129,14 @@ fn panicking_job_is_recorded_its_dependents_skipped_and_the_rest_runs() {
     // alpha(6) panics → its 2 betas are skipped; alpha(7) runs, beta(7, seed 1) fails.
     assert_eq!(p.jobs.len(), 6);
     let store = Store::open(&dir.path().join("store")).unwrap();
-    let s = run_local(&p, &store, &registry, &opts(2, 0), &AtomicBool::new(false)).unwrap();
+    let s = run_local(
+        &p,
+        &store,
+        &registry,
+        &opts(2, 0),
+        &Arc::new(AtomicBool::new(false)),
+    )
+    .unwrap();
     assert_eq!(s.ran.len(), 2, "alpha(7) and beta(7, seed 0)");
     assert_eq!(s.failed.len(), 2);
     assert_eq!(s.skipped.len(), 2);
@@ -165,7 +188,14 @@ fn retries_rerun_a_failing_job_and_keep_its_last_error() {
         "preset = \"ci\"\n[selftest]\nlog = {log:?}\nfail_when = {{ stage = \"beta\" }}\n"
     ));
     let store = Store::open(&dir.path().join("store")).unwrap();
-    let s = run_local(&p, &store, &registry, &opts(1, 2), &AtomicBool::new(false)).unwrap();
+    let s = run_local(
+        &p,
+        &store,
+        &registry,
+        &opts(1, 2),
+        &Arc::new(AtomicBool::new(false)),
+    )
+    .unwrap();
     let beta = &p.runs[0].jobs["beta"];
     assert_eq!(starts(&log)[beta], 3, "one attempt and two retries");
     assert_eq!(s.failed.len(), 1);
@@ -179,8 +209,22 @@ fn a_stop_request_starts_nothing_and_loses_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let (_, registry, p) = planned("preset = \"ci\"\nseeds = [0, 1]\n[selftest]\n");
     let store = Store::open(&dir.path().join("store")).unwrap();
-    let s = run_local(&p, &store, &registry, &opts(1, 0), &AtomicBool::new(true)).unwrap();
+    let s = run_local(
+        &p,
+        &store,
+        &registry,
+        &opts(1, 0),
+        &Arc::new(AtomicBool::new(true)),
+    )
+    .unwrap();
     assert_eq!((s.ran.len(), s.stopped), (0, 3));
-    let s = run_local(&p, &store, &registry, &opts(1, 0), &AtomicBool::new(false)).unwrap();
+    let s = run_local(
+        &p,
+        &store,
+        &registry,
+        &opts(1, 0),
+        &Arc::new(AtomicBool::new(false)),
+    )
+    .unwrap();
     assert_eq!(s.ran.len(), 3);
 }

@@ -2,8 +2,9 @@
 //! and which config changes reach which job hashes.
 
 use std::path::Path;
+use tempo::stages::Registry;
 use tempo::sweep::plan::plan;
-use tempo::sweep::{Plan, Registry, SweepSpec};
+use tempo::sweep::{Plan, SweepSpec};
 
 fn planned(text: &str) -> Plan {
     let spec = SweepSpec::parse(Path::new("p.toml"), text.to_string()).unwrap();
@@ -32,7 +33,7 @@ fn a_kl_sweep_trains_one_base_and_one_metacontroller_per_value() {
     let base = &p.jobs.iter().find(|j| j.stage == "base").unwrap().id;
     for run in &p.runs {
         let meta = p.jobs.iter().find(|j| j.id == run.jobs["meta"]).unwrap();
-        let frozen = run.config.meta.base == tempo::config::BaseMode::Frozen;
+        let frozen = run.config.meta.base == tempo::stages::meta::BaseMode::Frozen;
         assert_eq!(
             meta.upstream.get("base") == Some(base),
             frozen,
@@ -72,6 +73,7 @@ fn downstream_changes_leave_upstream_hashes_alone() {
 
 #[test]
 fn a_tiny_real_pipeline_runs_end_to_end_and_indexes_every_stage() {
+    use std::sync::Arc;
     use std::sync::atomic::AtomicBool;
     use tempo::sweep::Store;
     use tempo::sweep::local::{LocalOptions, Report, run_local};
@@ -94,7 +96,14 @@ fn a_tiny_real_pipeline_runs_end_to_end_and_indexes_every_stage() {
         report: Report::Quiet,
     };
     let registry = Registry::standard();
-    let s = run_local(&p, &store, &registry, &opts, &AtomicBool::new(false)).unwrap();
+    let s = run_local(
+        &p,
+        &store,
+        &registry,
+        &opts,
+        &Arc::new(AtomicBool::new(false)),
+    )
+    .unwrap();
     assert!(s.failed.is_empty(), "{:?}", s.failed);
     assert_eq!(s.ran.len(), 6);
     store.write_index(&p).unwrap();

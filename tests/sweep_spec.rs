@@ -1,8 +1,9 @@
 //! Sweep files: expansion counts, filters, and errors that name the file, line and key.
 
 use std::path::Path;
+use tempo::stages::Registry;
 use tempo::sweep::plan::{Only, expand, plan};
-use tempo::sweep::{Registry, SpecError, SweepSpec};
+use tempo::sweep::{SpecError, SweepSpec, registry_for};
 
 fn parse(text: &str) -> Result<SweepSpec, SpecError> {
     SweepSpec::parse(Path::new("sweeps/test.toml"), text.to_string())
@@ -91,7 +92,7 @@ fn empty_sweep_is_one_run_of_the_preset() {
     assert_eq!(p.runs.len(), 1);
     assert_eq!(
         p.runs[0].config,
-        tempo::config::Config::preset(tempo::config::Preset::Ci)
+        tempo::Config::preset(tempo::config::Preset::Ci)
     );
 }
 
@@ -208,7 +209,7 @@ fn shipped_sweeps_parse_and_plan() {
         let file = entry.unwrap().path();
         if file.extension().is_some_and(|e| e == "toml") {
             let spec = SweepSpec::load(&file).unwrap();
-            let p = plan(&spec, &Registry::for_spec(&spec), &[]).unwrap();
+            let p = plan(&spec, &registry_for(&spec), &[]).unwrap();
             assert!(!p.jobs.is_empty(), "{}", file.display());
             files += 1;
         }

@@ -1,10 +1,10 @@
 //! Environment throughput: batched env steps per second on one core (with the expert choosing
 //! actions, and with uniformly random actions), and dataset generation time for a preset.
 
-use crate::config::Config;
-use crate::data::{self, Kind};
+use crate::data::Kind;
 use crate::env::{Actions, Episodes, ObsEncoding, Policy};
 use crate::eval::RandomPolicy;
+use crate::stages::Config;
 use std::time::Instant;
 
 /// Prints env and data-generation throughput for `config`.
@@ -54,7 +54,7 @@ pub fn run(config: &Config, batch: usize, steps: usize) -> anyhow::Result<()> {
             .build()?;
         for kind in [Kind::D, Kind::DStar] {
             let start = Instant::now();
-            let d = pool.install(|| data::generate(config, kind))?;
+            let d = pool.install(|| crate::stages::data::generate(config, kind))?;
             let secs = start.elapsed().as_secs_f64();
             println!(
                 "generate {:>2}: {} episodes, {} steps in {:.2} s with {threads} thread(s) ({:.0} episodes/s)",

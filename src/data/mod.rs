@@ -8,16 +8,53 @@
 
 pub mod batch;
 mod codec;
-pub mod generate;
 pub mod mcap_io;
+mod summary;
 
 use crate::env::{EnvConfig, LayoutStats, Task, Trajectory};
+use serde::Serialize;
 
-pub use generate::{DataSummary, Kind, generate, run_stage};
 pub use mcap_io::{read_mcap, write_mcap};
+pub use summary::DatasetSummary;
 
 /// Version of the on-disk dataset format; bump on any change of the codec.
 pub const FORMAT_VERSION: u32 = 1;
+
+/// Which of the two datasets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum Kind {
+    /// The pretraining data: ε-noisy expert (`data.epsilon`), `data.episodes_per_task` per task.
+    D,
+    /// The metacontroller data: clean expert (ε = 0), `data.star_episodes_per_task` per task.
+    DStar,
+}
+
+impl Kind {
+    /// The dataset's file name in a data job's folder.
+    pub fn file_name(self) -> &'static str {
+        match self {
+            Kind::D => "D.mcap",
+            Kind::DStar => "Dstar.mcap",
+        }
+    }
+
+    /// The name stored in the file's metadata.
+    pub fn label(self) -> &'static str {
+        match self {
+            Kind::D => "D",
+            Kind::DStar => "D*",
+        }
+    }
+
+    /// Parses [`Kind::label`].
+    pub fn from_label(s: &str) -> Option<Kind> {
+        match s {
+            "D" => Some(Kind::D),
+            "D*" => Some(Kind::DStar),
+            _ => None,
+        }
+    }
+}
 
 /// What generated a dataset: enough to regenerate it exactly.
 #[derive(Clone, Debug, PartialEq)]

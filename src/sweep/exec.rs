@@ -2,17 +2,19 @@
 //!
 //! The job runs under its store lock, in a rayon pool of its thread budget, writing into a work
 //! folder that is renamed into `jobs/` only when the stage returns Ok. Errors and panics are
-//! caught, retried up to the retry budget, and the last one is kept in `tmp/failed/ID/`.
+//! caught, retried up to the retry budget, and the last one is kept in `tmp/failed/ID/`. A job
+//! stopped on request (its training loop checkpoints first) keeps its work folder, which the next
+//! attempt continues in.
 
 use super::plan::Job;
-use super::stage::{JobContext, Registry};
 use super::store::{JobLock, Store};
+use crate::job::JobContext;
+use crate::stages::Registry;
 use anyhow::{Result, anyhow};
 use std::collections::BTreeMap;
-use std::fs::File;
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::sync::Mutex;
-use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 /// How an attempt to run a job ended.
@@ -26,6 +28,9 @@ pub enum Outcome {
     Failed(String),
     /// Not run: an upstream job is not done (it failed, or was skipped itself).
     Skipped(String),
+    /// Stopped by a stop request (Ctrl-C, SIGTERM) after checkpointing: its work folder is
+    /// kept, and the next attempt resumes from it.
+    Stopped,
 }
 
 /// A rayon pool of `threads` compute threads for running jobs in.
@@ -44,8 +49,8 @@ pub struct Executor<'a> {
     pub registry: &'a Registry,
     /// Extra attempts after a failure.
     pub retries: usize,
-    /// Set by Ctrl-C; stages may poll it.
-    pub stop: &'a AtomicBool,
+    /// Set by Ctrl-C; stages poll it.
+    pub stop: &'a Arc<AtomicBool>,
 }
 
 impl Executor<'_> {
@@ -71,15 +76,13 @@ impl Executor<'_> {
         let mut last_error = String::new();
         for attempt in 0..=self.retries {
             let work = self.store.work_dir(&job.id, lock)?;
-            let ctx = JobContext {
-                id: &job.id,
-                config: &job.config,
-                dir: &work,
-                upstream: &upstream,
+            let ctx = JobContext::new(
+                job.id.clone(),
+                &work,
+                upstream.clone(),
                 threads,
-                log: Mutex::new(File::create(work.join("log.txt"))?),
-                stop: self.stop,
-            };
+                self.stop.clone(),
+            )?;
             ctx.log(format!(
                 "job {} attempt {} of {}, {threads} threads",
                 job.id,
@@ -88,14 +91,12 @@ impl Executor<'_> {
             ));
             let started = Instant::now();
             let started_unix = SystemTime::now().duration_since(UNIX_EPOCH)?.as_secs_f64();
-            let result = pool.install(|| catch_unwind(AssertUnwindSafe(|| stage.run(&ctx))));
+            let result =
+                pool.install(|| catch_unwind(AssertUnwindSafe(|| stage.run(&job.config, &ctx))));
             let seconds = started.elapsed().as_secs_f64();
             let error = match result {
                 Ok(Ok(metrics)) => {
-                    std::fs::write(
-                        work.join("metrics.json"),
-                        serde_json::to_string_pretty(&metrics)?,
-                    )?;
+                    crate::stages::write_summary(&work, &metrics)?;
                     self.store.describe_job(
                         job,
                         &work,
@@ -110,6 +111,12 @@ impl Executor<'_> {
                     drop(ctx);
                     self.store.commit(&job.id, &work, lock)?;
                     return Ok(Outcome::Done { seconds });
+                }
+                Ok(Err(_)) if self.stop.load(Ordering::Relaxed) => {
+                    ctx.log("stopped on request; the next attempt resumes this folder");
+                    drop(ctx);
+                    self.store.keep_stopped(&work, lock)?;
+                    return Ok(Outcome::Stopped);
                 }
                 Ok(Err(e)) => format!("{e:#}"),
                 Err(panic) => format!("panicked: {}", panic_message(&*panic)),

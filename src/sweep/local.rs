@@ -4,17 +4,18 @@
 //! Each job gets `cores / k` compute threads, so k jobs never use more than the cores. A failing
 //! or panicking job is recorded and its dependents skipped; everything else goes on. A job
 //! another process holds the lock of (a second `tempo run`, a Slurm worker) is waited for, not
-//! run twice. Ctrl-C stops dispatching and lets running jobs finish; the next `tempo run` resumes.
+//! run twice. Ctrl-C stops dispatching; running jobs checkpoint and stop (a stage without a
+//! training loop finishes), and the next `tempo run` resumes them.
 
 use super::exec::{Executor, Outcome, job_pool};
 use super::plan::Plan;
-use super::stage::Registry;
 use super::store::{JobLock, Store};
+use crate::stages::Registry;
 use anyhow::Result;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::collections::{BTreeSet, HashMap};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Mutex, mpsc};
+use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 
 /// How `tempo run` reports progress.
@@ -78,7 +79,7 @@ pub fn run_local(
     store: &Store,
     registry: &Registry,
     opts: &LocalOptions,
-    stop: &AtomicBool,
+    stop: &Arc<AtomicBool>,
 ) -> Result<Summary> {
     let started = Instant::now();
     let k = opts.jobs.clamp(1, opts.cores.max(1));
@@ -198,6 +199,10 @@ pub fn run_local(
                             summary.already_done += 1;
                             reporter.finished(&id, "already done");
                             dag.finish(i, State::Done);
+                        }
+                        Outcome::Stopped => {
+                            reporter.finished(&id, "stopped (the next run resumes it)");
+                            dag.state[i] = State::Ready;
                         }
                         Outcome::Failed(e) | Outcome::Skipped(e) => {
                             reporter.finished(&id, &format!("FAILED: {e}"));

@@ -7,8 +7,7 @@
 //! recognised by its id alone: that is what makes caching, resume and concurrent workers safe.
 
 use super::spec::{SpecError, SweepSpec, is_label};
-use super::stage::Registry;
-use crate::config::{Config, ConfigError};
+use crate::stages::{Config, Registry};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::{BTreeMap, HashMap};
@@ -259,12 +258,7 @@ pub fn expand(spec: &SweepSpec) -> Result<Vec<(Labels, Config)>, SpecError> {
                         labels.push(("seed".into(), Value::Integer(*s as i64)));
                     }
                     config.validate().map_err(|e| {
-                        let key = match &e {
-                            ConfigError::Invalid { key, .. }
-                            | ConfigError::WrongType { key, .. }
-                            | ConfigError::UnknownKey { key, .. } => Some(key.as_str()),
-                            ConfigError::Syntax(_) => None,
-                        };
+                        let key = e.key();
                         let span = key.and_then(|k| spec.span_of(k));
                         loc.error(
                             span,

@@ -6,8 +6,8 @@
 //! `start ID` / `end ID` lines to an optional log, so tests can count executions per job across
 //! processes (resume after SIGKILL, concurrent `tempo run`, Slurm workers) without real models.
 
-use super::stage::{JobContext, Metrics, Registry, Stage};
-use crate::config::Config;
+use crate::job::JobContext;
+use crate::stages::{Config, Metrics, Registry, Stage};
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -38,13 +38,13 @@ impl SelfTest {
             Box::new(Synthetic {
                 name: "alpha",
                 reads: "env",
-                upstream: None,
+                inputs: &[],
                 test: self.clone(),
             }),
             Box::new(Synthetic {
                 name: "beta",
                 reads: "data",
-                upstream: Some("alpha"),
+                inputs: &["alpha"],
                 test: self.clone(),
             }),
         ])
@@ -54,7 +54,7 @@ impl SelfTest {
 struct Synthetic {
     name: &'static str,
     reads: &'static str,
-    upstream: Option<&'static str>,
+    inputs: &'static [&'static str],
     test: SelfTest,
 }
 
@@ -88,8 +88,12 @@ impl Stage for Synthetic {
         self.name
     }
 
-    fn upstream(&self, _config: &Config) -> Vec<&'static str> {
-        self.upstream.into_iter().collect()
+    fn about(&self) -> &'static str {
+        "a synthetic stage of the sweep framework's self-test"
+    }
+
+    fn inputs(&self) -> &'static [&'static str] {
+        self.inputs
     }
 
     fn section(&self, config: &Config) -> toml::Value {
@@ -105,7 +109,7 @@ impl Stage for Synthetic {
         toml::Value::Table(t)
     }
 
-    fn run(&self, ctx: &JobContext) -> Result<Metrics> {
+    fn run(&self, config: &Config, ctx: &JobContext) -> Result<Metrics> {
         self.log(&format!("start {}", ctx.id))?;
         let bar = crate::progress::bar(10, self.name);
         for _ in 0..10 {
@@ -113,14 +117,14 @@ impl Stage for Synthetic {
             bar.inc(1);
         }
         bar.finish_and_clear();
-        if self.matches(&self.test.panic_when, ctx.config) {
+        if self.matches(&self.test.panic_when, config) {
             panic!("selftest: {} told to panic", ctx.id);
         }
-        if self.matches(&self.test.fail_when, ctx.config) {
+        if self.matches(&self.test.fail_when, config) {
             bail!("selftest: {} told to fail", ctx.id);
         }
-        let mut text = format!("{} {}\n", ctx.id, ctx.config.get(self.reads)?);
-        if let Some(up) = self.upstream {
+        let mut text = format!("{} {}\n", ctx.id, config.get(self.reads)?);
+        for up in self.inputs {
             let path = ctx.upstream_dir(up)?.join("out.txt");
             text += &std::fs::read_to_string(&path)
                 .with_context(|| format!("cannot read {}", path.display()))?;
@@ -130,7 +134,7 @@ impl Stage for Synthetic {
         self.log(&format!("end {}", ctx.id))?;
         let mut m = Metrics::new();
         m.insert("threads".into(), ctx.threads.into());
-        m.insert("seed".into(), ctx.config.data.seed.into());
+        m.insert("seed".into(), config.data.seed.into());
         Ok(m)
     }
 }

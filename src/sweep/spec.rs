@@ -10,7 +10,8 @@
 //!
 //! `sweeps/example.toml` shows every feature of the format once.
 
-use crate::config::{Config, Preset};
+use crate::config::Preset;
+use crate::stages::Config;
 use serde::Deserialize;
 use std::fmt;
 use std::ops::Range;

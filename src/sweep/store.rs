@@ -4,8 +4,9 @@
 //! results/NAME/sweep.toml        the sweep file as last planned
 //! results/NAME/index.csv|.jsonl  one row per run: axis values, status, headline metrics
 //! results/NAME/tmp/plan.json     runs and jobs of that plan (what `tempo status` reports on)
-//! results/NAME/jobs/ID/          finished jobs: job.json, config.toml, metrics.json, log.txt, artifacts
-//! results/NAME/tmp/work/         jobs being written (renamed into jobs/ when complete)
+//! results/NAME/jobs/ID/          finished jobs: job.json, config.toml, summary.json, log.txt, artifacts
+//! results/NAME/tmp/work/         jobs being written (renamed into jobs/ when complete; one
+//!                                stopped on request keeps its folder, marked `.stopped`, to resume)
 //! results/NAME/tmp/locks/ID.lock held while a process runs job ID
 //! results/NAME/tmp/failed/ID/    the last failed attempt of job ID: error.txt, log.txt
 //! results/NAME/tmp/spec/ID.json  what job ID is (stage, config, upstream): what workers run
@@ -22,12 +23,15 @@
 //! a plan of 10,000 runs is megabytes, not something to commit beside a report.
 
 use super::plan::{Job, Plan};
-use super::stage::Metrics;
 use crate::fsio::write_atomic;
+use crate::stages::{Metrics, SUMMARY};
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
 use std::fs::{self, File, TryLockError};
 use std::path::{Path, PathBuf};
+
+/// The marker of a work folder that a stopped attempt left to be resumed.
+const STOPPED: &str = ".stopped";
 
 /// A sweep's result folder.
 #[derive(Clone, Debug)]
@@ -105,9 +109,13 @@ impl Store {
         self.job_dir(id).is_dir()
     }
 
-    /// The job's metrics, once it is done.
+    /// The job's metrics, once it is done (stores written before summary.json was the one
+    /// metrics file kept them in metrics.json).
     pub fn metrics(&self, id: &str) -> Option<Metrics> {
-        let text = fs::read_to_string(self.job_dir(id).join("metrics.json")).ok()?;
+        let dir = self.job_dir(id);
+        let text = fs::read_to_string(dir.join(SUMMARY))
+            .or_else(|_| fs::read_to_string(dir.join("metrics.json")))
+            .ok()?;
         serde_json::from_str(&text).ok()
     }
 
@@ -139,19 +147,41 @@ impl Store {
             .with_context(|| format!("cannot open {}", path.display()))
     }
 
-    /// A fresh folder to write job `id` into; stale folders of dead attempts are removed first
-    /// (the caller holds the job's lock, so no live process owns them).
+    /// The folder to write job `id` into: the folder of an attempt that was stopped on request
+    /// (its checkpoints let the stage resume), else a fresh one. Stale folders of dead attempts
+    /// are removed (the caller holds the job's lock, so no live process owns them).
     pub fn work_dir(&self, id: &str, _lock: &JobLock) -> Result<PathBuf> {
         let work = self.root.join("tmp/work");
+        let dir = work.join(format!("{id}.{}", std::process::id()));
+        let mut resumed = false;
         for entry in fs::read_dir(&work)?.flatten() {
             let name = entry.file_name();
-            if name.to_string_lossy().starts_with(&format!("{id}.")) {
+            if !name.to_string_lossy().starts_with(&format!("{id}.")) || entry.path() == dir {
+                continue;
+            }
+            let marker = entry.path().join(STOPPED);
+            if !resumed && marker.exists() {
+                fs::rename(entry.path(), &dir).with_context(|| {
+                    format!(
+                        "cannot resume {} as {}",
+                        entry.path().display(),
+                        dir.display()
+                    )
+                })?;
+                fs::remove_file(dir.join(STOPPED))?;
+                resumed = true;
+            } else {
                 fs::remove_dir_all(entry.path()).ok();
             }
         }
-        let dir = work.join(format!("{id}.{}", std::process::id()));
         fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
         Ok(dir)
+    }
+
+    /// Marks the work folder of an attempt stopped on request, so the next attempt resumes it.
+    pub fn keep_stopped(&self, work: &Path, _lock: &JobLock) -> Result<()> {
+        fs::write(work.join(STOPPED), b"")
+            .with_context(|| format!("cannot mark {} as stopped", work.display()))
     }
 
     /// Moves a complete work folder into `jobs/` and clears the job's failure record.

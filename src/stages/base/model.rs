@@ -1,19 +1,17 @@
-//! The base autoregressive model (PAPER.md §3, Eq. 5, Tables A4, A16) with residual-stream
-//! access: run the lower blocks to get e_l, apply any per-timestep function, run the upper blocks.
+//! The base autoregressive model (Eq. 5, Tables A4, A16) with residual-stream access: run the
+//! lower blocks to get e_l, apply any per-timestep function, run the upper blocks.
 //!
-//! The network is the core's causal pre-norm transformer with T5 relative-position attention
-//! biases. Its input at step t is built by [`InputSpec`] (observation, optionally the previous
-//! action); its head gives 4 action logits and, when λ = `base.obs_weight` > 0, G² logits of the
-//! agent's next cell: within an episode the layout is static, so p(o_{t+1} | o_{1:t}) is exactly a
-//! categorical over where the agent will be (PAPER.md open question 6, our choice).
+//! The network is [`crate::nn::Transformer`], a causal pre-norm transformer with T5
+//! relative-position attention biases. Its input at step t is built by [`InputSpec`]
+//! (observation, optionally the previous action). Its head predicts the action — logits over the
+//! environment's discrete actions, or a mean and log-variance per dimension of continuous ones —
+//! and, when λ = `base.obs_weight` > 0, the next-observation target: on the grid the layout is
+//! static within an episode, so p(o_{t+1} | o_{1:t}) is exactly a categorical over the agent's
+//! next cell (our answer to an open question, docs/paper.md).
 
-pub mod policy;
-pub mod stage;
-pub mod train;
-
-use crate::config::{BaseConfig, EnvConfig};
+use super::BaseConfig;
 use crate::data::batch::{ActionTargets, InputSpec, SeqBatch};
-use crate::env::ActionSpace;
+use crate::env::{ActionSpace, EnvConfig};
 use crate::nn::{Transformer, TransformerConfig};
 use crate::tensor::{ParamStore, Tape, Unary, Var};
 use anyhow::{Context, Result};

@@ -2,7 +2,8 @@
 //! episodes, with an optional intervention on the residual stream at one layer (a supervised
 //! controller, later a metacontroller).
 
-use super::{BaseModel, argmax};
+use super::BaseModel;
+use super::model::argmax;
 use crate::env::{Actions, Environment, Policy};
 use crate::nn::StepState;
 use rand::{Rng, SeedableRng};

@@ -1,18 +1,16 @@
-//! The sweep subcommands (`plan`, `run`, `status`, `submit`, `worker`): argument structs and the
-//! glue from them to the library, so `main.rs` stays a thin dispatcher.
+//! The sweep subcommands (`plan`, `run`, `status`, `submit`, `worker`): their arguments and the
+//! glue from them to [`crate::sweep`].
 
-use super::exec::{Executor, Outcome, job_pool};
-use super::local::{LocalOptions, Report, run_local};
-use super::plan::{Only, Plan, describe, plan};
-use super::slurm::{SubmitOptions, submit, wait};
-use super::spec::SweepSpec;
-use super::stage::Registry;
-use super::store::{JobState, Store};
+use super::stop_flag;
+use crate::stages::Registry;
+use crate::sweep::exec::{Executor, Outcome, job_pool};
+use crate::sweep::local::{LocalOptions, Report, run_local};
+use crate::sweep::plan::{Only, Plan, describe, plan};
+use crate::sweep::slurm::{SubmitOptions, submit, wait};
+use crate::sweep::{JobState, Store, SweepSpec, registry_for};
 use anyhow::{Context, Result, bail};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 /// Which sweep, and where its results go.
 #[derive(clap::Args, Clone, Debug)]
@@ -103,7 +101,7 @@ struct Loaded {
 
 fn load(args: &SweepArgs) -> Result<Loaded> {
     let spec = SweepSpec::load(&args.sweep)?;
-    let registry = Registry::for_spec(&spec);
+    let registry = registry_for(&spec);
     let plan = plan(&spec, &registry, &args.only)?;
     let store_path = Store::path_for(&args.results, &spec.name);
     Ok(Loaded {
@@ -154,23 +152,6 @@ impl PlanArgs {
         );
         Ok(())
     }
-}
-
-/// Ctrl-C once: finish running jobs and stop; twice: exit at once (the next run resumes).
-fn stop_flag() -> Result<Arc<AtomicBool>> {
-    let stop = Arc::new(AtomicBool::new(false));
-    let presses = AtomicUsize::new(0);
-    let flag = stop.clone();
-    ctrlc::set_handler(move || {
-        if presses.fetch_add(1, Ordering::SeqCst) > 0 {
-            eprintln!("stopped; unfinished jobs will run next time");
-            std::process::exit(130);
-        }
-        eprintln!("stopping after the running jobs (Ctrl-C again to stop now)");
-        flag.store(true, Ordering::SeqCst);
-    })
-    .context("cannot install the Ctrl-C handler")?;
-    Ok(stop)
 }
 
 impl RunArgs {
@@ -322,7 +303,7 @@ impl WorkerArgs {
         let job = &store.load_job(&self.job)?;
         let sweep_file = self.store.join("sweep.toml");
         let spec = SweepSpec::parse(&sweep_file, store.sweep_source()?)?;
-        let registry = Registry::for_spec(&spec);
+        let registry = registry_for(&spec);
         let stop = stop_flag()?;
         let exec = Executor {
             store: &store,
@@ -339,6 +320,7 @@ impl WorkerArgs {
             Outcome::Done { seconds } => println!("{}: done in {seconds:.2}s", job.id),
             Outcome::AlreadyDone => println!("{}: already done", job.id),
             Outcome::Skipped(why) => println!("{}: skipped: {why}", job.id),
+            Outcome::Stopped => bail!("{}: stopped on request; run it again to resume", job.id),
             Outcome::Failed(e) => bail!("{e}"),
         }
         Ok(())

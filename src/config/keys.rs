@@ -1,0 +1,196 @@
+//! Config keys as data: every key's doc line and valid range ([`Key`], [`Range`]), declared with
+//! the section's struct by [`section!`](crate::section), so `tempo config keys` and validation
+//! read the same table.
+
+use super::ConfigError;
+use std::fmt;
+
+/// One key of a section: what `tempo config keys` prints and what validation checks.
+#[derive(Clone, Copy, Debug)]
+pub struct Key {
+    /// The key within its section (`steps`).
+    pub name: &'static str,
+    /// Its doc comment.
+    pub doc: &'static str,
+    /// The values it accepts, when it is a number.
+    pub range: Option<Range>,
+}
+
+impl Key {
+    /// The doc comment as one line.
+    pub fn doc_line(&self) -> String {
+        self.doc.split_whitespace().collect::<Vec<_>>().join(" ")
+    }
+}
+
+/// The valid values of a numeric key. Floats must also be finite (no NaN, no infinity).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Range {
+    /// An integer in `min..=max` (no upper bound when `max` is `None`).
+    Int { min: i64, max: Option<i64> },
+    /// A finite number between `lo` and `hi`; each end open or closed.
+    Float {
+        lo: f64,
+        lo_open: bool,
+        hi: f64,
+        hi_open: bool,
+    },
+}
+
+/// An integer of at least `min`.
+pub const fn at_least(min: i64) -> Range {
+    Range::Int { min, max: None }
+}
+
+/// An integer in `min..=max`.
+pub const fn ints(min: i64, max: i64) -> Range {
+    Range::Int {
+        min,
+        max: Some(max),
+    }
+}
+
+/// A number in `[lo, hi]` (`hi` may be infinite: any finite number from `lo` on).
+pub const fn closed(lo: f64, hi: f64) -> Range {
+    Range::Float {
+        lo,
+        lo_open: false,
+        hi,
+        hi_open: false,
+    }
+}
+
+/// A number in `[lo, hi)`.
+pub const fn half_open(lo: f64, hi: f64) -> Range {
+    Range::Float {
+        lo,
+        lo_open: false,
+        hi,
+        hi_open: true,
+    }
+}
+
+/// A number in `(lo, hi)`.
+pub const fn open(lo: f64, hi: f64) -> Range {
+    Range::Float {
+        lo,
+        lo_open: true,
+        hi,
+        hi_open: true,
+    }
+}
+
+/// A number in `(lo, hi]`.
+pub const fn open_closed(lo: f64, hi: f64) -> Range {
+    Range::Float {
+        lo,
+        lo_open: true,
+        hi,
+        hi_open: false,
+    }
+}
+
+impl Range {
+    /// Checks `value` (a TOML integer or float), naming `key` in the error.
+    pub fn check(&self, key: &str, value: &toml::Value) -> Result<(), ConfigError> {
+        let bad = || ConfigError::Invalid {
+            key: key.to_string(),
+            message: format!("must be {self}, got {value}"),
+        };
+        let ok = match (*self, value) {
+            (Range::Int { min, max }, toml::Value::Integer(v)) => {
+                *v >= min && max.is_none_or(|m| *v <= m)
+            }
+            (
+                Range::Float {
+                    lo,
+                    lo_open,
+                    hi,
+                    hi_open,
+                },
+                toml::Value::Float(v),
+            ) => {
+                v.is_finite()
+                    && if lo_open { *v > lo } else { *v >= lo }
+                    && if hi_open { *v < hi } else { *v <= hi }
+            }
+            _ => return Ok(()),
+        };
+        if ok { Ok(()) } else { Err(bad()) }
+    }
+}
+
+impl fmt::Display for Range {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match *self {
+            Range::Int { min, max: None } => write!(f, "≥ {min}"),
+            Range::Int { min, max: Some(m) } => write!(f, "in {min}..={m}"),
+            Range::Float {
+                lo,
+                lo_open,
+                hi,
+                hi_open,
+            } => {
+                if hi.is_infinite() {
+                    return write!(f, "{} {lo} (finite)", if lo_open { ">" } else { "≥" });
+                }
+                let (l, r) = (
+                    if lo_open { '(' } else { '[' },
+                    if hi_open { ')' } else { ']' },
+                );
+                write!(f, "in {l}{lo}, {hi}{r}")
+            }
+        }
+    }
+}
+
+/// Declares a config section: the struct (serde, unknown keys refused) and its key table
+/// `KEYS` (each field's name, doc comment and `#[range = …]`, in declaration order).
+///
+/// ```ignore
+/// section! {
+///     /// Linear probes of the subgoal.
+///     pub struct ProbeConfig {
+///         /// Optimiser steps per layer.
+///         #[range = at_least(1)]
+///         pub steps: usize,
+///     }
+/// }
+/// ```
+#[macro_export]
+macro_rules! section {
+    (
+        $(#[doc = $doc:literal])*
+        pub struct $name:ident {
+            $(
+                $(#[doc = $fdoc:literal])*
+                $(#[range = $range:expr])?
+                pub $field:ident : $ty:ty
+            ),* $(,)?
+        }
+    ) => {
+        $(#[doc = $doc])*
+        #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        pub struct $name {
+            $( $(#[doc = $fdoc])* pub $field: $ty, )*
+        }
+
+        impl $name {
+            /// Every key of the section: name, doc comment and valid range, in order.
+            pub const KEYS: &'static [$crate::config::Key] = &[$(
+                $crate::config::Key {
+                    name: stringify!($field),
+                    doc: concat!($($fdoc, " ",)*),
+                    range: $crate::section!(@range $($range)?),
+                }
+            ),*];
+        }
+    };
+    (@range) => { None };
+    (@range $range:expr) => {{
+        #[allow(unused_imports)]
+        use $crate::config::keys::*;
+        Some($range)
+    }};
+}

@@ -1,0 +1,170 @@
+//! Pretraining the base model on D (Eq. 5) on the one training loop ([`crate::train`]): AdamW
+//! at a constant learning rate, validation NLL on a held-out split every `base.eval_every`
+//! steps, early stopping on it, the best weights kept, resumption from the last checkpoint.
+//!
+//! Run folder, besides the loop's files: `base.safetensors`, the model later stages load (the
+//! weights of the best validation NLL).
+
+use super::{BaseModel, LossParts, WEIGHTS};
+use crate::data::Dataset;
+use crate::data::batch::{InputSpec, Sampler, SeqBatch, split};
+use crate::job::JobContext;
+use crate::stages::Config;
+use crate::tensor::{ParamStore, Tape, Var};
+use crate::train::{Objective, Scalars, Schedule, Trainable, fit};
+use anyhow::Result;
+use serde::Serialize;
+
+/// What training reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainSummary {
+    pub steps: usize,
+    pub best_step: usize,
+    pub val_nll: f32,
+    pub val_acc: Option<f32>,
+    pub early_stopped: bool,
+    pub seconds: f64,
+    pub steps_per_s: f64,
+    pub parameters: usize,
+}
+
+impl Trainable for BaseModel {
+    fn store(&self) -> &ParamStore {
+        &self.store
+    }
+    fn store_mut(&mut self) -> &mut ParamStore {
+        &mut self.store
+    }
+}
+
+/// Eq. 5 on minibatches of D's training split, validated on the held-out split.
+struct Pretraining<'a> {
+    data: &'a Dataset,
+    input: InputSpec,
+    sampler: Sampler,
+    batch: usize,
+    val: Vec<SeqBatch>,
+}
+
+impl Objective<BaseModel> for Pretraining<'_> {
+    type Batch = SeqBatch;
+
+    fn batch(&mut self, _step: usize) -> SeqBatch {
+        SeqBatch::new(
+            self.data,
+            &self.sampler.next_indices(self.batch),
+            &self.input,
+        )
+    }
+
+    fn skip(&mut self, _step: usize) {
+        self.sampler.next_indices(self.batch);
+    }
+
+    fn loss(
+        &self,
+        model: &BaseModel,
+        t: &mut Tape,
+        batch: &SeqBatch,
+        _step: usize,
+    ) -> (Var, Scalars) {
+        let x = model.inputs(t, batch);
+        let logits = model.forward(t, x);
+        let (loss, parts) = model.loss(t, logits, batch);
+        let mut scalars = vec![("nll", parts.action_nll)];
+        scalars.extend(parts.action_acc.map(|a| ("acc", a)));
+        (loss, scalars)
+    }
+
+    fn validate(&self, model: &BaseModel) -> Option<(Scalars, f32)> {
+        if self.val.is_empty() {
+            return None;
+        }
+        let v = evaluate(model, &self.val);
+        let mut scalars = vec![("nll", v.action_nll)];
+        scalars.extend(v.action_acc.map(|a| ("acc", a)));
+        scalars.push(("obs_nll", v.obs_nll));
+        Some((scalars, v.action_nll))
+    }
+}
+
+/// Trains a fresh base model on `data` (D) in the job's folder, resuming from a checkpoint there.
+pub fn train(
+    config: &Config,
+    data: &Dataset,
+    job: &JobContext,
+) -> Result<(BaseModel, TrainSummary)> {
+    let mut model = BaseModel::new(&config.env, &config.base)?;
+    let summary = fit_model(&mut model, data, job)?;
+    Ok((model, summary))
+}
+
+/// The fit of an existing model (so tests can hand it a poisoned one); writes `base.safetensors`.
+pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Result<TrainSummary> {
+    let cfg = model.cfg.clone();
+    let (train_idx, val_idx) = split(data.trajectories.len(), cfg.val_fraction, cfg.seed);
+    let val: Vec<SeqBatch> = val_idx
+        .chunks(cfg.batch.max(1))
+        .map(|c| SeqBatch::new(data, c, &model.input))
+        .collect();
+    let mut objective = Pretraining {
+        data,
+        input: model.input.clone(),
+        sampler: Sampler::new(train_idx, crate::seed::derive(cfg.seed, &[1])),
+        batch: cfg.batch,
+        val,
+    };
+    let schedule = Schedule {
+        label: "base".into(),
+        steps: cfg.steps,
+        lr: cfg.lr,
+        weight_decay: cfg.weight_decay,
+        grad_clip: cfg.grad_clip,
+        log_every: cfg.eval_every,
+        patience: cfg.patience,
+        keep_best: true,
+        diverged_hint: "lower base.lr or set base.grad_clip",
+    };
+    let done = fit(model, &mut objective, &schedule, Some(&job.dir), job)?;
+    crate::fsio::write_atomic(
+        &job.dir.join(WEIGHTS),
+        &crate::tensor::io::to_bytes(&model.store)?,
+    )?;
+    let val = evaluate(model, &objective.val);
+    Ok(TrainSummary {
+        steps: done.steps,
+        best_step: done.best_step,
+        val_nll: val.action_nll,
+        val_acc: val.action_acc,
+        early_stopped: done.early_stopped,
+        seconds: done.seconds,
+        steps_per_s: done.steps_per_s,
+        parameters: model.store.numel(),
+    })
+}
+
+/// Mean loss parts over `batches`, weighted by real steps, without recording gradients.
+pub fn evaluate(model: &BaseModel, batches: &[SeqBatch]) -> LossParts {
+    let (mut sum, mut acc, mut n) = (LossParts::default(), None::<f32>, 0.0);
+    for b in batches {
+        let mut t = Tape::new(&model.store);
+        t.set_grad_enabled(false);
+        let x = model.inputs(&mut t, b);
+        let logits = model.forward(&mut t, x);
+        let (_, p) = model.loss(&mut t, logits, b);
+        let w = b.real_steps() as f32;
+        sum.action_nll += p.action_nll * w;
+        sum.obs_nll += p.obs_nll * w;
+        if let Some(a) = p.action_acc {
+            *acc.get_or_insert(0.0) += a * w;
+        }
+        n += w;
+    }
+    if n > 0.0 {
+        sum.action_nll /= n;
+        sum.obs_nll /= n;
+        acc = acc.map(|a| a / n);
+    }
+    sum.action_acc = acc;
+    sum
+}

@@ -1,0 +1,366 @@
+//! The `control` stage: supervised controllers, the causal-intervention test (docs/paper.md,
+//! "Supervised controllers"; Eq. 1, Fig. 4, App. C.3, Table A7). One low-rank linear controller
+//! per subgoal g, ê_{t,l} = e_{t,l} + U_g e_{t,l} with U_g = up_g · down_g of rank r, is trained on
+//! D* with the base model frozen, the controller of step t chosen by the ground-truth label g_t.
+//! App. C.3 phrases this as the metacontroller with β ≡ 1 and z = onehot(g): a linear decoder of a
+//! one-hot code selects one factor pair, which is what this is. Then, on the post-training task,
+//! the controllers are switched in ground-truth order (the env's current subgoal) and success is
+//! measured per controlled layer.
+//!
+//! `up_g` starts at zero, so training starts from the unmodified base model. Each layer's fit
+//! checkpoints in `layer-L/` of the run folder, so an interrupted stage resumes where it stopped.
+
+use super::base::policy::{Intervention, ModelPolicy};
+use super::base::{self, BaseModel};
+use super::{Config, Metrics, Stage, metrics};
+use crate::config::{ConfigError, Key, Preset, Section};
+use crate::data::batch::{InputSpec, Sampler, SeqBatch};
+use crate::data::{Dataset, Kind, read_mcap};
+use crate::env::Environment;
+use crate::eval::{RolloutSpec, RolloutStats, rollout};
+use crate::job::JobContext;
+use crate::nn::LowRank;
+use crate::tensor::{Init, Tape, Var};
+use crate::train::{Objective, Scalars, Schedule, fit};
+use anyhow::Result;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+crate::section! {
+    /// Supervised low-rank controllers, one per subgoal (App. C.3, Table A7).
+    pub struct ControlConfig {
+        /// Rank of each controller U = up · down.
+        #[range = at_least(1)]
+        pub rank: usize,
+        /// Controlled layers (after block l; 0 = the embedding). Empty: L/2 only.
+        pub layers: Vec<usize>,
+        /// Optimiser steps per layer.
+        #[range = at_least(1)]
+        pub steps: usize,
+        /// Trajectories per batch.
+        #[range = at_least(1)]
+        pub batch: usize,
+        /// AdamW learning rate (constant).
+        #[range = open(0.0, 1.0)]
+        pub lr: f64,
+        /// AdamW decoupled weight decay.
+        #[range = closed(0.0, 100.0)]
+        pub weight_decay: f64,
+        /// Episodes of the post-training task per evaluation.
+        #[range = at_least(1)]
+        pub eval_episodes: usize,
+        /// Seed of the controllers' initialisation, batches and rollouts.
+        #[range = at_least(0)]
+        pub seed: u64,
+    }
+}
+
+impl Section for ControlConfig {
+    fn preset(preset: Preset) -> Self {
+        let paper = ControlConfig {
+            rank: 16,           // Table A7: low-rank (16) linear controller
+            layers: vec![],     // Table A7: L/2
+            steps: 3200,        // Table A7
+            batch: 512,         // Table A7
+            lr: 1e-3,           // Table A7
+            weight_decay: 0.03, // Table A7
+            eval_episodes: 1000,
+            seed: 0,
+        };
+        // Table A7's 3,200 steps at 1/8 of its batch (≈ 6 min per layer). Measured at L/2 against
+        // 2,000 steps: post-training success 0.010 vs 0.006, first unseen transition taken 143 vs
+        // 109 times in 500 episodes; lr 3e-3 instead of 1e-3 gave 0.008.
+        let cpu = ControlConfig {
+            batch: 64,
+            eval_episodes: 500,
+            ..paper.clone()
+        };
+        match preset {
+            Preset::Paper => paper,
+            Preset::Cpu => cpu,
+            Preset::Ci => ControlConfig {
+                steps: 500,
+                eval_episodes: 200,
+                ..cpu
+            },
+        }
+    }
+
+    fn keys() -> &'static [Key] {
+        Self::KEYS
+    }
+}
+
+/// `control`: supervised per-subgoal controllers.
+pub struct ControlStage;
+
+impl Stage for ControlStage {
+    fn name(&self) -> &'static str {
+        "control"
+    }
+
+    fn about(&self) -> &'static str {
+        "Supervised per-subgoal controllers at chosen layers, switched in ground-truth order on \
+         the post-training task (Fig. 4)"
+    }
+
+    fn inputs(&self) -> &'static [&'static str] {
+        &["data", "base"]
+    }
+
+    fn check(&self, config: &Config) -> Result<(), ConfigError> {
+        match config
+            .control
+            .layers
+            .iter()
+            .find(|&&l| l > config.base.layers)
+        {
+            Some(l) => Err(ConfigError::invalid(
+                "control.layers",
+                format!(
+                    "layer {l} does not exist: the base has layers 0..={}",
+                    config.base.layers
+                ),
+            )),
+            None => Ok(()),
+        }
+    }
+
+    fn run(&self, config: &Config, job: &JobContext) -> Result<Metrics> {
+        let model = base::load(config, job.upstream_dir("base")?)?;
+        let data = read_mcap(&job.upstream_dir("data")?.join(Kind::DStar.file_name()))?;
+        metrics(&run(config, &model, &data, job)?)
+    }
+}
+
+/// One controller per subgoal at one layer, living in the base model's parameter store.
+#[derive(Clone, Debug)]
+pub struct SubgoalControllers {
+    pub layer: usize,
+    controllers: Vec<LowRank>,
+    width: usize,
+}
+
+impl SubgoalControllers {
+    /// Adds `control.{g}.down.weight [r, d]` and `control.{g}.up.weight [d, r]` (zero) to the
+    /// model's store and freezes everything else in it.
+    pub fn attach(model: &mut BaseModel, layer: usize, rank: usize, seed: u64) -> Result<Self> {
+        let w = model.width();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        for (id, p) in model
+            .store
+            .iter()
+            .map(|(id, p)| (id, p.name.clone()))
+            .collect::<Vec<_>>()
+        {
+            model.store.set_frozen(id, !p.starts_with("control."));
+        }
+        let controllers = (0..model.input.rules.subgoals())
+            .map(|g| {
+                LowRank::new(
+                    &mut model.store,
+                    &format!("control.{g}"),
+                    [w, rank],
+                    [Init::fan_in(1.0), Init::Constant(0.0)],
+                    &mut rng,
+                )
+            })
+            .collect::<Result<_, _>>()?;
+        Ok(SubgoalControllers {
+            layer,
+            controllers,
+            width: w,
+        })
+    }
+
+    /// ê = e + Σ_g [g_t = g] · up_g(down_g e) on the tape, for `e [B, T, d]` and labels `[B·T]`.
+    pub fn apply(&self, t: &mut Tape, e: Var, labels: &[u8]) -> Var {
+        let shape = t.shape(e);
+        let mut out = e;
+        for (g, c) in self.controllers.iter().enumerate() {
+            let mask: Vec<f32> = labels
+                .iter()
+                .flat_map(|&l| std::iter::repeat_n((l as usize == g) as u8 as f32, self.width))
+                .collect();
+            let u = c.delta(t, e);
+            let m = t.input(&mask, shape);
+            let u = t.mul(u, m);
+            out = t.add(out, u);
+        }
+        out
+    }
+}
+
+/// The trained controllers applied in rollouts, switched by the env's ground-truth subgoal.
+struct GroundTruthSwitching<'a> {
+    controllers: &'a SubgoalControllers,
+    model: &'a BaseModel,
+}
+
+impl Intervention for GroundTruthSwitching<'_> {
+    fn layer(&self) -> usize {
+        self.controllers.layer
+    }
+    fn reset(&mut self, _batch: usize) {}
+    fn apply(&mut self, env: &dyn Environment, e: &mut [f32], width: usize) {
+        for (i, row) in e.chunks_mut(width).enumerate() {
+            let g = env.subgoal(i) as usize;
+            self.controllers.controllers[g].apply_row(&self.model.store, row);
+        }
+    }
+}
+
+/// Results at one controlled layer.
+#[derive(Clone, Debug, Serialize)]
+pub struct LayerControl {
+    pub layer: usize,
+    pub final_nll: f32,
+    /// Wall time of the controller training and its training steps per second.
+    pub train_seconds: f64,
+    pub train_steps_per_s: f64,
+    /// The post-training task with controllers switched in ground-truth order.
+    pub post: RolloutStats,
+}
+
+/// What the control stage reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct ControlReport {
+    pub layers: Vec<LayerControl>,
+    /// The uncontrolled base model on the post-training task, for comparison.
+    pub uncontrolled_post: RolloutStats,
+}
+
+/// Trains controllers at each layer of `control.layers` (L/2 when empty) on D* and measures them.
+pub fn run(
+    config: &Config,
+    base: &BaseModel,
+    data: &Dataset,
+    job: &JobContext,
+) -> Result<ControlReport> {
+    let c = &config.control;
+    let layers = if c.layers.is_empty() {
+        vec![base.layers() / 2]
+    } else {
+        c.layers.clone()
+    };
+    let spec = RolloutSpec {
+        input: base.input.clone(),
+        tasks: vec![base.input.rules.post_task()],
+        task_agnostic: false,
+        episodes: c.eval_episodes,
+        batch: 256,
+        seed: crate::seed::derive(c.seed, &[3]),
+    };
+    let uncontrolled_post = rollout(
+        &spec,
+        &mut ModelPolicy::new(base, config.base.greedy, spec.seed),
+    )?;
+    let mut out = Vec::new();
+    for layer in layers {
+        let mut model = base.clone();
+        let ctrl = SubgoalControllers::attach(
+            &mut model,
+            layer,
+            c.rank,
+            crate::seed::derive(c.seed, &[layer as u64]),
+        )?;
+        let done = train(config, &mut model, &ctrl, data, job)?;
+        let mut switching = GroundTruthSwitching {
+            controllers: &ctrl,
+            model: &model,
+        };
+        let mut policy = ModelPolicy::new(&model, config.base.greedy, spec.seed)
+            .with_intervention(&mut switching);
+        let post = rollout(&spec, &mut policy)?;
+        out.push(LayerControl {
+            layer,
+            final_nll: done.last("nll"),
+            train_seconds: done.seconds,
+            train_steps_per_s: done.steps_per_s,
+            post,
+        });
+    }
+    Ok(ControlReport {
+        layers: out,
+        uncontrolled_post,
+    })
+}
+
+/// Action cross-entropy on D* through the frozen upper blocks, each step's controller chosen by
+/// the ground-truth subgoal.
+struct Steering<'a> {
+    data: &'a Dataset,
+    input: InputSpec,
+    sampler: Sampler,
+    batch: usize,
+    ctrl: &'a SubgoalControllers,
+}
+
+impl Objective<BaseModel> for Steering<'_> {
+    type Batch = SeqBatch;
+
+    fn batch(&mut self, _step: usize) -> SeqBatch {
+        SeqBatch::new(
+            self.data,
+            &self.sampler.next_indices(self.batch),
+            &self.input,
+        )
+    }
+
+    fn skip(&mut self, _step: usize) {
+        self.sampler.next_indices(self.batch);
+    }
+
+    fn loss(
+        &self,
+        model: &BaseModel,
+        t: &mut Tape,
+        batch: &SeqBatch,
+        _step: usize,
+    ) -> (Var, Scalars) {
+        let x = model.inputs(t, batch);
+        let logits = model.forward_with(t, x, self.ctrl.layer, |t, e| {
+            self.ctrl.apply(t, e, &batch.subgoals)
+        });
+        let (loss, parts) = model.loss(t, logits, batch);
+        (loss, vec![("nll", parts.action_nll)])
+    }
+}
+
+/// Fits the controllers of one layer in `layer-L/` of the job's folder (resuming there).
+pub fn train(
+    config: &Config,
+    model: &mut BaseModel,
+    ctrl: &SubgoalControllers,
+    data: &Dataset,
+    job: &JobContext,
+) -> Result<crate::train::Fit> {
+    let c = &config.control;
+    let mut objective = Steering {
+        data,
+        input: model.input.clone(),
+        sampler: Sampler::new(
+            (0..data.trajectories.len()).collect(),
+            crate::seed::derive(c.seed, &[4]),
+        ),
+        batch: c.batch,
+        ctrl,
+    };
+    let schedule = Schedule {
+        label: format!("control l={}", ctrl.layer),
+        steps: c.steps,
+        lr: c.lr,
+        weight_decay: c.weight_decay,
+        grad_clip: 0.0,
+        log_every: LOG_EVERY,
+        patience: 0,
+        keep_best: false,
+        diverged_hint: "lower control.lr",
+    };
+    let dir = job.dir.join(format!("layer-{}", ctrl.layer));
+    fit(model, &mut objective, &schedule, Some(&dir), job)
+}
+
+/// Steps between the metrics lines and checkpoints of a controller fit.
+const LOG_EVERY: usize = 100;

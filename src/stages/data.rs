@@ -1,0 +1,204 @@
+//! The `data` stage: expert demonstrations D (ε-noisy) and D* (clean) of the pretraining tasks as
+//! MCAP files (docs/paper.md, "Expert data").
+//!
+//! Every episode draws from its own random stream, derived from (data seed, dataset kind, task,
+//! episode), so a dataset is identical whatever the thread count.
+
+use super::{Config, Metrics, Stage, metrics, sections};
+use crate::config::{ConfigError, Key, Preset, Section};
+use crate::data::{Dataset, DatasetMeta, DatasetSummary, Kind, write_mcap};
+use crate::env::{LayoutStats, Trajectory};
+use crate::job::JobContext;
+use anyhow::Result;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::path::Path;
+use std::time::Instant;
+
+crate::section! {
+    /// Expert datasets D (ε-noisy) and D* (ε = 0).
+    pub struct DataConfig {
+        /// Which tasks the expert demonstrates: "pretrain" (Table A1), "post", or colour sequences
+        /// such as "0-1-2-3,4-5-6-7".
+        pub tasks: String,
+        /// Episodes per task in D.
+        #[range = at_least(1)]
+        pub episodes_per_task: usize,
+        /// Episodes per task in D*.
+        #[range = at_least(1)]
+        pub star_episodes_per_task: usize,
+        /// ε of D: probability that the expert's action is replaced by a random non-terminating one.
+        #[range = half_open(0.0, 1.0)]
+        pub epsilon: f64,
+        /// Seed of all draws (layouts, tie-breaking, ε-actions).
+        #[range = at_least(0)]
+        pub seed: u64,
+        /// How many episodes per dataset also get a JSON trace channel for Foxglove.
+        #[range = at_least(0)]
+        pub trace_episodes: usize,
+    }
+}
+
+impl Section for DataConfig {
+    fn preset(preset: Preset) -> Self {
+        let paper = DataConfig {
+            tasks: "pretrain".into(), // Table A1: the 16 pretraining tasks
+            // Not stated in the paper (docs/paper.md, open questions); public re-implementations
+            // use 10k per task.
+            episodes_per_task: 10_000,
+            star_episodes_per_task: 10_000, // not stated either; same as D
+            epsilon: 0.0,                   // App. C.1.1: "ε = 0 by default"
+            seed: 0,            // not in the paper (its 10 base-model seeds come from sweeps)
+            trace_episodes: 16, // tempo's own: Foxglove traces of the first episodes
+        };
+        let cpu = DataConfig {
+            // The expert is cheap; more data is the lever against overfitting.
+            episodes_per_task: 10_000,
+            star_episodes_per_task: 1_000,
+            // D is slightly noisy so that D* (ε = 0) is the "cleaner" set, as in App. C.4.4.
+            epsilon: 0.05,
+            ..paper.clone()
+        };
+        match preset {
+            Preset::Paper => paper,
+            Preset::Cpu => cpu,
+            Preset::Ci => DataConfig {
+                episodes_per_task: 2000,
+                star_episodes_per_task: 500,
+                trace_episodes: 4,
+                ..cpu
+            },
+        }
+    }
+
+    fn keys() -> &'static [Key] {
+        Self::KEYS
+    }
+}
+
+/// `data`: the expert datasets D and D* as MCAP.
+pub struct DataStage;
+
+impl Stage for DataStage {
+    fn name(&self) -> &'static str {
+        "data"
+    }
+
+    fn about(&self) -> &'static str {
+        "Generate the expert datasets D and D* as MCAP files (DIR/D.mcap, DIR/Dstar.mcap)"
+    }
+
+    fn inputs(&self) -> &'static [&'static str] {
+        &[]
+    }
+
+    /// The datasets depend on the environment's rules and the data settings, nothing else.
+    fn section(&self, config: &Config) -> toml::Value {
+        sections(config, &["env", "data"])
+    }
+
+    fn check(&self, config: &Config) -> Result<(), ConfigError> {
+        config
+            .env
+            .rules()
+            .tasks(&config.data.tasks)
+            .map(|_| ())
+            .map_err(|m| ConfigError::invalid("data.tasks", m))
+    }
+
+    fn run(&self, config: &Config, job: &JobContext) -> Result<Metrics> {
+        let summary = run(config, &job.dir)?;
+        job.log(format!("{}\n{}", summary.d, summary.d_star));
+        metrics(&summary)
+    }
+}
+
+/// The stream of dataset `kind` under the data seed.
+fn stream(kind: Kind) -> u64 {
+    match kind {
+        Kind::D => 0,
+        Kind::DStar => 1,
+    }
+}
+
+/// Generates dataset `kind` for `config`, in parallel over episodes.
+pub fn generate(config: &Config, kind: Kind) -> anyhow::Result<Dataset> {
+    let rules = config.env.rules();
+    let tasks = rules
+        .tasks(&config.data.tasks)
+        .map_err(|e| anyhow::anyhow!("data.tasks: {e}"))?;
+    let (per_task, epsilon) = match kind {
+        Kind::D => (config.data.episodes_per_task, config.data.epsilon),
+        Kind::DStar => (config.data.star_episodes_per_task, 0.0),
+    };
+    let total = tasks.len() * per_task;
+    let pb = crate::progress::bar(total as u64, kind.label());
+    let seed = config.data.seed;
+    let results: Vec<anyhow::Result<(Trajectory, LayoutStats)>> = (0..total)
+        .into_par_iter()
+        .map(|i| {
+            let (task, ep) = (i / per_task, i % per_task);
+            let stream = crate::seed::derive(seed, &[stream(kind), task as u64, ep as u64]);
+            let mut rng = ChaCha8Rng::seed_from_u64(stream);
+            let mut stats = LayoutStats::default();
+            let t = rules.demonstrate(&tasks[task], task as u16, epsilon, &mut rng, &mut stats)?;
+            pb.inc(1);
+            Ok((t, stats))
+        })
+        .collect();
+    pb.finish_and_clear();
+    let mut layouts = LayoutStats::default();
+    let mut trajectories = Vec::with_capacity(total);
+    for r in results {
+        let (t, s) = r?;
+        layouts.merge(&s);
+        trajectories.push(t);
+    }
+    Ok(Dataset {
+        meta: DatasetMeta {
+            kind,
+            epsilon,
+            seed,
+            env: config.env.clone(),
+            tasks,
+            config_toml: config.to_toml(),
+            layouts,
+        },
+        trajectories,
+    })
+}
+
+/// What the data stage reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct DataSummary {
+    pub d: DatasetSummary,
+    pub d_star: DatasetSummary,
+}
+
+/// Writes `D.mcap` and `Dstar.mcap` into `dir` (which must not hold them yet).
+pub fn run(config: &Config, dir: &Path) -> anyhow::Result<DataSummary> {
+    std::fs::create_dir_all(dir)?;
+    let one = |kind: Kind| -> anyhow::Result<DatasetSummary> {
+        let path = dir.join(kind.file_name());
+        anyhow::ensure!(
+            !path.exists(),
+            "{} already exists: refusing to overwrite it (choose another --out or remove it)",
+            path.display()
+        );
+        let start = Instant::now();
+        let dataset = generate(config, kind)?;
+        write_mcap(&path, &dataset, config.data.trace_episodes)?;
+        let bytes = std::fs::metadata(&path)?.len();
+        Ok(DatasetSummary::of(
+            &dataset,
+            start.elapsed().as_secs_f64(),
+            bytes,
+        ))
+    };
+    Ok(DataSummary {
+        d: one(Kind::D)?,
+        d_star: one(Kind::DStar)?,
+    })
+}

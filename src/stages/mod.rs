@@ -1,0 +1,249 @@
+//! The pipeline: its stages, in order, and the [`Config`] they make up.
+//!
+//! data → base → {probe, control} → meta (docs/architecture.md). Each stage is one module that
+//! owns its config section (declared with [`section!`](crate::section), with its values per
+//! preset and its checks), its run function and its [`Stage`] impl. The [`pipeline!`] list below
+//! is the registry: one line per section, naming its stage, generates the `Config` struct, its
+//! presets and validation, and [`Registry::standard`] — the sweep framework, the Slurm worker
+//! and the command line (`tempo STAGE … --out DIR`) all find stages there and nowhere else.
+//! Adding a stage is one new module and one line here (docs/adding-a-stage.md).
+
+pub mod base;
+pub mod control;
+pub mod data;
+pub mod meta;
+pub mod probe;
+
+use crate::config::{self, ConfigError, Preset, Section};
+use crate::job::JobContext;
+use anyhow::Result;
+use serde::Serialize;
+
+/// A job's headline numbers: written to its `summary.json`; the scalar entries go into a sweep's
+/// run index.
+pub type Metrics = serde_json::Map<String, serde_json::Value>;
+
+/// One pipeline stage, run as many jobs (one per distinct config section and upstream).
+pub trait Stage: Send + Sync {
+    /// The stage's name: its CLI subcommand, config section and job-id prefix (`base`).
+    fn name(&self) -> &'static str;
+
+    /// One line for `tempo --help`.
+    fn about(&self) -> &'static str;
+
+    /// Every stage whose output this one may read (each becomes a `--NAME DIR` flag).
+    fn inputs(&self) -> &'static [&'static str];
+
+    /// The stages whose finished outputs this configuration reads (e.g. a co-trained
+    /// metacontroller needs no base); by default all of [`Stage::inputs`].
+    fn upstream(&self, _config: &Config) -> Vec<&'static str> {
+        self.inputs().to_vec()
+    }
+
+    /// The part of the configuration the stage's output depends on. The job hash covers exactly
+    /// this value (plus upstream hashes), so it must include every key `run` reads and no other:
+    /// a key left out is a stale cache, a key put in is a needless re-run. A section hashed by an
+    /// upstream job (`env`, by `data`) is inherited and not repeated. By default, the stage's own
+    /// section.
+    fn section(&self, config: &Config) -> toml::Value {
+        sections(config, &[self.name()])
+    }
+
+    /// Version of what the stage writes; bump it when outputs change meaning so stored jobs
+    /// made by older code are not reused.
+    fn version(&self) -> u32 {
+        1
+    }
+
+    /// Constraints between the stage's section and others (e.g. a layer the base model has),
+    /// checked with every validation of the configuration.
+    fn check(&self, _config: &Config) -> Result<(), ConfigError> {
+        Ok(())
+    }
+
+    /// Produces the job's artifacts under [`JobContext::dir`] and returns its metrics (the caller
+    /// writes them as `summary.json`). In a sweep, errors and panics are caught and recorded;
+    /// they never stop the sweep.
+    fn run(&self, config: &Config, job: &JobContext) -> Result<Metrics>;
+}
+
+/// Declares the configuration's sections, in pipeline order, and the stage of each (the
+/// environment's section has none: `data` hashes it).
+macro_rules! pipeline {
+    ($(
+        $(#[doc = $doc:literal])*
+        $name:ident: $section:ty $(=> $stage:expr)?;
+    )*) => {
+        /// Everything a run needs: the environment and one section per stage. A run is
+        /// reproducible from this value and the code version alone.
+        #[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        pub struct Config {
+            $( $(#[doc = $doc])* pub $name: $section, )*
+        }
+
+        impl Config {
+            /// The configuration of a built-in preset.
+            pub fn preset(preset: Preset) -> Config {
+                Config { $( $name: <$section as Section>::preset(preset), )* }
+            }
+
+            /// Every section's name and key table, in order.
+            pub fn sections() -> Vec<(&'static str, &'static [config::Key])> {
+                vec![$( (stringify!($name), <$section as Section>::keys()), )*]
+            }
+
+            /// Checks every range and constraint; the error names the offending key.
+            pub fn validate(&self) -> Result<(), ConfigError> {
+                $( config::check_section(stringify!($name), &self.$name)?; )*
+                $( $( Stage::check(&$stage, self)?; )? )*
+                Ok(())
+            }
+        }
+
+        impl Registry {
+            /// The pipeline's stages, in order.
+            pub fn standard() -> Registry {
+                Registry::new(vec![$( $( Box::new($stage) as Box<dyn Stage>, )? )*])
+            }
+        }
+    };
+}
+
+pipeline! {
+    /// The environment's rules.
+    env: crate::env::EnvConfig;
+    /// Expert demonstrations D and D*.
+    data: data::DataConfig => data::DataStage;
+    /// The pretrained autoregressive model.
+    base: base::BaseConfig => base::BaseStage;
+    /// Linear probes of the subgoal per layer.
+    probe: probe::ProbeConfig => probe::ProbeStage;
+    /// Supervised per-subgoal controllers.
+    control: control::ControlConfig => control::ControlStage;
+    /// The metacontroller.
+    meta: meta::MetaConfig => meta::MetaStage;
+}
+
+impl Config {
+    /// A preset with `key=value` overrides applied in order, validated.
+    pub fn resolve(preset: Preset, overrides: &[String]) -> Result<Config, ConfigError> {
+        let mut config = Config::preset(preset);
+        for spec in overrides {
+            let (key, value) = spec
+                .split_once('=')
+                .ok_or_else(|| ConfigError::Syntax(spec.clone()))?;
+            config.set(key.trim(), value.trim())?;
+        }
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Sets one dotted key from its command-line text, read as a TOML value (`6`, `0.5`,
+    /// `true`, `"paper"`; bare words that are not TOML are strings).
+    pub fn set(&mut self, key: &str, text: &str) -> Result<(), ConfigError> {
+        self.set_value(key, config::parse_value(text))
+    }
+
+    /// Sets one dotted key to a TOML value, checking that the key exists and the type fits.
+    /// Ranges are checked by [`Config::validate`], once all overrides are in.
+    pub fn set_value(&mut self, key: &str, value: toml::Value) -> Result<(), ConfigError> {
+        config::set_value(self, key, value)
+    }
+
+    /// The value at a dotted key (a section or a leaf), as TOML.
+    pub fn get(&self, key: &str) -> Result<toml::Value, ConfigError> {
+        config::get(self, key)
+    }
+
+    /// Every leaf key of the configuration, dotted, in declaration order.
+    pub fn keys(&self) -> Vec<String> {
+        config::leaf_keys(self)
+    }
+
+    /// The doc line and range of a dotted leaf key.
+    pub fn key_doc(key: &str) -> Option<config::Key> {
+        let (section, name) = key.split_once('.')?;
+        Config::sections()
+            .into_iter()
+            .find(|(s, _)| *s == section)?
+            .1
+            .iter()
+            .find(|k| k.name == name)
+            .copied()
+    }
+
+    /// The whole configuration as TOML text.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a Config always serialises")
+    }
+}
+
+impl std::fmt::Display for Config {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.to_toml())
+    }
+}
+
+/// The stages a sweep or the command line can run, by name, in pipeline order.
+pub struct Registry {
+    stages: Vec<Box<dyn Stage>>,
+}
+
+impl Registry {
+    /// A registry of the given stages (the sweep framework's self-test and benches build their own).
+    pub fn new(stages: Vec<Box<dyn Stage>>) -> Registry {
+        Registry { stages }
+    }
+
+    /// The stage of that name.
+    pub fn get(&self, name: &str) -> Option<&dyn Stage> {
+        self.stages
+            .iter()
+            .find(|s| s.name() == name)
+            .map(|b| b.as_ref())
+    }
+
+    /// Every stage, in pipeline order.
+    pub fn stages(&self) -> impl Iterator<Item = &dyn Stage> {
+        self.stages.iter().map(|b| b.as_ref())
+    }
+
+    /// Every stage name, in pipeline order.
+    pub fn names(&self) -> Vec<&'static str> {
+        self.stages.iter().map(|s| s.name()).collect()
+    }
+}
+
+/// The named sections of a config as one table (what a stage's job hash covers).
+pub fn sections(config: &Config, names: &[&str]) -> toml::Value {
+    let mut t = toml::Table::new();
+    for &name in names {
+        let section = config
+            .get(name)
+            .unwrap_or_else(|e| panic!("stage section `{name}`: {e}"));
+        t.insert(name.into(), section);
+    }
+    toml::Value::Table(t)
+}
+
+/// Writes a job's metrics as `dir/summary.json` (atomically): the file that marks a stage
+/// command's folder as finished and that a sweep's index reads.
+pub fn write_summary(dir: &std::path::Path, metrics: &Metrics) -> Result<()> {
+    crate::fsio::write_atomic(
+        &dir.join(SUMMARY),
+        serde_json::to_string_pretty(metrics)?.as_bytes(),
+    )
+}
+
+/// The name of a finished job's metrics file.
+pub const SUMMARY: &str = "summary.json";
+
+/// A stage's report as metrics: its JSON object. It goes through JSON text so that an `f32` keeps
+/// its shortest spelling (`0.50214595`, not the `f64` widening `0.5021459460258484`).
+pub fn metrics(report: &impl Serialize) -> Result<Metrics> {
+    match serde_json::from_str(&serde_json::to_string(report)?)? {
+        serde_json::Value::Object(m) => Ok(m),
+        other => anyhow::bail!("stage report is not a JSON object: {other}"),
+    }
+}

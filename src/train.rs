@@ -1,0 +1,354 @@
+//! The one training loop every stage fits its parameters with: batches, AdamW, gradient clipping,
+//! a metrics line (and validation) every `log_every` steps, `metrics.jsonl`, checkpoints with
+//! exact resumption, early stopping, the best weights, a progress bar, and Ctrl-C.
+//!
+//! A stage supplies an [`Objective`]: the batch of each step (drawing every random number the step
+//! uses), the loss of a batch on the tape, and optionally a held-out evaluation. The loop owns
+//! everything else, so a new stage gets checkpoints and resumption without writing them.
+//!
+//! Run folder (when the fit has one): `metrics.jsonl`, one JSON line per log step (`step`,
+//! `train_NAME` means over the steps since the last line, `val_NAME`, `grad_norm`,
+//! `steps_per_s`); `checkpoint/` (weights, optimiser moments, `state.json`; replaced whole, so one
+//! complete checkpoint exists at every instant); `best.safetensors` (the weights of the best
+//! validation score, with `keep_best`). A fit that finds a checkpoint resumes from it: the weights
+//! and moments are loaded and the objective's streams are replayed to the checkpoint's step, so a
+//! resumed fit ends with the same weights as one that was never interrupted.
+
+use crate::job::JobContext;
+use crate::tensor::{AdamW, ParamStore, Tape, Var, clip_grad_norm, io};
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+/// Named numbers of one step or one evaluation, in a fixed order (the log's columns).
+pub type Scalars = Vec<(&'static str, f32)>;
+
+/// Something with parameters to fit.
+pub trait Trainable {
+    /// The parameters (frozen ones are read but never updated).
+    fn store(&self) -> &ParamStore;
+    /// The parameters, to update.
+    fn store_mut(&mut self) -> &mut ParamStore;
+}
+
+/// A stage's half of a fit.
+pub trait Objective<M: Trainable> {
+    /// What one optimiser step consumes.
+    type Batch;
+
+    /// The batch of step `step` (0-based). It draws every random number the step uses, so that
+    /// drawing the batches of steps 0..k again restores every stream exactly (resumption).
+    fn batch(&mut self, step: usize) -> Self::Batch;
+
+    /// Advances the streams past step `step` as [`Objective::batch`] would, without building the
+    /// batch when that can be avoided (resumption replays every finished step).
+    fn skip(&mut self, step: usize) {
+        self.batch(step);
+    }
+
+    /// The scalar loss of `batch` on the tape, and the numbers to log for it.
+    fn loss(&self, model: &M, t: &mut Tape, batch: &Self::Batch, step: usize) -> (Var, Scalars);
+
+    /// A held-out evaluation at each log step: its numbers and the score to minimise (early
+    /// stopping, `keep_best`). `None`: the objective has no held-out data.
+    fn validate(&self, _model: &M) -> Option<(Scalars, f32)> {
+        None
+    }
+}
+
+/// How one fit runs.
+#[derive(Clone, Debug)]
+pub struct Schedule {
+    /// Names the fit in the progress bar and in errors (`base`, `control l=2`).
+    pub label: String,
+    /// Optimiser steps.
+    pub steps: usize,
+    /// AdamW learning rate (constant).
+    pub lr: f64,
+    /// AdamW decoupled weight decay.
+    pub weight_decay: f64,
+    /// Clip the gradient's global norm to this (0: no clipping; the norm is logged either way).
+    pub grad_clip: f64,
+    /// A metrics line, validation and checkpoint every this many steps, and after the last.
+    pub log_every: usize,
+    /// Stop after this many validations without a better score (0: never stop early).
+    pub patience: usize,
+    /// End with the weights of the best validation score rather than the last.
+    pub keep_best: bool,
+    /// What the divergence error suggests (`lower base.lr or set base.grad_clip`).
+    pub diverged_hint: &'static str,
+}
+
+/// What a fit did.
+#[derive(Clone, Debug)]
+pub struct Fit {
+    /// Optimiser steps done in all (across resumptions).
+    pub steps: usize,
+    /// The step of the best validation score (the last log step without validation).
+    pub best_step: usize,
+    /// Stopped by `patience`.
+    pub early_stopped: bool,
+    /// Wall time of this call.
+    pub seconds: f64,
+    /// Steps per second in this call.
+    pub steps_per_s: f64,
+    /// The numbers of the last step's batch.
+    pub last: Vec<(String, f32)>,
+}
+
+impl Fit {
+    /// The last step's value of `name` (NaN if the objective never logged it).
+    pub fn last(&self, name: &str) -> f32 {
+        self.last
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map_or(f32::NAN, |&(_, v)| v)
+    }
+}
+
+/// Where a fit stands; `checkpoint/state.json`.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+struct State {
+    step: usize,
+    best_score: Option<f32>,
+    best_step: usize,
+    stale: usize,
+    early_stopped: bool,
+    /// Sums over the steps since the last log line (names as logged), and their count.
+    window: Vec<(String, f32)>,
+    window_steps: usize,
+    last: Vec<(String, f32)>,
+}
+
+/// Fits `model` to `objective` under `schedule`; with a `dir`, logs, checkpoints and resumes there.
+pub fn fit<M: Trainable, O: Objective<M>>(
+    model: &mut M,
+    objective: &mut O,
+    schedule: &Schedule,
+    dir: Option<&Path>,
+    job: &JobContext,
+) -> Result<Fit> {
+    let s = schedule;
+    let mut adam = AdamW::new(s.lr as f32, s.weight_decay as f32);
+    let mut state = State::default();
+    if let Some(dir) = dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let ckpt = dir.join("checkpoint");
+        if ckpt.join("state.json").exists() {
+            state = resume(model.store_mut(), &mut adam, &ckpt)?;
+            for step in 0..state.step {
+                objective.skip(step);
+            }
+        }
+        trim_log(&dir.join("metrics.jsonl"), state.step)?;
+    }
+    let pb = crate::progress::bar(s.steps as u64, &s.label);
+    pb.set_position(state.step as u64);
+    let start = Instant::now();
+    let first = state.step;
+    let max_norm = if s.grad_clip > 0.0 {
+        s.grad_clip as f32
+    } else {
+        f32::INFINITY
+    };
+    while state.step < s.steps && !state.early_stopped {
+        if job.stopping() {
+            if let Some(dir) = dir {
+                checkpoint(model.store(), &adam, &state, &dir.join("checkpoint"))?;
+            }
+            bail!(
+                "{}: stopped at step {} of {}; run the same command again to resume",
+                s.label,
+                state.step,
+                s.steps
+            );
+        }
+        let batch = objective.batch(state.step);
+        let (mut grads, parts) = {
+            let mut t = Tape::new(model.store());
+            let (loss, parts) = objective.loss(model, &mut t, &batch, state.step);
+            let value = t.value(loss)[0];
+            if !value.is_finite() {
+                bail!(
+                    "{} training diverged: the loss is {value} at step {}; {}",
+                    s.label,
+                    state.step,
+                    s.diverged_hint
+                );
+            }
+            (t.backward(loss)?, parts)
+        };
+        // At an infinite bound clipping only measures the norm.
+        let norm = clip_grad_norm(&mut grads, max_norm);
+        adam.step(model.store_mut(), &grads);
+        state.step += 1;
+        accumulate(&mut state, &parts, norm);
+        pb.inc(1);
+        pb.set_message(
+            parts
+                .iter()
+                .map(|(n, v)| format!("{n} {v:.3}"))
+                .collect::<Vec<_>>()
+                .join(" "),
+        );
+        if state.step.is_multiple_of(s.log_every.max(1)) || state.step == s.steps {
+            let rate = (state.step - first) as f64 / start.elapsed().as_secs_f64();
+            log_step(model, objective, s, dir, &mut state, rate)?;
+            if let Some(dir) = dir {
+                checkpoint(model.store(), &adam, &state, &dir.join("checkpoint"))?;
+            }
+        }
+    }
+    pb.finish_and_clear();
+    let best = dir.map(|d| d.join("best.safetensors"));
+    if let Some(best) = best.filter(|b| s.keep_best && b.exists()) {
+        io::load(model.store_mut(), &best)?;
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    Ok(Fit {
+        steps: state.step,
+        best_step: state.best_step,
+        early_stopped: state.early_stopped,
+        seconds,
+        steps_per_s: (state.step - first) as f64 / seconds.max(1e-9),
+        last: state.last,
+    })
+}
+
+/// Adds one step's numbers to the window of the next log line.
+fn accumulate(state: &mut State, parts: &Scalars, grad_norm: f32) {
+    if state.window.is_empty() {
+        state.window = parts.iter().map(|(n, _)| (n.to_string(), 0.0)).collect();
+        state.window.push(("grad_norm".into(), 0.0));
+    }
+    let values = parts.iter().map(|&(_, v)| v).chain([grad_norm]);
+    for ((_, sum), v) in state.window.iter_mut().zip(values) {
+        *sum += v;
+    }
+    state.window_steps += 1;
+    state.last = parts.iter().map(|&(n, v)| (n.to_string(), v)).collect();
+}
+
+/// The log step: validation, the metrics line, the best weights and the early-stopping count.
+fn log_step<M: Trainable, O: Objective<M>>(
+    model: &M,
+    objective: &O,
+    s: &Schedule,
+    dir: Option<&Path>,
+    state: &mut State,
+    steps_per_s: f64,
+) -> Result<()> {
+    let val = objective.validate(model);
+    let n = state.window_steps.max(1) as f32;
+    let mut line = vec![("step".to_string(), state.step.to_string())];
+    let (norm, parts) = state.window.split_last().expect("a step was taken");
+    for (name, sum) in parts {
+        line.push((format!("train_{name}"), json(sum / n)));
+    }
+    for (name, v) in val.iter().flat_map(|(scalars, _)| scalars) {
+        line.push((format!("val_{name}"), json(*v)));
+    }
+    line.push(("grad_norm".into(), json(norm.1 / n)));
+    line.push(("steps_per_s".into(), steps_per_s.to_string()));
+    state.window.clear();
+    state.window_steps = 0;
+    if let Some(dir) = dir {
+        let text: Vec<String> = line
+            .iter()
+            .map(|(k, v)| format!("{}:{v}", json(k.as_str())))
+            .collect();
+        append_line(
+            &dir.join("metrics.jsonl"),
+            &format!("{{{}}}", text.join(",")),
+        )?;
+    }
+    match val {
+        Some((_, score)) if state.best_score.is_none_or(|b| score < b) => {
+            state.best_score = Some(score);
+            state.best_step = state.step;
+            state.stale = 0;
+            if let (true, Some(dir)) = (s.keep_best, dir) {
+                crate::fsio::write_atomic(
+                    &dir.join("best.safetensors"),
+                    &io::to_bytes(model.store())?,
+                )?;
+            }
+        }
+        Some(_) => state.stale += 1,
+        None => state.best_step = state.step,
+    }
+    state.early_stopped = s.patience > 0 && state.stale >= s.patience;
+    Ok(())
+}
+
+fn json(v: impl Serialize) -> String {
+    serde_json::to_string(&v).expect("numbers and strings serialise")
+}
+
+fn append_line(path: &Path, line: &str) -> Result<()> {
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    writeln!(f, "{line}").with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Keeps the lines of a metrics log up to `step` (those of a resumed checkpoint), dropping the
+/// lines a killed run wrote after it; at step 0 the log starts over.
+fn trim_log(path: &Path, step: usize) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            let at = serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64());
+            at.is_some_and(|at| at as usize <= step)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    crate::fsio::write_atomic(path, kept.as_bytes())
+}
+
+fn checkpoint(store: &ParamStore, adam: &AdamW, state: &State, dir: &Path) -> Result<()> {
+    let tmp = dir.with_extension("tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir_all(&tmp)?;
+    std::fs::write(tmp.join("weights.safetensors"), io::to_bytes(store)?)?;
+    std::fs::write(
+        tmp.join("optimizer.safetensors"),
+        adam.state_to_bytes(store)?,
+    )?;
+    std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(state)?)?;
+    // Swap the complete new checkpoint in: at every instant one complete checkpoint exists.
+    let old = dir.with_extension("old");
+    if dir.exists() {
+        std::fs::rename(dir, &old)?;
+    }
+    std::fs::rename(&tmp, dir)?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old)?;
+    }
+    Ok(())
+}
+
+fn resume(store: &mut ParamStore, adam: &mut AdamW, dir: &Path) -> Result<State> {
+    let ctx = || format!("resuming from the checkpoint in {}", dir.display());
+    let state: State =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("state.json")).with_context(ctx)?)
+            .with_context(ctx)?;
+    io::load(store, &dir.join("weights.safetensors")).with_context(ctx)?;
+    adam.load_state(
+        store,
+        &std::fs::read(dir.join("optimizer.safetensors")).with_context(ctx)?,
+    )
+    .with_context(ctx)?;
+    Ok(state)
+}
