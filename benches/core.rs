@@ -1,4 +1,4 @@
-//! Benchmark of the differentiable core on the issue-3 model: observation 32 → Linear → learned
+//! Benchmark of the differentiable core on its reference model: observation 32 → Linear → learned
 //! positions → 4 pre-LN blocks (4-head causal attention, 4× ReLU MLP) → LN → Linear to 4 classes,
 //! cross-entropy at all 2048 positions of a 32×64 batch, AdamW.
 //!
@@ -96,7 +96,7 @@ fn run(a: &Args) -> String {
         classes: CLASSES,
         max_len: SEQ,
         rel_buckets: 0,
-        abs_pos: true, // the issue's benchmark model: learned positions
+        abs_pos: true, // the reference model has learned positions
         init_scale: 0.1,
         act: Unary::Relu,
     };

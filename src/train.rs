@@ -81,6 +81,24 @@ pub struct Schedule {
     pub diverged_hint: &'static str,
 }
 
+impl Schedule {
+    /// `steps` of AdamW at a constant `lr` and `weight_decay`, without clipping, early stopping
+    /// or best weights, logging once at the end; fields can be set on the result.
+    pub fn new(label: impl Into<String>, steps: usize, lr: f64, weight_decay: f64) -> Schedule {
+        Schedule {
+            label: label.into(),
+            steps,
+            lr,
+            weight_decay,
+            grad_clip: 0.0,
+            log_every: steps,
+            patience: 0,
+            keep_best: false,
+            diverged_hint: "lower the learning rate",
+        }
+    }
+}
+
 /// What a fit did.
 #[derive(Clone, Debug)]
 pub struct Fit {

@@ -1,6 +1,6 @@
 //! The paper's claims that hold at the `ci` preset, checked on models trained for real (about
 //! 6 minutes on 2 cores): the base model learns the task structure (task-agnostic success far
-//! above random play; PAPER.md §3), its residual stream encodes the subgoal best past the input
+//! above random play; docs/paper.md, "Base model"), its residual stream encodes the subgoal best past the input
 //! embedding (Fig. 3), and a metacontroller on the frozen base discovers switches aligned with the
 //! ground-truth subgoal changes (Fig. 6/A3).
 

@@ -131,3 +131,37 @@ fn stage_commands_record_their_config_and_refuse_a_finished_run() {
     assert!(err.contains("already holds a finished run"), "{err}");
     assert_eq!(std::fs::read(run.join("summary.json")).unwrap(), summary);
 }
+
+#[test]
+fn config_keys_prints_each_value_with_its_range_and_doc() {
+    let o = tempo(&["config", "keys", "--preset", "ci"]);
+    assert!(o.status.success());
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(s.contains("env.grid = 5 [in 2..=32]"), "{s}");
+    assert!(s.contains("meta.val_fraction = 0.1 [in (0, 0.9)]"), "{s}");
+    assert!(s.contains("    G: the grid is G×G."), "{s}");
+}
+
+#[test]
+fn stage_commands_check_their_upstream_folders() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, base) = (dir.path().join("d"), dir.path().join("b"));
+    // --data is required, and must be a finished `tempo data` run.
+    let o = tempo(&["base", "--preset", "ci", "--out", base.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("needs --data"));
+    let o = tempo(&[
+        "base",
+        "--preset",
+        "ci",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        base.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("not a finished `tempo data` run"), "{err}");
+    assert!(
+        !base.exists(),
+        "nothing is written before the inputs are checked"
+    );
+}

@@ -141,3 +141,36 @@ fn a_bidirectional_embedder_needs_an_even_embedding() {
     );
     assert!(set(&["meta.embedder=pooled"]).is_err());
 }
+
+#[test]
+fn every_key_has_a_doc_line_and_every_number_a_range() {
+    let c = Config::preset(Preset::Paper);
+    for key in c.keys() {
+        let doc = Config::key_doc(&key).unwrap_or_else(|| panic!("{key} has no key entry"));
+        assert!(!doc.doc_line().is_empty(), "{key} has no doc line");
+        let numeric = matches!(
+            c.get(&key).unwrap(),
+            toml::Value::Integer(_) | toml::Value::Float(_)
+        );
+        assert_eq!(
+            numeric,
+            doc.range.is_some(),
+            "{key}: a number needs a range"
+        );
+    }
+}
+
+#[test]
+fn non_finite_numbers_are_refused() {
+    for o in [
+        "base.weight_decay=nan",
+        "base.grad_clip=inf",
+        "meta.gumbel_temperature=inf",
+        "meta.weight_decay=-inf",
+        "base.init_scale=0",
+    ] {
+        let key = o.split('=').next().unwrap();
+        let err = set(&[o]).unwrap_err().to_string();
+        assert!(err.contains(key), "{o}: {err}");
+    }
+}

@@ -18,7 +18,7 @@ mkdir -p "$WORK"
 cargo build --release --quiet
 export TEMPO=$PWD/target/release/tempo WORK DATA BASE
 [ -f "$DATA/Dstar.mcap" ] || "$TEMPO" data --preset cpu --out "$DATA"
-[ -f "$BASE/summary.json" ] || "$TEMPO" base train --preset cpu --data "$DATA" --out "$BASE"
+[ -f "$BASE/summary.json" ] || "$TEMPO" base --preset cpu --data "$DATA" --out "$BASE"
 
 one() { # VARIANT ALPHA SEED [EMBEDDER]
     local v=$1 a=$2 s=$3 out="$WORK/$1-a$2-s$3${4:+-$4}" extra=(${4:+--set meta.embedder=$4})
@@ -28,7 +28,7 @@ one() { # VARIANT ALPHA SEED [EMBEDDER]
         cotrain) extra+=(--set meta.base=cotrain) ;;
         forced) extra+=(--set meta.forced_switch=true) ;;
     esac
-    RAYON_NUM_THREADS=1 "$TEMPO" meta train --preset cpu --set "meta.kl_weight=$a" \
+    RAYON_NUM_THREADS=1 "$TEMPO" meta --preset cpu --set "meta.kl_weight=$a" \
         --set "meta.seed=$s" "${extra[@]}" --base "$BASE" --data "$DATA" --out "$out" \
         >"$out.log" 2>&1 && echo "done $out" || echo "FAILED $out: see $out.log"
 }

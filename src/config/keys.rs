@@ -145,7 +145,8 @@ impl fmt::Display for Range {
 }
 
 /// Declares a config section: the struct (serde, unknown keys refused) and its key table
-/// `KEYS` (each field's name, doc comment and `#[range = …]`, in declaration order).
+/// ([`Keys::KEYS`](crate::config::Keys): each field's name, doc comment and `#[range = …]`, in
+/// declaration order).
 ///
 /// ```ignore
 /// section! {
@@ -176,9 +177,8 @@ macro_rules! section {
             $( $(#[doc = $fdoc])* pub $field: $ty, )*
         }
 
-        impl $name {
-            /// Every key of the section: name, doc comment and valid range, in order.
-            pub const KEYS: &'static [$crate::config::Key] = &[$(
+        impl $crate::config::Keys for $name {
+            const KEYS: &'static [$crate::config::Key] = &[$(
                 $crate::config::Key {
                     name: stringify!($field),
                     doc: concat!($($fdoc, " ",)*),

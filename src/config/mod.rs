@@ -52,12 +52,17 @@ impl std::fmt::Display for Preset {
     }
 }
 
+/// Every key of a section with its doc line and range, in order (implemented by
+/// [`section!`](crate::section)).
+pub trait Keys {
+    /// The key table.
+    const KEYS: &'static [Key];
+}
+
 /// One section of the configuration (`[env]`, `[base]`, …), declared with [`section!`](crate::section).
-pub trait Section: Serialize + DeserializeOwned + Clone {
+pub trait Section: Keys + Serialize + DeserializeOwned + Clone {
     /// The section's values in a preset (the `paper` values cite the paper's tables).
     fn preset(preset: Preset) -> Self;
-    /// Every key with its doc line and range (the `KEYS` table `section!` generates).
-    fn keys() -> &'static [Key];
     /// Constraints among this section's keys that no single range states (e.g. the heads divide
     /// the width); the error's key is the key within the section.
     fn check(&self) -> Result<(), ConfigError> {
@@ -125,7 +130,7 @@ fn hint(known: &[String]) -> String {
 /// Checks a section's ranges and its own constraints; errors name `name.key`.
 pub fn check_section<S: Section>(name: &str, section: &S) -> Result<(), ConfigError> {
     let table = toml::Value::try_from(section).expect("a section always serialises");
-    for key in S::keys() {
+    for key in S::KEYS {
         if let (Some(range), Some(value)) = (key.range, table.get(key.name)) {
             range.check(&format!("{name}.{}", key.name), value)?;
         }

@@ -1,11 +1,12 @@
-//! Model inputs from trajectories: train/validation splits, padded minibatches, and the one
-//! function that builds a step's input vector, shared by training batches and online rollouts so
-//! the two can never disagree.
+//! Model inputs from trajectories: train/validation splits, padded minibatches, and the one input
+//! layout ([`InputSpec`]) that recorded trajectories and running environments are both written
+//! through (the environment's own observation writer, then the previous action), so training
+//! batches and online rollouts can never disagree.
 //!
 //! The input at step t is the observation o_t in the chosen encoding, optionally followed by the
 //! previous action a_{t−1} (a one-hot for discrete actions; all zeros at t = 0). Whether past
-//! actions are fed in is one of the paper's open questions (docs/paper.md); it is a config
-//! switch, the observation alone being the paper's notation p(a_t | o_{1:t}).
+//! actions are fed in is an open question (docs/paper.md, Q6); it is a config switch, the
+//! observation alone being the paper's notation p(a_t | o_{1:t}).
 
 use super::Dataset;
 use crate::env::{Actions, Environment, ObsEncoding, Rules, Trajectory};
@@ -169,6 +170,53 @@ impl SeqBatch {
     /// Number of real (unpadded) steps.
     pub fn real_steps(&self) -> usize {
         self.mask.iter().filter(|&&m| m > 0.0).count()
+    }
+}
+
+/// Endless seeded minibatches of whole trajectories of a dataset (what every objective trains on).
+pub struct Minibatches<'a> {
+    data: &'a Dataset,
+    input: InputSpec,
+    sampler: Sampler,
+    size: usize,
+}
+
+impl<'a> Minibatches<'a> {
+    /// Batches of `size` trajectories drawn from `indices` of `data` with the stream `seed`.
+    pub fn new(
+        data: &'a Dataset,
+        input: InputSpec,
+        indices: Vec<usize>,
+        size: usize,
+        seed: u64,
+    ) -> Minibatches<'a> {
+        Minibatches {
+            data,
+            input,
+            sampler: Sampler::new(indices, seed),
+            size,
+        }
+    }
+
+    /// The next batch.
+    pub fn next_batch(&mut self) -> SeqBatch {
+        SeqBatch::new(
+            self.data,
+            &self.sampler.next_indices(self.size),
+            &self.input,
+        )
+    }
+
+    /// Draws the next batch's trajectories without building it; returns the batch's shape
+    /// (trajectories, padded steps), which is all the batch's own random draws depend on.
+    pub fn skip(&mut self) -> (usize, usize) {
+        let indices = self.sampler.next_indices(self.size);
+        let steps = indices
+            .iter()
+            .map(|&i| self.data.trajectories[i].len())
+            .max()
+            .unwrap_or(0);
+        (indices.len(), steps)
     }
 }
 

@@ -3,8 +3,9 @@
 //!
 //! A [`Dataset`] holds whole [`Trajectory`]s in their environment's compact form (on the grid: the
 //! episode's cell codes once, then the agent's cell at every step); [`batch`] expands them into
-//! model inputs on demand, through the environment's [`Rules`](crate::env::Rules). Ground-truth subgoal labels and switch flags are kept beside the trajectory for
-//! evaluation; they are stored on a channel of their own and never enter an observation.
+//! model inputs on demand, through the environment's [`Rules`](crate::env::Rules). Ground-truth
+//! subgoal labels and switch flags are kept beside the trajectory for evaluation; they are stored
+//! on a channel of their own and never enter an observation.
 
 pub mod batch;
 mod codec;

@@ -17,7 +17,7 @@
 pub mod grid;
 pub mod tasks;
 
-use crate::config::{ConfigError, Key, Preset, Section};
+use crate::config::{ConfigError, Preset, Section};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::any::Any;
@@ -44,10 +44,8 @@ crate::section! {
 }
 
 impl Section for EnvConfig {
-    /// The paper's rules in every preset but `ci`, whose smaller grid (allowed there: the rules are
-    /// the paper's, only G and W shrink) was chosen by measurement: on 5×5 with 2 walls a width-32
-    /// base reaches ~0.28 task-agnostic success in 4,000 steps (≈ 4 min on 2 cores), where 7×7
-    /// needs far longer.
+    /// The paper's rules in every preset but `ci`, whose smaller grid (the rules are the paper's,
+    /// only G and W shrink) lets a small base learn the tasks in minutes (docs/presets.md).
     fn preset(preset: Preset) -> Self {
         let paper = EnvConfig {
             grid: 7,        // App. A.1.2: G = 7
@@ -63,10 +61,6 @@ impl Section for EnvConfig {
                 ..paper
             },
         }
-    }
-
-    fn keys() -> &'static [Key] {
-        Self::KEYS
     }
 
     fn check(&self) -> Result<(), ConfigError> {

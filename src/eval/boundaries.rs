@@ -1,5 +1,5 @@
-//! Do the metacontroller's switches line up with the ground-truth subgoal changes (PAPER.md §5,
-//! Fig. A3), and are its codes reusable?
+//! Do the metacontroller's switches line up with the ground-truth subgoal changes (§4, Fig. A3),
+//! and are its codes reusable?
 //!
 //! Boundaries are steps t ≥ 1 at which a new segment starts: predicted where β_t > 0.5, true where
 //! the ground-truth subgoal changes. Each true boundary is matched to at most one unmatched

@@ -13,9 +13,9 @@
 use super::base::policy::{Intervention, ModelPolicy};
 use super::base::{self, BaseModel};
 use super::{Config, Metrics, Stage, metrics};
-use crate::config::{ConfigError, Key, Preset, Section};
-use crate::data::batch::{InputSpec, Sampler, SeqBatch};
-use crate::data::{Dataset, Kind, read_mcap};
+use crate::config::{ConfigError, Preset, Section};
+use crate::data::Dataset;
+use crate::data::batch::{Minibatches, SeqBatch};
 use crate::env::Environment;
 use crate::eval::{RolloutSpec, RolloutStats, rollout};
 use crate::job::JobContext;
@@ -68,9 +68,8 @@ impl Section for ControlConfig {
             eval_episodes: 1000,
             seed: 0,
         };
-        // Table A7's 3,200 steps at 1/8 of its batch (≈ 6 min per layer). Measured at L/2 against
-        // 2,000 steps: post-training success 0.010 vs 0.006, first unseen transition taken 143 vs
-        // 109 times in 500 episodes; lr 3e-3 instead of 1e-3 gave 0.008.
+        // Table A7's 3,200 steps at 1/8 of its batch, which beat fewer steps and a higher lr
+        // (docs/presets.md).
         let cpu = ControlConfig {
             batch: 64,
             eval_episodes: 500,
@@ -85,10 +84,6 @@ impl Section for ControlConfig {
                 ..cpu
             },
         }
-    }
-
-    fn keys() -> &'static [Key] {
-        Self::KEYS
     }
 }
 
@@ -128,8 +123,7 @@ impl Stage for ControlStage {
     }
 
     fn run(&self, config: &Config, job: &JobContext) -> Result<Metrics> {
-        let model = base::load(config, job.upstream_dir("base")?)?;
-        let data = read_mcap(&job.upstream_dir("data")?.join(Kind::DStar.file_name()))?;
+        let (model, data) = base::load_with_dstar(config, job)?;
         metrics(&run(config, &model, &data, job)?)
     }
 }
@@ -290,10 +284,7 @@ pub fn run(
 /// Action cross-entropy on D* through the frozen upper blocks, each step's controller chosen by
 /// the ground-truth subgoal.
 struct Steering<'a> {
-    data: &'a Dataset,
-    input: InputSpec,
-    sampler: Sampler,
-    batch: usize,
+    batches: Minibatches<'a>,
     ctrl: &'a SubgoalControllers,
 }
 
@@ -301,15 +292,11 @@ impl Objective<BaseModel> for Steering<'_> {
     type Batch = SeqBatch;
 
     fn batch(&mut self, _step: usize) -> SeqBatch {
-        SeqBatch::new(
-            self.data,
-            &self.sampler.next_indices(self.batch),
-            &self.input,
-        )
+        self.batches.next_batch()
     }
 
     fn skip(&mut self, _step: usize) {
-        self.sampler.next_indices(self.batch);
+        self.batches.skip();
     }
 
     fn loss(
@@ -338,25 +325,24 @@ pub fn train(
 ) -> Result<crate::train::Fit> {
     let c = &config.control;
     let mut objective = Steering {
-        data,
-        input: model.input.clone(),
-        sampler: Sampler::new(
+        batches: Minibatches::new(
+            data,
+            model.input.clone(),
             (0..data.trajectories.len()).collect(),
+            c.batch,
             crate::seed::derive(c.seed, &[4]),
         ),
-        batch: c.batch,
         ctrl,
     };
     let schedule = Schedule {
-        label: format!("control l={}", ctrl.layer),
-        steps: c.steps,
-        lr: c.lr,
-        weight_decay: c.weight_decay,
-        grad_clip: 0.0,
         log_every: LOG_EVERY,
-        patience: 0,
-        keep_best: false,
         diverged_hint: "lower control.lr",
+        ..Schedule::new(
+            format!("control l={}", ctrl.layer),
+            c.steps,
+            c.lr,
+            c.weight_decay,
+        )
     };
     let dir = job.dir.join(format!("layer-{}", ctrl.layer));
     fit(model, &mut objective, &schedule, Some(&dir), job)

@@ -5,7 +5,7 @@
 //! episode), so a dataset is identical whatever the thread count.
 
 use super::{Config, Metrics, Stage, metrics, sections};
-use crate::config::{ConfigError, Key, Preset, Section};
+use crate::config::{ConfigError, Preset, Section};
 use crate::data::{Dataset, DatasetMeta, DatasetSummary, Kind, write_mcap};
 use crate::env::{LayoutStats, Trajectory};
 use crate::job::JobContext;
@@ -45,8 +45,7 @@ impl Section for DataConfig {
     fn preset(preset: Preset) -> Self {
         let paper = DataConfig {
             tasks: "pretrain".into(), // Table A1: the 16 pretraining tasks
-            // Not stated in the paper (docs/paper.md, open questions); public re-implementations
-            // use 10k per task.
+            // Not stated in the paper (docs/paper.md, Q1); public re-implementations use 10k.
             episodes_per_task: 10_000,
             star_episodes_per_task: 10_000, // not stated either; same as D
             epsilon: 0.0,                   // App. C.1.1: "ε = 0 by default"
@@ -71,10 +70,6 @@ impl Section for DataConfig {
                 ..cpu
             },
         }
-    }
-
-    fn keys() -> &'static [Key] {
-        Self::KEYS
     }
 }
 

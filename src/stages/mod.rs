@@ -90,7 +90,7 @@ macro_rules! pipeline {
 
             /// Every section's name and key table, in order.
             pub fn sections() -> Vec<(&'static str, &'static [config::Key])> {
-                vec![$( (stringify!($name), <$section as Section>::keys()), )*]
+                vec![$( (stringify!($name), <$section as config::Keys>::KEYS), )*]
             }
 
             /// Checks every range and constraint; the error names the offending key.

@@ -6,9 +6,9 @@
 use super::base::model::accuracy;
 use super::base::{self, BaseModel};
 use super::{Config, Metrics, Stage, metrics};
-use crate::config::{Key, Preset, Section};
+use crate::config::{Preset, Section};
+use crate::data::Dataset;
 use crate::data::batch::{SeqBatch, split};
-use crate::data::{Dataset, Kind, read_mcap};
 use crate::job::JobContext;
 use crate::nn::Linear;
 use crate::tensor::{Init, ParamStore, Tape, Var};
@@ -64,10 +64,6 @@ impl Section for ProbeConfig {
             },
         }
     }
-
-    fn keys() -> &'static [Key] {
-        Self::KEYS
-    }
 }
 
 /// `probe`: linear probes of the subgoal per layer.
@@ -87,8 +83,7 @@ impl Stage for ProbeStage {
     }
 
     fn run(&self, config: &Config, job: &JobContext) -> Result<Metrics> {
-        let model = base::load(config, job.upstream_dir("base")?)?;
-        let data = read_mcap(&job.upstream_dir("data")?.join(Kind::DStar.file_name()))?;
+        let (model, data) = base::load_with_dstar(config, job)?;
         metrics(&run(config, &model, &data, job)?)
     }
 }
@@ -271,15 +266,8 @@ impl LinearProbe {
             classes,
         };
         let schedule = Schedule {
-            label: label.into(),
-            steps: p.steps,
-            lr: p.lr,
-            weight_decay: p.weight_decay,
-            grad_clip: 0.0,
-            log_every: p.steps,
-            patience: 0,
-            keep_best: false,
             diverged_hint: "lower probe.lr",
+            ..Schedule::new(label, p.steps, p.lr, p.weight_decay)
         };
         let mut objective = ProbeFit {
             rows,

@@ -84,37 +84,19 @@ pub fn run_local(
     let started = Instant::now();
     let k = opts.jobs.clamp(1, opts.cores.max(1));
     let threads = (opts.cores / k).max(1);
-    let n = plan.jobs.len();
-    let pos = plan.positions();
-    let mut dag = Dag {
-        state: vec![State::Waiting; n],
-        dependents: vec![Vec::new(); n],
-        missing: vec![0; n],
-        ready: BTreeSet::new(),
+    let (dag, already_done) = Dag::new(plan, store);
+    let mut c = Coordinator {
+        plan,
+        store,
+        reporter: Reporter::new(opts.report, (plan.jobs.len() - already_done) as u64),
+        dag,
+        summary: Summary {
+            already_done,
+            ..Summary::default()
+        },
+        running: 0,
+        elsewhere: Vec::new(),
     };
-    let mut summary = Summary::default();
-    for (i, job) in plan.jobs.iter().enumerate() {
-        for u in job.upstream.values() {
-            dag.dependents[pos[u.as_str()]].push(i);
-        }
-        if store.is_done(&job.id) {
-            dag.state[i] = State::Done;
-            summary.already_done += 1;
-        }
-    }
-    for (i, job) in plan.jobs.iter().enumerate() {
-        dag.missing[i] = job
-            .upstream
-            .values()
-            .filter(|u| dag.state[pos[u.as_str()]] != State::Done)
-            .count();
-        if dag.state[i] == State::Waiting && dag.missing[i] == 0 {
-            dag.state[i] = State::Ready;
-            dag.ready.insert(i);
-        }
-    }
-
-    let reporter = Reporter::new(opts.report, (n - summary.already_done) as u64);
     let exec = Executor {
         store,
         registry,
@@ -148,105 +130,139 @@ pub fn run_local(
             });
         }
         drop(to_coordinator);
-
-        let mut running = 0usize;
-        let mut elsewhere: Vec<usize> = Vec::new();
         let mut last_poll = Instant::now();
         loop {
             let stopping = stop.load(Ordering::Relaxed);
-            while !stopping && running < k {
-                let Some(i) = dag.ready.pop_first() else {
-                    break;
-                };
-                let id = &plan.jobs[i].id;
-                if store.is_done(id) {
-                    summary.already_done += 1;
-                    reporter.finished(id, "already done");
-                    dag.finish(i, State::Done);
-                    continue;
-                }
-                match store.try_lock(id)? {
-                    Some(lock) => {
-                        dag.state[i] = State::Running;
-                        running += 1;
-                        reporter.start(id);
-                        to_workers
-                            .send((i, lock))
-                            .expect("workers live until the channel closes");
-                    }
-                    None => {
-                        dag.state[i] = State::Elsewhere;
-                        elsewhere.push(i);
-                    }
-                }
+            if !stopping {
+                c.dispatch(k, &to_workers)?;
             }
-            if running == 0 && (stopping || (dag.ready.is_empty() && elsewhere.is_empty())) {
+            if c.running == 0 && (stopping || (c.dag.ready.is_empty() && c.elsewhere.is_empty())) {
                 break;
             }
             match results.recv_timeout(POLL) {
-                Ok((i, outcome)) => {
-                    running -= 1;
-                    let id = plan.jobs[i].id.clone();
-                    let outcome =
-                        outcome.unwrap_or_else(|e| Outcome::Failed(format!("job {id}: {e:#}")));
-                    match outcome {
-                        Outcome::Done { seconds } => {
-                            reporter.finished(&id, &format!("done in {seconds:.2}s"));
-                            summary.ran.push(id);
-                            dag.finish(i, State::Done);
-                        }
-                        Outcome::AlreadyDone => {
-                            summary.already_done += 1;
-                            reporter.finished(&id, "already done");
-                            dag.finish(i, State::Done);
-                        }
-                        Outcome::Stopped => {
-                            reporter.finished(&id, "stopped (the next run resumes it)");
-                            dag.state[i] = State::Ready;
-                        }
-                        Outcome::Failed(e) | Outcome::Skipped(e) => {
-                            reporter.finished(&id, &format!("FAILED: {e}"));
-                            summary.failed.push((id, e));
-                            dag.finish(i, State::Failed);
-                        }
-                    }
-                }
+                Ok((i, outcome)) => c.record(i, outcome),
                 Err(mpsc::RecvTimeoutError::Timeout) => {}
                 Err(mpsc::RecvTimeoutError::Disconnected) => break,
             }
-            if last_poll.elapsed() >= POLL && !elsewhere.is_empty() {
+            if last_poll.elapsed() >= POLL && !c.elsewhere.is_empty() {
                 last_poll = Instant::now();
-                let mut still = Vec::new();
-                for i in elsewhere.drain(..) {
-                    if store.is_done(&plan.jobs[i].id) {
-                        summary.already_done += 1;
-                        reporter.finished(&plan.jobs[i].id, "done elsewhere");
-                        dag.finish(i, State::Done);
-                    } else if store.try_lock(&plan.jobs[i].id)?.is_some() {
-                        // Its holder let go without finishing it (failed or died): try it here.
-                        dag.state[i] = State::Ready;
-                        dag.ready.insert(i);
-                    } else {
-                        still.push(i);
-                    }
-                }
-                elsewhere = still;
+                c.poll_elsewhere()?;
             }
         }
         drop(to_workers);
         Ok(())
     })?;
+    Ok(c.finish(started))
+}
 
-    for (i, s) in dag.state.iter().enumerate() {
-        match s {
-            State::Skipped => summary.skipped.push(plan.jobs[i].id.clone()),
-            State::Ready | State::Waiting | State::Elsewhere => summary.stopped += 1,
-            _ => {}
+/// The scheduler's loop state: the DAG, the jobs running here and elsewhere, what was done.
+struct Coordinator<'a> {
+    plan: &'a Plan,
+    store: &'a Store,
+    reporter: Reporter,
+    dag: Dag,
+    summary: Summary,
+    running: usize,
+    /// Ready jobs whose lock another process holds.
+    elsewhere: Vec<usize>,
+}
+
+impl Coordinator<'_> {
+    /// Hands ready jobs to the workers until `k` run; a job locked elsewhere is watched instead.
+    fn dispatch(&mut self, k: usize, to_workers: &mpsc::Sender<(usize, JobLock)>) -> Result<()> {
+        while self.running < k {
+            let Some(i) = self.dag.ready.pop_first() else {
+                break;
+            };
+            let id = &self.plan.jobs[i].id;
+            if self.store.is_done(id) {
+                self.summary.already_done += 1;
+                self.reporter.finished(id, "already done");
+                self.dag.finish(i, State::Done);
+                continue;
+            }
+            match self.store.try_lock(id)? {
+                Some(lock) => {
+                    self.dag.state[i] = State::Running;
+                    self.running += 1;
+                    self.reporter.start(id);
+                    to_workers
+                        .send((i, lock))
+                        .expect("workers live until the channel closes");
+                }
+                None => {
+                    self.dag.state[i] = State::Elsewhere;
+                    self.elsewhere.push(i);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Records how a job this process ran ended.
+    fn record(&mut self, i: usize, outcome: Result<Outcome>) {
+        self.running -= 1;
+        let id = self.plan.jobs[i].id.clone();
+        let outcome = outcome.unwrap_or_else(|e| Outcome::Failed(format!("job {id}: {e:#}")));
+        match outcome {
+            Outcome::Done { seconds } => {
+                self.reporter
+                    .finished(&id, &format!("done in {seconds:.2}s"));
+                self.summary.ran.push(id);
+                self.dag.finish(i, State::Done);
+            }
+            Outcome::AlreadyDone => {
+                self.summary.already_done += 1;
+                self.reporter.finished(&id, "already done");
+                self.dag.finish(i, State::Done);
+            }
+            Outcome::Stopped => {
+                self.reporter
+                    .finished(&id, "stopped (the next run resumes it)");
+                self.dag.state[i] = State::Ready;
+            }
+            Outcome::Failed(e) | Outcome::Skipped(e) => {
+                self.reporter.finished(&id, &format!("FAILED: {e}"));
+                self.summary.failed.push((id, e));
+                self.dag.finish(i, State::Failed);
+            }
         }
     }
-    reporter.done();
-    summary.seconds = started.elapsed().as_secs_f64();
-    Ok(summary)
+
+    /// Looks again at jobs another process holds: done there, or given up (then run here).
+    fn poll_elsewhere(&mut self) -> Result<()> {
+        let mut still = Vec::new();
+        for i in std::mem::take(&mut self.elsewhere) {
+            let id = &self.plan.jobs[i].id;
+            if self.store.is_done(id) {
+                self.summary.already_done += 1;
+                self.reporter.finished(id, "done elsewhere");
+                self.dag.finish(i, State::Done);
+            } else if self.store.try_lock(id)?.is_some() {
+                // Its holder let go without finishing it (failed or died): try it here.
+                self.dag.state[i] = State::Ready;
+                self.dag.ready.insert(i);
+            } else {
+                still.push(i);
+            }
+        }
+        self.elsewhere = still;
+        Ok(())
+    }
+
+    /// The run's summary: skipped and not-started jobs counted from the final states.
+    fn finish(mut self, started: Instant) -> Summary {
+        for (i, s) in self.dag.state.iter().enumerate() {
+            match s {
+                State::Skipped => self.summary.skipped.push(self.plan.jobs[i].id.clone()),
+                State::Ready | State::Waiting | State::Elsewhere => self.summary.stopped += 1,
+                _ => {}
+            }
+        }
+        self.reporter.done();
+        self.summary.seconds = started.elapsed().as_secs_f64();
+        self.summary
+    }
 }
 
 /// The scheduler's view of the DAG: each job's state, who waits on whom, and what can start.
@@ -260,6 +276,40 @@ struct Dag {
 }
 
 impl Dag {
+    /// The DAG of `plan` with the jobs the store holds marked done; also returns their number.
+    fn new(plan: &Plan, store: &Store) -> (Dag, usize) {
+        let n = plan.jobs.len();
+        let pos = plan.positions();
+        let mut dag = Dag {
+            state: vec![State::Waiting; n],
+            dependents: vec![Vec::new(); n],
+            missing: vec![0; n],
+            ready: BTreeSet::new(),
+        };
+        let mut done = 0;
+        for (i, job) in plan.jobs.iter().enumerate() {
+            for u in job.upstream.values() {
+                dag.dependents[pos[u.as_str()]].push(i);
+            }
+            if store.is_done(&job.id) {
+                dag.state[i] = State::Done;
+                done += 1;
+            }
+        }
+        for (i, job) in plan.jobs.iter().enumerate() {
+            dag.missing[i] = job
+                .upstream
+                .values()
+                .filter(|u| dag.state[pos[u.as_str()]] != State::Done)
+                .count();
+            if dag.state[i] == State::Waiting && dag.missing[i] == 0 {
+                dag.state[i] = State::Ready;
+                dag.ready.insert(i);
+            }
+        }
+        (dag, done)
+    }
+
     /// Records a finished job: a done job may make dependents ready; a failed one skips them all.
     fn finish(&mut self, i: usize, outcome: State) {
         self.state[i] = outcome;

@@ -241,191 +241,41 @@ impl SweepSpec {
                 ));
             }
         }
-        let get = |k: &str| root.get(k);
-
-        let name = match get("name") {
-            Some(v) => string(&loc, "name", v)?,
-            None => path
-                .file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .ok_or_else(|| loc.error(None, Some("name"), "no name and no file name"))?,
-        };
-        if name.is_empty() || name.contains(['/', '\\']) || name.starts_with('.') {
-            return Err(loc.error(
-                get("name").map(Spanned::span),
-                Some("name"),
-                format!("`{name}` cannot name a folder under results/"),
-            ));
-        }
-        let preset = match get("preset") {
+        let preset = match root.get("preset") {
             Some(v) => string(&loc, "preset", v)?
                 .parse::<Preset>()
                 .map_err(|m| loc.error(Some(v.span()), Some("preset"), m))?,
             None => Preset::Cpu,
         };
-        let base = Config::preset(preset);
-        let check = |e: &Entry| -> Result<(), SpecError> {
-            let mut c = base.clone();
-            c.set_value(&e.key, e.value.clone())
-                .map_err(|err| loc.error(Some(e.span.clone()), Some(&e.key), err.to_string()))
+        let r = Reader {
+            loc,
+            root,
+            base: Config::preset(preset),
         };
-
-        let stages = match get("stages") {
-            Some(v) => array(&loc, "stages", v)?
-                .iter()
-                .map(|s| Ok(Spanned::new(s.span(), string(&loc, "stages", s)?)))
-                .collect::<Result<_, SpecError>>()?,
-            None => vec![],
-        };
-
-        let set = entries(&loc, get("set"), "set")?;
-        set.iter().try_for_each(check)?;
-
-        let axes = |section: &str| -> Result<Vec<Axis>, SpecError> {
-            entries(&loc, get(section), section)?
-                .into_iter()
-                .map(|e| {
-                    let values = match e.value {
-                        Value::Array(a) if !a.is_empty() => a,
-                        other => {
-                            return Err(loc.error(
-                                Some(e.span),
-                                Some(&e.key),
-                                format!(
-                                    "a {section} axis needs a non-empty list of values, got `{other}`"
-                                ),
-                            ));
-                        }
-                    };
-                    for v in &values {
-                        check(&Entry {
-                            key: e.key.clone(),
-                            value: v.clone(),
-                            span: e.span.clone(),
-                        })?;
-                    }
-                    Ok(Axis {
-                        key: e.key,
-                        values,
-                        span: e.span,
-                    })
-                })
-                .collect()
-        };
-        let grid = axes("grid")?;
-        let zip = axes("zip")?;
-        if let Some(first) = zip.first() {
-            for a in &zip[1..] {
-                if a.values.len() != first.values.len() {
-                    return Err(loc.error(
-                        Some(a.span.clone()),
-                        Some(&a.key),
-                        format!(
-                            "zip axes vary together and need equal lengths: `{}` has {}, `{}` has {}",
-                            first.key,
-                            first.values.len(),
-                            a.key,
-                            a.values.len()
-                        ),
-                    ));
-                }
-            }
-        }
-
-        let mut ablations = Vec::new();
-        if let Some(v) = get("ablations") {
-            for (name, group) in table(&loc, "ablations", v)?.iter() {
-                let label = format!("ablations.{}", name.get_ref());
-                table(&loc, &label, group)?;
-                let set = entries(&loc, Some(group), &label)?;
-                set.iter().try_for_each(check)?;
-                ablations.push(Ablation {
-                    name: name.get_ref().to_string(),
-                    set,
-                });
-            }
-        }
-
-        let seeds: Vec<u64> = match get("seeds") {
-            Some(v) => array(&loc, "seeds", v)?
-                .iter()
-                .map(|s| match deserialize::<u64>(&loc, "seeds", s) {
-                    Ok(n) => Ok(n),
-                    Err(_) => Err(loc.error(
-                        Some(s.span()),
-                        Some("seeds"),
-                        "seeds must be non-negative integers",
-                    )),
-                })
-                .collect::<Result<_, _>>()?,
-            None => vec![],
-        };
-        let seed_keys: Vec<String> = match get("seed_keys") {
-            Some(v) => array(&loc, "seed_keys", v)?
-                .iter()
-                .map(|s| {
-                    let key = string(&loc, "seed_keys", s)?;
-                    check(&Entry {
-                        key: key.clone(),
-                        value: Value::Integer(0),
-                        span: s.span(),
-                    })?;
-                    Ok(key)
-                })
-                .collect::<Result<_, SpecError>>()?,
-            None => base
-                .keys()
-                .into_iter()
-                .filter(|k| k == "seed" || k.ends_with(".seed"))
-                .collect(),
-        };
-        if !seeds.is_empty() && seed_keys.is_empty() {
-            return Err(loc.error(
-                get("seeds").map(Spanned::span),
-                Some("seeds"),
-                "the configuration has no key named `seed` to write seeds to; list them in seed_keys",
-            ));
-        }
-
-        let mut exclude = Vec::new();
-        if let Some(v) = get("exclude") {
-            for item in array(&loc, "exclude", v)?.iter() {
-                table(&loc, "exclude", item)?;
-                let filter = entries(&loc, Some(item), "exclude")?;
-                for e in &filter {
-                    if !is_label(&e.key) {
-                        check(e)?;
-                    }
-                }
-                exclude.push(filter);
-            }
-        }
-
-        let slurm = match get("slurm") {
-            Some(v) => slurm_spec(&loc, v)?,
-            None => SlurmSpec::default(),
-        };
-        let selftest = get("selftest")
-            .map(|v| deserialize(&loc, "selftest", v))
-            .transpose()?;
-
+        let seeds = r.seeds()?;
         let spec = SweepSpec {
             path: path.to_path_buf(),
             source: source.clone(),
-            name,
+            name: r.name(path)?,
             preset,
-            stages,
-            set,
-            grid,
-            zip,
-            ablations,
+            stages: r.stages()?,
+            set: r.checked_entries("set")?,
+            grid: r.axes("grid")?,
+            zip: r.zip()?,
+            ablations: r.ablations()?,
+            seed_keys: r.seed_keys(!seeds.is_empty())?,
             seeds,
-            seed_keys,
-            exclude,
-            slurm,
-            selftest,
+            exclude: r.exclude()?,
+            slurm: match r.get("slurm") {
+                Some(v) => slurm_spec(&r.loc, v)?,
+                None => SlurmSpec::default(),
+            },
+            selftest: r
+                .get("selftest")
+                .map(|v| deserialize(&r.loc, "selftest", v))
+                .transpose()?,
         };
-        spec.check_disjoint(&loc)?;
+        spec.check_disjoint(&r.loc)?;
         Ok(spec)
     }
 
@@ -489,6 +339,207 @@ impl SweepSpec {
             file: &self.path,
             source: &self.source,
         }
+    }
+}
+
+/// A sweep file's top-level table being read, with the preset's configuration that every
+/// config key in it is checked against.
+struct Reader<'a> {
+    loc: Locator<'a>,
+    root: DeTable<'a>,
+    base: Config,
+}
+
+impl<'a> Reader<'a> {
+    fn get(&self, key: &str) -> Option<&Spanned<DeValue<'a>>> {
+        self.root.get(key)
+    }
+
+    /// An entry must name a config key and hold a value of its type.
+    fn check(&self, e: &Entry) -> Result<(), SpecError> {
+        let mut c = self.base.clone();
+        c.set_value(&e.key, e.value.clone()).map_err(|err| {
+            self.loc
+                .error(Some(e.span.clone()), Some(&e.key), err.to_string())
+        })
+    }
+
+    /// `name`, or the file's stem; it must be able to name a folder.
+    fn name(&self, path: &Path) -> Result<String, SpecError> {
+        let name = match self.get("name") {
+            Some(v) => string(&self.loc, "name", v)?,
+            None => path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .ok_or_else(|| {
+                    self.loc
+                        .error(None, Some("name"), "no name and no file name")
+                })?,
+        };
+        if name.is_empty() || name.contains(['/', '\\']) || name.starts_with('.') {
+            return Err(self.loc.error(
+                self.get("name").map(Spanned::span),
+                Some("name"),
+                format!("`{name}` cannot name a folder under results/"),
+            ));
+        }
+        Ok(name)
+    }
+
+    fn stages(&self) -> Result<Vec<Spanned<String>>, SpecError> {
+        match self.get("stages") {
+            Some(v) => array(&self.loc, "stages", v)?
+                .iter()
+                .map(|s| Ok(Spanned::new(s.span(), string(&self.loc, "stages", s)?)))
+                .collect(),
+            None => Ok(vec![]),
+        }
+    }
+
+    /// The entries of a table, each checked against the configuration.
+    fn checked_entries(&self, section: &str) -> Result<Vec<Entry>, SpecError> {
+        let set = entries(&self.loc, self.get(section), section)?;
+        set.iter().try_for_each(|e| self.check(e))?;
+        Ok(set)
+    }
+
+    /// `[grid]` or `[zip]`: each key with a non-empty list of values of its type.
+    fn axes(&self, section: &str) -> Result<Vec<Axis>, SpecError> {
+        entries(&self.loc, self.get(section), section)?
+            .into_iter()
+            .map(|e| {
+                let values = match e.value {
+                    Value::Array(a) if !a.is_empty() => a,
+                    other => {
+                        return Err(self.loc.error(
+                            Some(e.span),
+                            Some(&e.key),
+                            format!(
+                                "a {section} axis needs a non-empty list of values, got `{other}`"
+                            ),
+                        ));
+                    }
+                };
+                for v in &values {
+                    self.check(&Entry {
+                        key: e.key.clone(),
+                        value: v.clone(),
+                        span: e.span.clone(),
+                    })?;
+                }
+                Ok(Axis {
+                    key: e.key,
+                    values,
+                    span: e.span,
+                })
+            })
+            .collect()
+    }
+
+    /// `[zip]` axes vary together, so they need one length.
+    fn zip(&self) -> Result<Vec<Axis>, SpecError> {
+        let zip = self.axes("zip")?;
+        if let Some(first) = zip.first() {
+            for a in &zip[1..] {
+                if a.values.len() != first.values.len() {
+                    return Err(self.loc.error(
+                        Some(a.span.clone()),
+                        Some(&a.key),
+                        format!(
+                            "zip axes vary together and need equal lengths: `{}` has {}, `{}` has {}",
+                            first.key,
+                            first.values.len(),
+                            a.key,
+                            a.values.len()
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(zip)
+    }
+
+    fn ablations(&self) -> Result<Vec<Ablation>, SpecError> {
+        let mut ablations = Vec::new();
+        if let Some(v) = self.get("ablations") {
+            for (name, group) in table(&self.loc, "ablations", v)?.iter() {
+                let label = format!("ablations.{}", name.get_ref());
+                table(&self.loc, &label, group)?;
+                let set = entries(&self.loc, Some(group), &label)?;
+                set.iter().try_for_each(|e| self.check(e))?;
+                ablations.push(Ablation {
+                    name: name.get_ref().to_string(),
+                    set,
+                });
+            }
+        }
+        Ok(ablations)
+    }
+
+    fn seeds(&self) -> Result<Vec<u64>, SpecError> {
+        match self.get("seeds") {
+            Some(v) => array(&self.loc, "seeds", v)?
+                .iter()
+                .map(|s| {
+                    deserialize::<u64>(&self.loc, "seeds", s).map_err(|_| {
+                        self.loc.error(
+                            Some(s.span()),
+                            Some("seeds"),
+                            "seeds must be non-negative integers",
+                        )
+                    })
+                })
+                .collect(),
+            None => Ok(vec![]),
+        }
+    }
+
+    /// The keys seeds are written to: `seed_keys`, or every key named `seed`.
+    fn seed_keys(&self, seeded: bool) -> Result<Vec<String>, SpecError> {
+        let keys: Vec<String> = match self.get("seed_keys") {
+            Some(v) => array(&self.loc, "seed_keys", v)?
+                .iter()
+                .map(|s| {
+                    let key = string(&self.loc, "seed_keys", s)?;
+                    self.check(&Entry {
+                        key: key.clone(),
+                        value: Value::Integer(0),
+                        span: s.span(),
+                    })?;
+                    Ok(key)
+                })
+                .collect::<Result<_, SpecError>>()?,
+            None => self
+                .base
+                .keys()
+                .into_iter()
+                .filter(|k| k == "seed" || k.ends_with(".seed"))
+                .collect(),
+        };
+        if seeded && keys.is_empty() {
+            return Err(self.loc.error(
+                self.get("seeds").map(Spanned::span),
+                Some("seeds"),
+                "the configuration has no key named `seed` to write seeds to; list them in seed_keys",
+            ));
+        }
+        Ok(keys)
+    }
+
+    /// `[[exclude]]` filters: config keys (checked) or the labels `ablation` and `seed`.
+    fn exclude(&self) -> Result<Vec<Vec<Entry>>, SpecError> {
+        let mut exclude = Vec::new();
+        if let Some(v) = self.get("exclude") {
+            for item in array(&self.loc, "exclude", v)?.iter() {
+                table(&self.loc, "exclude", item)?;
+                let filter = entries(&self.loc, Some(item), "exclude")?;
+                for e in filter.iter().filter(|e| !is_label(&e.key)) {
+                    self.check(e)?;
+                }
+                exclude.push(filter);
+            }
+        }
+        Ok(exclude)
     }
 }
 

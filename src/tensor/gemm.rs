@@ -1,9 +1,9 @@
 //! Matrix products on faer, with the parallelism chosen per call.
 //!
-//! Measured on the 2-core target: a faer call split over 2 threads is ~10× slower than 1 thread on
-//! a 64×16 attention GEMM, while a 2048×64×256 projection gains from both cores. So a product runs
-//! sequentially below [`PAR_MIN_FLOPS`] and small products are parallelised over batch or heads
-//! with rayon by the callers instead. faer's threaded GEMM splits only the output, so results are
+//! Splitting a small product (an attention head's 64×16 GEMM) over threads costs far more than it
+//! saves, while a large projection gains from every core. So a product runs sequentially below
+//! [`PAR_MIN_FLOPS`] and small products are parallelised over batch or heads with rayon by the
+//! callers instead. faer's threaded GEMM splits only the output, so results are
 //! bit-identical for a given thread count.
 
 use faer::linalg::matmul::matmul;

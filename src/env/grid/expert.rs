@@ -1,11 +1,11 @@
-//! The gridworld shortest-path expert (PAPER.md §2, App. C.1.1).
+//! The gridworld shortest-path expert (App. C.1.1; docs/environments.md, "Expert").
 //!
 //! "Dynamic programming gives the stochastic policy that solves the shortest-path problem": from
 //! the BFS distance map to the next target — walls and every other colour are obstacles, since
 //! entering another colour ends the episode — the expert samples uniformly among the actions that
-//! lie on a shortest path (PAPER.md open question 16). With probability ε it instead takes a
-//! uniformly random action among those that do not end the episode by entering a wrong colour
-//! (ε = 0 for D*). It also never takes a random step that strands the agent: standing on a colour
+//! lie on a shortest path (docs/paper.md, Q16). With probability ε it instead takes a uniformly
+//! random action among those that do not end the episode by entering a wrong colour (ε = 0 for
+//! D*). It also never takes a random step that strands the agent: standing on a colour
 //! it just visited, a step into a pocket walled off by that colour would leave the next target
 //! unreachable (re-entering the colour would end the episode), so such steps are excluded too.
 

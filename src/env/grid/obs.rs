@@ -1,7 +1,7 @@
-//! Observation encodings of a gridworld-pinpad state (PAPER.md §1.1 and open question 7).
+//! Observation encodings of a gridworld-pinpad state (docs/environments.md, "Observation").
 //!
 //! `paper`: per cell (row-major) O colour channels, W wall channels and one agent channel, one-hot:
-//! G²(W+O+1) = 637 at paper settings. `egocentric` (tempo's own, see DESIGN.md "Presets"): the same
+//! G²(W+O+1) = 637 at paper settings. `egocentric` (tempo's own, docs/presets.md): the same
 //! map in a (2G−1)² window centred on the agent, so a small model need not learn translation;
 //! the agent channel becomes an "outside the grid" channel. Neither shows which colours were
 //! visited: the model must infer progress from history, as in the paper.

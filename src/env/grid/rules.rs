@@ -1,6 +1,5 @@
-//! Gridworld-pinpad (PAPER.md §1.1, App. A.1): visit coloured cells in the task's order.
-//!
-//! Rules, exactly as the paper states them: a G×G grid holds O uniquely coloured cells and W walls;
+//! Gridworld-pinpad's rules (App. A.1; docs/environments.md): visit coloured cells in the task's
+//! order, exactly as the paper states it: a G×G grid holds O uniquely coloured cells and W walls;
 //! the agent moves in 4 directions, and moving into a wall or off the grid is a no-op. A colour is
 //! *visited* when the agent enters its cell from a different cell. Visiting the next colour of the
 //! task advances it; visiting any other colour ends the episode; completing the task ends it with

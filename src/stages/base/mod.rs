@@ -13,8 +13,8 @@ pub mod train;
 pub use model::{BaseModel, LossParts, WEIGHTS};
 
 use super::{Config, Metrics, Stage, metrics};
-use crate::config::{ConfigError, Key, Preset, Section};
-use crate::data::{Kind, read_mcap};
+use crate::config::{ConfigError, Preset, Section};
+use crate::data::{Dataset, Kind, read_mcap};
 use crate::env::ObsEncoding;
 use crate::eval::{RolloutSpec, RolloutStats, rollout};
 use crate::job::JobContext;
@@ -50,7 +50,7 @@ crate::section! {
         /// Variance scaling of every initialiser.
         #[range = open_closed(0.0, 100.0)]
         pub init_scale: f64,
-        /// Feed the previous action as an input (an open question of the paper, docs/paper.md).
+        /// Feed the previous action as an input (docs/paper.md, Q6).
         pub prev_action: bool,
         /// λ: weight of the next-observation loss (a categorical over the agent's next cell, the
         /// only part of o_{t+1} that changes within an episode).
@@ -102,7 +102,7 @@ impl Section for BaseConfig {
             rel_buckets: 32,         // Table A16: relative positional encodings, 32 buckets
             abs_pos: false,          // Table A16: only relative attention biases
             init_scale: 0.1,         // Table A16: variance scaling 0.1
-            prev_action: false,      // Eq. 5 conditions on o_{1:t} only (an open question)
+            prev_action: false,      // Eq. 5 conditions on o_{1:t} only (Q6)
             obs_weight: 0.0,         // Table A4: λ searched over [0, 0.01]
             steps: 256_000,          // Table A4
             batch: 1024,             // Table A4
@@ -116,10 +116,8 @@ impl Section for BaseConfig {
             greedy: false,
             seed: 0,
         };
-        // Departures from the paper, chosen by measurement so a small model learns in minutes
-        // (README, "Presets"): the egocentric view and the previous action as input, 4 blocks of
-        // width 64, 8,000 steps of 64 trajectories at lr 2e-3 (2e-3 beat 1e-3: held-out accuracy
-        // 0.775 vs 0.725 after 3,000 steps at ci), early stopping on validation NLL.
+        // Departures from the paper, chosen by measurement so that a small model learns the tasks
+        // in minutes on 2 cores (docs/presets.md).
         let cpu = BaseConfig {
             obs: ObsEncoding::Egocentric,
             prev_action: true,
@@ -148,10 +146,6 @@ impl Section for BaseConfig {
                 ..cpu
             },
         }
-    }
-
-    fn keys() -> &'static [Key] {
-        Self::KEYS
     }
 
     fn check(&self) -> Result<(), ConfigError> {
@@ -255,4 +249,12 @@ pub fn run(config: &Config, data_dir: &Path, job: &JobContext) -> Result<BaseRep
 /// The trained base model of a base job's folder, for the stages downstream of it.
 pub fn load(config: &Config, base_dir: &Path) -> Result<BaseModel> {
     BaseModel::load(&config.env, &config.base, &base_dir.join(WEIGHTS))
+}
+
+/// What the stages that study a trained base read: the model of the job's `base` upstream and
+/// the D* of its `data` upstream.
+pub fn load_with_dstar(config: &Config, job: &JobContext) -> Result<(BaseModel, Dataset)> {
+    let model = load(config, job.upstream_dir("base")?)?;
+    let data = read_mcap(&job.upstream_dir("data")?.join(Kind::DStar.file_name()))?;
+    Ok((model, data))
 }

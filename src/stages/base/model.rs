@@ -7,17 +7,18 @@
 //! environment's discrete actions, or a mean and log-variance per dimension of continuous ones —
 //! and, when λ = `base.obs_weight` > 0, the next-observation target: on the grid the layout is
 //! static within an episode, so p(o_{t+1} | o_{1:t}) is exactly a categorical over the agent's
-//! next cell (our answer to an open question, docs/paper.md).
+//! next cell (our answer to docs/paper.md, Q6).
 
 use super::BaseConfig;
 use crate::data::batch::{ActionTargets, InputSpec, SeqBatch};
-use crate::env::{ActionSpace, EnvConfig};
+use crate::env::{ActionSpace, EnvConfig, Rules};
 use crate::nn::{Transformer, TransformerConfig};
 use crate::tensor::{ParamStore, Tape, Unary, Var};
 use anyhow::{Context, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::path::Path;
+use std::sync::Arc;
 
 /// Name of the weights file in a base job's folder.
 pub const WEIGHTS: &str = "base.safetensors";
@@ -43,9 +44,14 @@ pub struct LossParts {
 }
 
 impl BaseModel {
-    /// A freshly initialised model (seeded by `cfg.seed`).
+    /// A freshly initialised model of the environment `env` (seeded by `cfg.seed`).
     pub fn new(env: &EnvConfig, cfg: &BaseConfig) -> Result<BaseModel> {
-        let rules = env.rules();
+        BaseModel::for_rules(env.rules(), cfg)
+    }
+
+    /// A freshly initialised model of any environment: its observation size, action head and
+    /// horizon come from `rules`.
+    pub fn for_rules(rules: Arc<dyn Rules>, cfg: &BaseConfig) -> Result<BaseModel> {
         let next_obs = if cfg.obs_weight > 0.0 {
             rules.next_obs_classes()
         } else {

@@ -7,7 +7,7 @@
 
 use super::{BaseModel, LossParts, WEIGHTS};
 use crate::data::Dataset;
-use crate::data::batch::{InputSpec, Sampler, SeqBatch, split};
+use crate::data::batch::{Minibatches, SeqBatch, split};
 use crate::job::JobContext;
 use crate::stages::Config;
 use crate::tensor::{ParamStore, Tape, Var};
@@ -39,10 +39,7 @@ impl Trainable for BaseModel {
 
 /// Eq. 5 on minibatches of D's training split, validated on the held-out split.
 struct Pretraining<'a> {
-    data: &'a Dataset,
-    input: InputSpec,
-    sampler: Sampler,
-    batch: usize,
+    batches: Minibatches<'a>,
     val: Vec<SeqBatch>,
 }
 
@@ -50,15 +47,11 @@ impl Objective<BaseModel> for Pretraining<'_> {
     type Batch = SeqBatch;
 
     fn batch(&mut self, _step: usize) -> SeqBatch {
-        SeqBatch::new(
-            self.data,
-            &self.sampler.next_indices(self.batch),
-            &self.input,
-        )
+        self.batches.next_batch()
     }
 
     fn skip(&mut self, _step: usize) {
-        self.sampler.next_indices(self.batch);
+        self.batches.skip();
     }
 
     fn loss(
@@ -108,22 +101,22 @@ pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Res
         .map(|c| SeqBatch::new(data, c, &model.input))
         .collect();
     let mut objective = Pretraining {
-        data,
-        input: model.input.clone(),
-        sampler: Sampler::new(train_idx, crate::seed::derive(cfg.seed, &[1])),
-        batch: cfg.batch,
+        batches: Minibatches::new(
+            data,
+            model.input.clone(),
+            train_idx,
+            cfg.batch,
+            crate::seed::derive(cfg.seed, &[1]),
+        ),
         val,
     };
     let schedule = Schedule {
-        label: "base".into(),
-        steps: cfg.steps,
-        lr: cfg.lr,
-        weight_decay: cfg.weight_decay,
         grad_clip: cfg.grad_clip,
         log_every: cfg.eval_every,
         patience: cfg.patience,
         keep_best: true,
         diverged_hint: "lower base.lr or set base.grad_clip",
+        ..Schedule::new("base", cfg.steps, cfg.lr, cfg.weight_decay)
     };
     let done = fit(model, &mut objective, &schedule, Some(&job.dir), job)?;
     crate::fsio::write_atomic(

@@ -14,7 +14,7 @@ pub mod train;
 
 use super::base::{self, BaseModel};
 use super::{Config, Metrics, Stage, sections};
-use crate::config::{ConfigError, Key, Preset, Section};
+use crate::config::{ConfigError, Preset, Section};
 use crate::data::batch::split;
 use crate::data::{Kind, read_mcap};
 use crate::job::JobContext;
@@ -33,7 +33,7 @@ pub enum BaseMode {
 }
 
 /// How the metacontroller's non-causal sequence embedding s(e_{1:T}) is formed (Eq. 13; the
-/// paper's SSM embedder has an unstated depth and pooling, an open question in docs/paper.md).
+/// paper's SSM embedder has an unstated depth and pooling: docs/paper.md, Q2).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Embedder {
@@ -142,11 +142,11 @@ impl Section for MetaConfig {
             n_z: 8,                  // Table A9
             encoder_hidden: 64,      // Table A9
             decoder_hidden: 32,      // Table A9
-            switch_hidden: 32,       // not given (an open question)
+            switch_hidden: 32,       // not given (Q3)
             n_h: 32,                 // Table A9: GRU n_h
             n_s: 32,                 // Table A9: sequence embedding n_s
-            embedder: Embedder::Last, // an open question: final-state pooling
-            embedder_layers: 1,      // an open question: L_emb not given
+            embedder: Embedder::Last, // Q2: final-state pooling
+            embedder_layers: 1,      // Q2: L_emb not given
             obs_weight: 0.0,         // Table A9: λ = 0
             rank: 16,                // Table A9: low-rank (16) linear controller
             steps: 64_000,           // Table A9
@@ -158,11 +158,10 @@ impl Section for MetaConfig {
             trace_trajectories: 8,
             seed: 0,
         };
-        // With 1/170 of Table A9's budget, α > 0 from the first step keeps every code at the
-        // prior (posterior collapse, measured at α ∈ {0.03, 0.05, 0.1} and lr up to 1e-2): the
-        // codes become useful only after a few hundred free steps. So α is 0 for the first
-        // `kl_warmup` steps and then ramps to its value, and the LR is 3e-3 (README:
-        // Metacontroller).
+        // With a small fraction of Table A9's budget, α > 0 from the first step keeps every code
+        // at the prior (posterior collapse): the codes become useful to the decoder only after a
+        // few hundred free steps. So α is 0 for `kl_warmup` steps and then ramps to its value,
+        // and the lr is higher (docs/presets.md).
         let cpu = MetaConfig {
             layer: 2, // L/2 of the cpu base's 4 blocks
             steps: 3000,
@@ -174,19 +173,13 @@ impl Section for MetaConfig {
         match preset {
             Preset::Paper => paper,
             Preset::Cpu => cpu,
-            // Measured on the ci base (α = 0.1, seed 0): 1,500 steps with a 500-step warm-up reach
-            // boundary F1 0.90; with α from the first step, or ramped from 0 without the free
-            // phase, every code stays at the prior.
+            // The shortest budget at which the ci base's switches align (docs/presets.md).
             Preset::Ci => MetaConfig {
                 steps: 1500,
                 kl_warmup: 500,
                 ..cpu
             },
         }
-    }
-
-    fn keys() -> &'static [Key] {
-        Self::KEYS
     }
 
     fn check(&self) -> Result<(), ConfigError> {

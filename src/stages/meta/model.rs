@@ -5,17 +5,17 @@
 //! Per step t (all on the tape, batched over trajectories):
 //! * s = f_emb(e_{1:T}): the non-causal sequence embedding (n_s; Eq. 13), one vector per
 //!   trajectory, from a stack of `meta.embedder_layers` GRUs over the whole sequence. Our answer to
-//!   the open question of its form (docs/paper.md) is one layer and its state at the last real step
+//!   its open form (docs/paper.md, Q2) is one layer and its state at the last real step
 //!   (`meta.embedder = "last"`); `mean` pools the outputs over the real steps instead,
 //!   `bidirectional` joins a forward and a backward stack's final states (n_s/2 each), and `none`
 //!   drops s (a causal metacontroller, to measure what the non-causal embedding buys).
 //! * h_t = GRU(e_t, h_{t−1}) (n_h; Eq. 12), the causal history.
 //! * (μ_t, log σ²_t) = f_enc(e_t, h_{t−1}, s): a one-hidden-layer MLP (Eq. 15); z̃_t = μ_t + σ_t ⊙ ε
 //!   (reparameterised, Eq. 14).
-//! * β_t = σ(f_switch(e_t, h_{t−1}, z_{t−1})) (Eq. 16), an MLP (its architecture is an open question); with
-//!   `meta.gumbel` the logit gets logistic noise and a temperature (Gumbel-sigmoid, App. C.6);
-//!   with `meta.forced_switch` β ≡ 1 (App. C.4.1).
-//! * z_t = β_t z̃_t + (1 − β_t) z_{t−1} (Eq. 17) with β_1 ≡ 1, so z_1 = z̃_1 (z_0 and β_1 are open questions).
+//! * β_t = σ(f_switch(e_t, h_{t−1}, z_{t−1})) (Eq. 16), an MLP (Q3); with `meta.gumbel` the logit
+//!   gets logistic noise and a temperature (Gumbel-sigmoid, App. C.6); with `meta.forced_switch`
+//!   β ≡ 1 (App. C.4.1).
+//! * z_t = β_t z̃_t + (1 − β_t) z_{t−1} (Eq. 17) with β_1 ≡ 1, so z_1 = z̃_1 (Q5).
 //!   With z_0 = 0 and a learned β_1 the code 0 is a free, noise-free controller: training with
 //!   it collapsed to β ≡ 0 (no switch at all, rate 0) at every α tried, because any sampled z̃
 //!   costs NLL and 0 costs nothing. Every trajectory therefore starts with one switch.

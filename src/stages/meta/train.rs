@@ -9,7 +9,7 @@
 use super::model::{MetaOutput, Metacontroller, Noise};
 use super::{BaseMode, MetaConfig};
 use crate::data::Dataset;
-use crate::data::batch::{InputSpec, Sampler, SeqBatch};
+use crate::data::batch::{Minibatches, SeqBatch};
 use crate::job::JobContext;
 use crate::stages::Config;
 use crate::stages::base::BaseModel;
@@ -121,9 +121,7 @@ impl Trainable for MetaModel {
 
 /// Eq. 3 on minibatches of D*'s training trajectories, with fresh noise every step.
 struct SelfSupervised<'a> {
-    data: &'a Dataset,
-    input: InputSpec,
-    sampler: Sampler,
+    batches: Minibatches<'a>,
     noise: ChaCha8Rng,
     cfg: &'a MetaConfig,
 }
@@ -133,22 +131,15 @@ impl Objective<MetaModel> for SelfSupervised<'_> {
 
     fn batch(&mut self, _step: usize) -> Self::Batch {
         let c = self.cfg;
-        let batch = SeqBatch::new(self.data, &self.sampler.next_indices(c.batch), &self.input);
+        let batch = self.batches.next_batch();
         let noise = Noise::draw(batch.batch, batch.steps, c.n_z, c.gumbel, &mut self.noise);
         (batch, noise)
     }
 
-    /// The noise's shape is all the step's draws depend on: the batch size and its longest
-    /// trajectory.
     fn skip(&mut self, _step: usize) {
         let c = self.cfg;
-        let indices = self.sampler.next_indices(c.batch);
-        let steps = indices
-            .iter()
-            .map(|&i| self.data.trajectories[i].len())
-            .max()
-            .unwrap_or(0);
-        Noise::draw(indices.len(), steps, c.n_z, c.gumbel, &mut self.noise);
+        let (b, steps) = self.batches.skip();
+        Noise::draw(b, steps, c.n_z, c.gumbel, &mut self.noise);
     }
 
     fn loss(
@@ -179,22 +170,20 @@ pub fn train(
 ) -> Result<MetaParts> {
     let c = &config.meta;
     let mut objective = SelfSupervised {
-        data,
-        input: model.base.input.clone(),
-        sampler: Sampler::new(train, crate::seed::derive(c.seed, &[1])),
+        batches: Minibatches::new(
+            data,
+            model.base.input.clone(),
+            train,
+            c.batch,
+            crate::seed::derive(c.seed, &[1]),
+        ),
         noise: ChaCha8Rng::seed_from_u64(crate::seed::derive(c.seed, &[2])),
         cfg: c,
     };
     let schedule = Schedule {
-        label: "meta".into(),
-        steps: c.steps,
-        lr: c.lr,
-        weight_decay: c.weight_decay,
-        grad_clip: 0.0,
         log_every: LOG_EVERY,
-        patience: 0,
-        keep_best: false,
         diverged_hint: "lower meta.lr",
+        ..Schedule::new("meta", c.steps, c.lr, c.weight_decay)
     };
     let done = fit(model, &mut objective, &schedule, dir, job)?;
     Ok(MetaParts {

@@ -14,7 +14,7 @@ const GELU_C: f32 = 0.797_884_6; // √(2/π)
 const GELU_K: f32 = 0.044_715;
 
 /// Expands `$body` once per [`Unary`] variant with `$f` bound to a constant, so each elementwise
-/// loop compiles without a per-element `match` (measured: the ReLU backward ran 3× faster).
+/// loop compiles without a per-element `match`, which would keep it from vectorising.
 macro_rules! per_unary {
     ($u:expr, $f:ident => $body:expr) => {
         match $u {
