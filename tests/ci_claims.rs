@@ -1,8 +1,8 @@
 //! The paper's claims that hold at the `ci` preset, checked on models trained for real (about
-//! 6 minutes on 2 cores): the base model learns the task structure (task-agnostic success far
-//! above random play; docs/paper.md, "Base model"), its residual stream encodes the subgoal best past the input
-//! embedding (Fig. 3), and a metacontroller on the frozen base discovers switches aligned with the
-//! ground-truth subgoal changes (Fig. 6/A3).
+//! 4 minutes on 2 cores): the base model learns the task structure (task-agnostic success far
+//! above random play; docs/paper.md, "Base model"), its residual stream encodes the subgoal best
+//! past the input embedding (Fig. 3), and a metacontroller on the frozen base discovers switches
+//! aligned with the ground-truth subgoal changes (Fig. 6/A3).
 
 use tempo::Config;
 use tempo::config::Preset;
@@ -24,7 +24,7 @@ fn ci_models_reproduce_the_paper_claims() {
 
     // Base model: task-agnostic success on the pretraining tasks, against random play.
     let tasks = config.env.rules().tasks(&config.data.tasks).unwrap();
-    let base = tempo::stages::base::measure(&config, &model, tasks.clone(), true, 7).unwrap();
+    let base = tempo::stages::base::measure(&config, &model, tasks.clone(), true).unwrap();
     let spec = RolloutSpec {
         input: model.input.clone(),
         tasks,

@@ -225,7 +225,10 @@ fn a_continuous_action_environment_trains_and_rolls_out_through_the_same_code() 
             switches: vec![false; b * steps],
         },
     };
-    let schedule = Schedule::new("line", 300, 1e-2, 0.0);
+    let schedule = Schedule {
+        grad_clip: 1.0,
+        ..Schedule::new("line", 500, 3e-3, 0.0)
+    };
     let nll = |m: &BaseModel, o: &Imitate| {
         let mut t = Tape::new(m.store());
         o.loss(m, &mut t, &(), 0).1[0].1
@@ -236,7 +239,16 @@ fn a_continuous_action_environment_trains_and_rolls_out_through_the_same_code() 
     let after = nll(&m, &objective);
     assert!(after < before - 1.0, "Gaussian NLL {before} → {after}");
 
-    // The trained mean (≈ 0.3 > 0) walks the point right: 0.15 per step reaches 0.9 in 6 of 10.
+    // The head's mean learned the demonstrated action.
+    let mean = {
+        let mut t = Tape::new(m.store());
+        let x = m.inputs(&mut t, &objective.batch);
+        let logits = m.forward(&mut t, x);
+        let v = t.value(logits);
+        (0..b * steps).map(|i| v[2 * i]).sum::<f32>() / (b * steps) as f32
+    };
+    assert!((mean - target).abs() < 0.05, "mean action {mean}");
+    // Greedy, that mean walks the point right by ≈ 0.15 a step: 0.9 in 6 or 7 of 10 steps.
     let spec = RolloutSpec {
         input: m.input.clone(),
         tasks: vec![vec![0]],
@@ -247,7 +259,7 @@ fn a_continuous_action_environment_trains_and_rolls_out_through_the_same_code() 
     };
     let greedy = rollout(&spec, &mut ModelPolicy::new(&m, true, 0)).unwrap();
     assert_eq!(greedy.success_rate, 1.0, "{greedy:?}");
-    assert_eq!(greedy.mean_length, 6.0);
+    assert!((6.0..=7.0).contains(&greedy.mean_length), "{greedy:?}");
     let random = rollout(&spec, &mut RandomPolicy::new(1)).unwrap();
     assert!(
         random.failure_rates.contains_key("left_edge_rate"),

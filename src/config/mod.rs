@@ -59,7 +59,8 @@ pub trait Keys {
     const KEYS: &'static [Key];
 }
 
-/// One section of the configuration (`[env]`, `[base]`, …), declared with [`section!`](crate::section).
+/// One section of the configuration (`[env]`, `[base]`, …), declared with
+/// [`section!`](crate::section).
 pub trait Section: Keys + Serialize + DeserializeOwned + Clone {
     /// The section's values in a preset (the `paper` values cite the paper's tables).
     fn preset(preset: Preset) -> Self;

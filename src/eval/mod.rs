@@ -14,10 +14,16 @@ pub mod boundaries;
 
 use crate::data::batch::InputSpec;
 use crate::env::{Actions, Environment, Episodes, Policy, Status, Task};
+use crate::seed::Stream;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::collections::BTreeMap;
+
+/// The seed of rollout round `round` (a batch of fresh episodes) under the spec's seed.
+pub const ROUND: Stream = Stream::new("rollout", "round");
+/// Evaluation's random streams.
+pub const STREAMS: &[Stream] = &[ROUND];
 
 /// Where and how to evaluate.
 #[derive(Clone, Debug)]
@@ -86,7 +92,7 @@ pub fn rollout(spec: &RolloutSpec, policy: &mut dyn Policy) -> anyhow::Result<Ro
         let mut env = rules.make(&Episodes {
             tasks: spec.tasks.clone(),
             batch,
-            seed: crate::seed::derive(spec.seed, &[round]),
+            seed: ROUND.seed(spec.seed, &[round]),
             task_agnostic: spec.task_agnostic,
             encoding: input.encoding,
         })?;

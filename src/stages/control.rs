@@ -11,6 +11,7 @@
 //! checkpoints in `layer-L/` of the run folder, so an interrupted stage resumes where it stopped.
 
 use super::base::policy::{Intervention, ModelPolicy};
+use super::base::train::Imitation;
 use super::base::{self, BaseModel};
 use super::{Config, Metrics, Stage, metrics};
 use crate::config::{ConfigError, Preset, Section};
@@ -20,8 +21,9 @@ use crate::env::Environment;
 use crate::eval::{RolloutSpec, RolloutStats, rollout};
 use crate::job::JobContext;
 use crate::nn::LowRank;
+use crate::seed::Stream;
 use crate::tensor::{Init, Tape, Var};
-use crate::train::{Objective, Scalars, Schedule, fit};
+use crate::train::{Schedule, fit};
 use anyhow::Result;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -87,6 +89,17 @@ impl Section for ControlConfig {
     }
 }
 
+/// Layer `l`'s controllers' initial weights.
+pub const INIT: Stream = Stream::new("control", "init");
+/// The order of the training batches (the same at every layer).
+pub const BATCHES: Stream = Stream::new("control", "batches");
+/// The episodes of the post-training rollouts (the same for every layer and the uncontrolled base).
+pub const ROLLOUT_EPISODES: Stream = Stream::new("control", "rollout episodes");
+/// The actions sampled in those rollouts (unless greedy).
+pub const ROLLOUT_ACTIONS: Stream = Stream::new("control", "rollout actions");
+/// The stage's streams.
+pub const STREAMS: &[Stream] = &[INIT, BATCHES, ROLLOUT_EPISODES, ROLLOUT_ACTIONS];
+
 /// `control`: supervised per-subgoal controllers.
 pub struct ControlStage;
 
@@ -102,6 +115,10 @@ impl Stage for ControlStage {
 
     fn inputs(&self) -> &'static [&'static str] {
         &["data", "base"]
+    }
+
+    fn streams(&self) -> &'static [Stream] {
+        STREAMS
     }
 
     fn check(&self, config: &Config) -> Result<(), ConfigError> {
@@ -244,11 +261,12 @@ pub fn run(
         task_agnostic: false,
         episodes: c.eval_episodes,
         batch: 256,
-        seed: crate::seed::derive(c.seed, &[3]),
+        seed: ROLLOUT_EPISODES.seed(c.seed, &[]),
     };
+    let actions = ROLLOUT_ACTIONS.seed(c.seed, &[]);
     let uncontrolled_post = rollout(
         &spec,
-        &mut ModelPolicy::new(base, config.base.greedy, spec.seed),
+        &mut ModelPolicy::new(base, config.base.greedy, actions),
     )?;
     let mut out = Vec::new();
     for layer in layers {
@@ -257,15 +275,15 @@ pub fn run(
             &mut model,
             layer,
             c.rank,
-            crate::seed::derive(c.seed, &[layer as u64]),
+            INIT.seed(c.seed, &[layer as u64]),
         )?;
         let done = train(config, &mut model, &ctrl, data, job)?;
         let mut switching = GroundTruthSwitching {
             controllers: &ctrl,
             model: &model,
         };
-        let mut policy = ModelPolicy::new(&model, config.base.greedy, spec.seed)
-            .with_intervention(&mut switching);
+        let mut policy =
+            ModelPolicy::new(&model, config.base.greedy, actions).with_intervention(&mut switching);
         let post = rollout(&spec, &mut policy)?;
         out.push(LayerControl {
             layer,
@@ -281,40 +299,6 @@ pub fn run(
     })
 }
 
-/// Action cross-entropy on D* through the frozen upper blocks, each step's controller chosen by
-/// the ground-truth subgoal.
-struct Steering<'a> {
-    batches: Minibatches<'a>,
-    ctrl: &'a SubgoalControllers,
-}
-
-impl Objective<BaseModel> for Steering<'_> {
-    type Batch = SeqBatch;
-
-    fn batch(&mut self, _step: usize) -> SeqBatch {
-        self.batches.next_batch()
-    }
-
-    fn skip(&mut self, _step: usize) {
-        self.batches.skip();
-    }
-
-    fn loss(
-        &self,
-        model: &BaseModel,
-        t: &mut Tape,
-        batch: &SeqBatch,
-        _step: usize,
-    ) -> (Var, Scalars) {
-        let x = model.inputs(t, batch);
-        let logits = model.forward_with(t, x, self.ctrl.layer, |t, e| {
-            self.ctrl.apply(t, e, &batch.subgoals)
-        });
-        let (loss, parts) = model.loss(t, logits, batch);
-        (loss, vec![("nll", parts.action_nll)])
-    }
-}
-
 /// Fits the controllers of one layer in `layer-L/` of the job's folder (resuming there).
 pub fn train(
     config: &Config,
@@ -324,16 +308,20 @@ pub fn train(
     job: &JobContext,
 ) -> Result<crate::train::Fit> {
     let c = &config.control;
-    let mut objective = Steering {
-        batches: Minibatches::new(
-            data,
-            model.input.clone(),
-            (0..data.trajectories.len()).collect(),
-            c.batch,
-            crate::seed::derive(c.seed, &[4]),
-        ),
-        ctrl,
+    let batches = Minibatches::new(
+        data,
+        model.input.clone(),
+        (0..data.trajectories.len()).collect(),
+        c.batch,
+        BATCHES.seed(c.seed, &[]),
+    );
+    // Action cross-entropy on D* through the frozen upper blocks, each step's controller chosen
+    // by its ground-truth subgoal.
+    let steered = |m: &BaseModel, t: &mut Tape, b: &SeqBatch| {
+        let x = m.inputs(t, b);
+        m.forward_with(t, x, ctrl.layer, |t, e| ctrl.apply(t, e, &b.subgoals))
     };
+    let mut objective = Imitation::new(batches, steered, vec![]);
     let schedule = Schedule {
         log_every: LOG_EVERY,
         diverged_hint: "lower control.lr",

@@ -9,6 +9,7 @@ use crate::config::{ConfigError, Preset, Section};
 use crate::data::{Dataset, DatasetMeta, DatasetSummary, Kind, write_mcap};
 use crate::env::{LayoutStats, Trajectory};
 use crate::job::JobContext;
+use crate::seed::Stream;
 use anyhow::Result;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -94,6 +95,10 @@ impl Stage for DataStage {
         sections(config, &["env", "data"])
     }
 
+    fn streams(&self) -> &'static [Stream] {
+        STREAMS
+    }
+
     fn check(&self, config: &Config) -> Result<(), ConfigError> {
         config
             .env
@@ -110,13 +115,12 @@ impl Stage for DataStage {
     }
 }
 
-/// The stream of dataset `kind` under the data seed.
-fn stream(kind: Kind) -> u64 {
-    match kind {
-        Kind::D => 0,
-        Kind::DStar => 1,
-    }
-}
+/// The draws of D's episode `(task, episode)`: its layout, tie-breaking and ε-actions.
+pub const D_EPISODE: Stream = Stream::new("data", "D episode");
+/// The draws of D*'s episode `(task, episode)`.
+pub const DSTAR_EPISODE: Stream = Stream::new("data", "D* episode");
+/// The stage's streams.
+pub const STREAMS: &[Stream] = &[D_EPISODE, DSTAR_EPISODE];
 
 /// Generates dataset `kind` for `config`, in parallel over episodes.
 pub fn generate(config: &Config, kind: Kind) -> anyhow::Result<Dataset> {
@@ -135,8 +139,11 @@ pub fn generate(config: &Config, kind: Kind) -> anyhow::Result<Dataset> {
         .into_par_iter()
         .map(|i| {
             let (task, ep) = (i / per_task, i % per_task);
-            let stream = crate::seed::derive(seed, &[stream(kind), task as u64, ep as u64]);
-            let mut rng = ChaCha8Rng::seed_from_u64(stream);
+            let stream = match kind {
+                Kind::D => D_EPISODE,
+                Kind::DStar => DSTAR_EPISODE,
+            };
+            let mut rng = ChaCha8Rng::seed_from_u64(stream.seed(seed, &[task as u64, ep as u64]));
             let mut stats = LayoutStats::default();
             let t = rules.demonstrate(&tasks[task], task as u16, epsilon, &mut rng, &mut stats)?;
             pb.inc(1);

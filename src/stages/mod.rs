@@ -16,6 +16,7 @@ pub mod probe;
 
 use crate::config::{self, ConfigError, Preset, Section};
 use crate::job::JobContext;
+use crate::seed::Stream;
 use anyhow::Result;
 use serde::Serialize;
 
@@ -53,6 +54,11 @@ pub trait Stage: Send + Sync {
     /// made by older code are not reused.
     fn version(&self) -> u32 {
         1
+    }
+
+    /// The random streams the stage draws from (each a stage-and-purpose name).
+    fn streams(&self) -> &'static [Stream] {
+        &[]
     }
 
     /// Constraints between the stage's section and others (e.g. a layer the base model has),
@@ -191,7 +197,8 @@ pub struct Registry {
 }
 
 impl Registry {
-    /// A registry of the given stages (the sweep framework's self-test and benches build their own).
+    /// A registry of the given stages (the sweep framework's self-test and benches build their
+    /// own).
     pub fn new(stages: Vec<Box<dyn Stage>>) -> Registry {
         Registry { stages }
     }

@@ -11,6 +11,7 @@ use crate::data::Dataset;
 use crate::data::batch::{SeqBatch, split};
 use crate::job::JobContext;
 use crate::nn::Linear;
+use crate::seed::Stream;
 use crate::tensor::{Init, ParamStore, Tape, Var};
 use crate::train::{Objective, Scalars, Schedule, Trainable, fit};
 use anyhow::Result;
@@ -66,6 +67,13 @@ impl Section for ProbeConfig {
     }
 }
 
+/// The split of D* into fitting and scoring trajectories.
+pub const SPLIT: Stream = Stream::new("probe", "split");
+/// Layer `l`'s probe: its initial weights and the rows of its batches.
+pub const FIT: Stream = Stream::new("probe", "fit");
+/// The stage's streams.
+pub const STREAMS: &[Stream] = &[SPLIT, FIT];
+
 /// `probe`: linear probes of the subgoal per layer.
 pub struct ProbeStage;
 
@@ -80,6 +88,10 @@ impl Stage for ProbeStage {
 
     fn inputs(&self) -> &'static [&'static str] {
         &["data", "base"]
+    }
+
+    fn streams(&self) -> &'static [Stream] {
+        STREAMS
     }
 
     fn run(&self, config: &Config, job: &JobContext) -> Result<Metrics> {
@@ -147,7 +159,11 @@ pub fn run(
 ) -> Result<ProbeReport> {
     let p = &config.probe;
     let start = std::time::Instant::now();
-    let (train_idx, val_idx) = split(data.trajectories.len(), p.val_fraction, p.seed);
+    let (train_idx, val_idx) = split(
+        data.trajectories.len(),
+        p.val_fraction,
+        SPLIT.seed(p.seed, &[]),
+    );
     let (train_x, train_y) = residual_features(model, data, &train_idx);
     let (val_x, val_y) = residual_features(model, data, &val_idx);
     let (w, classes) = (model.width(), model.input.rules.subgoals());
@@ -158,7 +174,7 @@ pub fn run(
             y: &train_y,
             width: w,
         };
-        let seed = crate::seed::derive(p.seed, &[l as u64]);
+        let seed = FIT.seed(p.seed, &[l as u64]);
         let probe = LinearProbe::fit(rows, classes, p, seed, &format!("probe l={l}"), job)?;
         layers.push(LayerProbe {
             layer: l,

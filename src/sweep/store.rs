@@ -4,9 +4,10 @@
 //! results/NAME/sweep.toml        the sweep file as last planned
 //! results/NAME/index.csv|.jsonl  one row per run: axis values, status, headline metrics
 //! results/NAME/tmp/plan.json     runs and jobs of that plan (what `tempo status` reports on)
-//! results/NAME/jobs/ID/          finished jobs: job.json, config.toml, summary.json, log.txt, artifacts
-//! results/NAME/tmp/work/         jobs being written (renamed into jobs/ when complete; one
-//!                                stopped on request keeps its folder, marked `.stopped`, to resume)
+//! results/NAME/jobs/ID/          finished jobs: job.json, config.toml, summary.json, log.txt,
+//!                                artifacts
+//! results/NAME/tmp/work/         jobs being written (renamed into jobs/ when complete; a job
+//!                                stopped on request keeps its folder, marked `.stopped`)
 //! results/NAME/tmp/locks/ID.lock held while a process runs job ID
 //! results/NAME/tmp/failed/ID/    the last failed attempt of job ID: error.txt, log.txt
 //! results/NAME/tmp/spec/ID.json  what job ID is (stage, config, upstream): what workers run

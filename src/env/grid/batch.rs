@@ -5,10 +5,14 @@ use crate::env::tasks::{self, Task};
 use crate::env::{
     ActionSpace, Actions, EnvConfig, Environment, LayoutStats, ObsEncoding, Status, StepInfo,
 };
+use crate::seed::Stream;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::any::Any;
 use std::sync::Arc;
+
+/// The draws of slot `slot`'s episodes: their tasks and layouts.
+pub const SLOT: Stream = Stream::new("grid", "slot");
 
 /// Many gridworld-pinpad episodes stepped together. Each slot has its own random stream, so an
 /// episode's layouts do not depend on the batch size or on the other slots.
@@ -55,7 +59,7 @@ impl GridPinpad {
             }
         }
         let rngs = (0..batch)
-            .map(|i| ChaCha8Rng::seed_from_u64(crate::seed::derive(seed, &[i as u64])))
+            .map(|i| ChaCha8Rng::seed_from_u64(SLOT.seed(seed, &[i as u64])))
             .collect();
         let mut env = GridPinpad {
             grid,

@@ -20,6 +20,9 @@ use crate::env::{
 };
 use rand_chacha::ChaCha8Rng;
 
+/// The grid's random streams.
+pub const STREAMS: &[crate::seed::Stream] = &[batch::SLOT];
+
 /// Subgoal labels on the grid: the colour pairs 0-1, 2-3, 4-5, 6-7.
 pub const SUBGOALS: usize = 4;
 

@@ -18,6 +18,7 @@ use crate::data::{Dataset, Kind, read_mcap};
 use crate::env::ObsEncoding;
 use crate::eval::{RolloutSpec, RolloutStats, rollout};
 use crate::job::JobContext;
+use crate::seed::Stream;
 use anyhow::Result;
 use policy::ModelPolicy;
 use serde::Serialize;
@@ -171,6 +172,19 @@ impl Section for BaseConfig {
     }
 }
 
+/// The model's initial weights.
+pub const INIT: Stream = Stream::new("base", "init");
+/// The split of D into training and validation trajectories.
+pub const SPLIT: Stream = Stream::new("base", "split");
+/// The order of the training batches.
+pub const BATCHES: Stream = Stream::new("base", "batches");
+/// The episodes of the evaluation rollouts.
+pub const ROLLOUT_EPISODES: Stream = Stream::new("base", "rollout episodes");
+/// The actions sampled in the evaluation rollouts (unless greedy).
+pub const ROLLOUT_ACTIONS: Stream = Stream::new("base", "rollout actions");
+/// The stage's streams.
+pub const STREAMS: &[Stream] = &[INIT, SPLIT, BATCHES, ROLLOUT_EPISODES, ROLLOUT_ACTIONS];
+
 /// `base`: the pretrained autoregressive model.
 pub struct BaseStage;
 
@@ -185,6 +199,10 @@ impl Stage for BaseStage {
 
     fn inputs(&self) -> &'static [&'static str] {
         &["data"]
+    }
+
+    fn streams(&self) -> &'static [Stream] {
+        STREAMS
     }
 
     fn run(&self, config: &Config, job: &JobContext) -> Result<Metrics> {
@@ -203,25 +221,26 @@ pub struct BaseReport {
     pub rollout_steps_per_s: f64,
 }
 
-/// Rollout statistics of `model` on `tasks`.
+/// Rollout statistics of `model` on `tasks` (`base.eval_episodes` episodes).
 pub fn measure(
     config: &Config,
     model: &BaseModel,
     tasks: Vec<Vec<u8>>,
     task_agnostic: bool,
-    seed: u64,
 ) -> Result<RolloutStats> {
+    let seed = config.base.seed;
     let spec = RolloutSpec {
         input: model.input.clone(),
         tasks,
         task_agnostic,
         episodes: config.base.eval_episodes,
         batch: 256,
-        seed,
+        seed: ROLLOUT_EPISODES.seed(seed, &[]),
     };
+    let actions = ROLLOUT_ACTIONS.seed(seed, &[]);
     rollout(
         &spec,
-        &mut ModelPolicy::new(model, config.base.greedy, seed),
+        &mut ModelPolicy::new(model, config.base.greedy, actions),
     )
 }
 
@@ -234,9 +253,8 @@ pub fn run(config: &Config, data_dir: &Path, job: &JobContext) -> Result<BaseRep
         .tasks(&config.data.tasks)
         .map_err(anyhow::Error::msg)?;
     let start = Instant::now();
-    let seed = crate::seed::derive(config.base.seed, &[2]);
-    let pretrain = measure(config, &model, pre_tasks, true, seed)?;
-    let post = measure(config, &model, vec![rules.post_task()], false, seed)?;
+    let pretrain = measure(config, &model, pre_tasks, true)?;
+    let post = measure(config, &model, vec![rules.post_task()], false)?;
     let steps = (pretrain.mean_length + post.mean_length) * config.base.eval_episodes as f64;
     Ok(BaseReport {
         train,

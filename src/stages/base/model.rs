@@ -72,7 +72,7 @@ impl BaseModel {
             act: Unary::Relu,
         };
         let mut store = ParamStore::new();
-        let mut rng = ChaCha8Rng::seed_from_u64(crate::seed::derive(cfg.seed, &[0xBA5E]));
+        let mut rng = ChaCha8Rng::seed_from_u64(super::INIT.seed(cfg.seed, &[]));
         let net = Transformer::new(&mut store, tcfg, &mut rng)?;
         Ok(BaseModel {
             net,

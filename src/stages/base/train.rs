@@ -37,13 +37,37 @@ impl Trainable for BaseModel {
     }
 }
 
-/// Eq. 5 on minibatches of D's training split, validated on the held-out split.
-struct Pretraining<'a> {
+/// The logits of a batch through some forward pass of the base model: the plain model, or the
+/// model under an intervention (the supervised controllers).
+pub trait Forward: Fn(&BaseModel, &mut Tape, &SeqBatch) -> Var {}
+impl<F: Fn(&BaseModel, &mut Tape, &SeqBatch) -> Var> Forward for F {}
+
+/// The plain model's logits.
+pub fn plain(model: &BaseModel, t: &mut Tape, batch: &SeqBatch) -> Var {
+    let x = model.inputs(t, batch);
+    model.forward(t, x)
+}
+
+/// Imitating the demonstrations (Eq. 5): the NLL of each minibatch's actions (plus λ times that
+/// of its next observations) through `forward`, validated on held-out batches when there are any.
+pub struct Imitation<'a, F> {
     batches: Minibatches<'a>,
+    forward: F,
     val: Vec<SeqBatch>,
 }
 
-impl Objective<BaseModel> for Pretraining<'_> {
+impl<'a, F: Forward> Imitation<'a, F> {
+    /// Training on `batches` through `forward`, validated on `val` (empty: no validation).
+    pub fn new(batches: Minibatches<'a>, forward: F, val: Vec<SeqBatch>) -> Self {
+        Imitation {
+            batches,
+            forward,
+            val,
+        }
+    }
+}
+
+impl<F: Forward> Objective<BaseModel> for Imitation<'_, F> {
     type Batch = SeqBatch;
 
     fn batch(&mut self, _step: usize) -> SeqBatch {
@@ -54,15 +78,8 @@ impl Objective<BaseModel> for Pretraining<'_> {
         self.batches.skip();
     }
 
-    fn loss(
-        &self,
-        model: &BaseModel,
-        t: &mut Tape,
-        batch: &SeqBatch,
-        _step: usize,
-    ) -> (Var, Scalars) {
-        let x = model.inputs(t, batch);
-        let logits = model.forward(t, x);
+    fn loss(&self, model: &BaseModel, t: &mut Tape, batch: &SeqBatch, _: usize) -> (Var, Scalars) {
+        let logits = (self.forward)(model, t, batch);
         let (loss, parts) = model.loss(t, logits, batch);
         let mut scalars = vec![("nll", parts.action_nll)];
         scalars.extend(parts.action_acc.map(|a| ("acc", a)));
@@ -73,7 +90,7 @@ impl Objective<BaseModel> for Pretraining<'_> {
         if self.val.is_empty() {
             return None;
         }
-        let v = evaluate(model, &self.val);
+        let v = evaluate(model, &self.val, &self.forward);
         let mut scalars = vec![("nll", v.action_nll)];
         scalars.extend(v.action_acc.map(|a| ("acc", a)));
         scalars.push(("obs_nll", v.obs_nll));
@@ -95,21 +112,23 @@ pub fn train(
 /// The fit of an existing model (so tests can hand it a poisoned one); writes `base.safetensors`.
 pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Result<TrainSummary> {
     let cfg = model.cfg.clone();
-    let (train_idx, val_idx) = split(data.trajectories.len(), cfg.val_fraction, cfg.seed);
+    let (train_idx, val_idx) = split(
+        data.trajectories.len(),
+        cfg.val_fraction,
+        super::SPLIT.seed(cfg.seed, &[]),
+    );
     let val: Vec<SeqBatch> = val_idx
         .chunks(cfg.batch.max(1))
         .map(|c| SeqBatch::new(data, c, &model.input))
         .collect();
-    let mut objective = Pretraining {
-        batches: Minibatches::new(
-            data,
-            model.input.clone(),
-            train_idx,
-            cfg.batch,
-            crate::seed::derive(cfg.seed, &[1]),
-        ),
-        val,
-    };
+    let batches = Minibatches::new(
+        data,
+        model.input.clone(),
+        train_idx,
+        cfg.batch,
+        super::BATCHES.seed(cfg.seed, &[]),
+    );
+    let mut objective = Imitation::new(batches, plain, val);
     let schedule = Schedule {
         grad_clip: cfg.grad_clip,
         log_every: cfg.eval_every,
@@ -123,7 +142,7 @@ pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Res
         &job.dir.join(WEIGHTS),
         &crate::tensor::io::to_bytes(&model.store)?,
     )?;
-    let val = evaluate(model, &objective.val);
+    let val = evaluate(model, &objective.val, &plain);
     Ok(TrainSummary {
         steps: done.steps,
         best_step: done.best_step,
@@ -136,14 +155,14 @@ pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Res
     })
 }
 
-/// Mean loss parts over `batches`, weighted by real steps, without recording gradients.
-pub fn evaluate(model: &BaseModel, batches: &[SeqBatch]) -> LossParts {
+/// Mean loss parts over `batches` through `forward`, weighted by real steps, without recording
+/// gradients.
+pub fn evaluate(model: &BaseModel, batches: &[SeqBatch], forward: &impl Forward) -> LossParts {
     let (mut sum, mut acc, mut n) = (LossParts::default(), None::<f32>, 0.0);
     for b in batches {
         let mut t = Tape::new(&model.store);
         t.set_grad_enabled(false);
-        let x = model.inputs(&mut t, b);
-        let logits = model.forward(&mut t, x);
+        let logits = forward(model, &mut t, b);
         let (_, p) = model.loss(&mut t, logits, b);
         let w = b.real_steps() as f32;
         sum.action_nll += p.action_nll * w;

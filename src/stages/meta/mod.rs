@@ -18,6 +18,7 @@ use crate::config::{ConfigError, Preset, Section};
 use crate::data::batch::split;
 use crate::data::{Kind, read_mcap};
 use crate::job::JobContext;
+use crate::seed::Stream;
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 use train::{MetaModel, MetaParts};
@@ -196,6 +197,17 @@ impl Section for MetaConfig {
     }
 }
 
+/// The metacontroller's initial weights.
+pub const INIT: Stream = Stream::new("meta", "init");
+/// The split of D* into training and held-out trajectories.
+pub const SPLIT: Stream = Stream::new("meta", "split");
+/// The order of the training batches.
+pub const BATCHES: Stream = Stream::new("meta", "batches");
+/// The reparameterisation (and Gumbel) noise of each training step.
+pub const NOISE: Stream = Stream::new("meta", "noise");
+/// The stage's streams.
+pub const STREAMS: &[Stream] = &[INIT, SPLIT, BATCHES, NOISE];
+
 /// `meta`: the metacontroller. On a frozen base it reads the `base` job; co-training starts from
 /// a fresh base (App. C.4.2), so it needs no base job, but its hash then covers the base
 /// architecture itself.
@@ -227,6 +239,10 @@ impl Stage for MetaStage {
             BaseMode::Frozen => sections(config, &["meta"]),
             BaseMode::Cotrain => sections(config, &["meta", "base"]),
         }
+    }
+
+    fn streams(&self) -> &'static [Stream] {
+        STREAMS
     }
 
     fn check(&self, config: &Config) -> Result<(), ConfigError> {
@@ -276,7 +292,7 @@ pub fn run(config: &Config, job: &JobContext) -> Result<MetaReport> {
     let (train_idx, val_idx) = split(
         data.trajectories.len(),
         config.meta.val_fraction,
-        config.meta.seed,
+        SPLIT.seed(config.meta.seed, &[]),
     );
     if val_idx.is_empty() || train_idx.is_empty() {
         bail!(

@@ -54,7 +54,7 @@ impl MetaModel {
         for id in ids {
             base.store.set_frozen(id, frozen);
         }
-        let mut rng = ChaCha8Rng::seed_from_u64(crate::seed::derive(config.meta.seed, &[0x3E7A]));
+        let mut rng = ChaCha8Rng::seed_from_u64(super::INIT.seed(config.meta.seed, &[]));
         let width = base.width();
         let meta = Metacontroller::new(&mut base.store, &config.meta, width, &mut rng)?;
         Ok(MetaModel { base, meta })
@@ -175,9 +175,9 @@ pub fn train(
             model.base.input.clone(),
             train,
             c.batch,
-            crate::seed::derive(c.seed, &[1]),
+            super::BATCHES.seed(c.seed, &[]),
         ),
-        noise: ChaCha8Rng::seed_from_u64(crate::seed::derive(c.seed, &[2])),
+        noise: ChaCha8Rng::seed_from_u64(super::NOISE.seed(c.seed, &[])),
         cfg: c,
     };
     let schedule = Schedule {
