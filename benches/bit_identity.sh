@@ -5,11 +5,13 @@
 # (benches/identity/compare.py: weights, datasets and traces byte for byte, metrics without timings).
 #
 # Usage: benches/bit_identity.sh [BASELINE_REV] [--log-changed STAGE ...]
-#   BASELINE_REV defaults to 8bc1f23 (main before the architecture change). Takes ~5 minutes on
-#   2 cores. Work files go to target/identity/.
+#   BASELINE_REV defaults to HEAD (did the uncommitted change alter any number?). The architecture
+#   change was checked with `benches/bit_identity.sh 8bc1f23 --log-changed meta` at ede5188 (the
+#   metacontroller's metrics.jsonl changed format on purpose). Takes ~5 minutes on 2 cores; work
+#   files go to target/identity/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-rev=${1:-8bc1f23}
+rev=$(git rev-parse --short "${1:-HEAD}^{commit}")
 shift || true
 work=$PWD/target/identity
 mkdir -p "$work"

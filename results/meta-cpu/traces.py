@@ -1,4 +1,4 @@
-"""Reads the β/z traces that `tempo meta train` writes (RUN/traces.mcap, channel /meta) and prints,
+"""Reads the β/z traces that `tempo meta` writes (RUN/traces.mcap, channel /meta) and prints,
 per run: β at the switches (β > 0.5, t ≥ 1) and between them (quantiles), and how much of the
 code at the middle of each true segment a linear map explains (R²) from the segment's net
 displacement, its subgoal (one-hot) and its order in the trajectory (one-hot).
@@ -22,7 +22,7 @@ def trajectories(run):
                 d = json.loads(message.data)
                 steps.setdefault(d['trajectory'], []).append(d)
     if not steps:
-        sys.exit(f'{path}: no /meta messages (is it a `tempo meta train` trace?)')
+        sys.exit(f'{path}: no /meta messages (is it a `tempo meta` trace?)')
     return [sorted(s, key=lambda d: d['t']) for s in steps.values()]
 
 
