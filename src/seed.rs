@@ -1,7 +1,8 @@
 //! Random streams by name: every random draw in tempo comes from a config seed through a named
 //! [`Stream`] — its owner (a stage, or the part of tempo that draws) and its purpose — and a path
 //! of indices (task, episode, slot, layer, …). Streams of different names or paths never share
-//! seeds, whatever the indices, and results do not depend on thread count or batch order.
+//! seeds, whatever the indices, and no draw depends on batch order (datasets do not depend on
+//! the thread count either; training is bit-identical for a given thread count).
 //!
 //! Each module declares its streams as constants and lists them (`STREAMS`), and a stage returns
 //! its list from [`Stage::streams`](crate::stages::Stage::streams), so a test can check that every

@@ -126,18 +126,38 @@ impl Fit {
     }
 }
 
-/// Where a fit stands; `checkpoint/state.json`.
+/// Where a fit stands; `checkpoint/state.json`. Numbers are stored as their bits ([`Bits`]), so a
+/// non-finite one (a NaN accuracy over nothing, an infinite observation NLL) cannot make the
+/// file unreadable and every value resumes exactly.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 struct State {
     step: usize,
-    best_score: Option<f32>,
+    best_score: Option<Bits>,
     best_step: usize,
     stale: usize,
     early_stopped: bool,
-    /// Sums over the steps since the last log line (names as logged), and their count.
-    window: Vec<(String, f32)>,
+    /// Sums of each logged number over the steps since the last log line, and their count.
+    window: Vec<(String, Bits)>,
+    window_norm: Bits,
     window_steps: usize,
-    last: Vec<(String, f32)>,
+    last: Vec<(String, Bits)>,
+}
+
+/// An `f32` written as its bit pattern.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(transparent)]
+struct Bits(u32);
+
+impl Bits {
+    fn get(self) -> f32 {
+        f32::from_bits(self.0)
+    }
+}
+
+impl From<f32> for Bits {
+    fn from(v: f32) -> Bits {
+        Bits(v.to_bits())
+    }
 }
 
 /// Fits `model` to `objective` under `schedule`; with a `dir`, logs, checkpoints and resumes there.
@@ -154,6 +174,7 @@ pub fn fit<M: Trainable, O: Objective<M>>(
     if let Some(dir) = dir {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let ckpt = dir.join("checkpoint");
+        recover_checkpoint(&ckpt)?;
         if ckpt.join("state.json").exists() {
             state = resume(model.store_mut(), &mut adam, &ckpt)?;
             for step in 0..state.step {
@@ -176,12 +197,13 @@ pub fn fit<M: Trainable, O: Objective<M>>(
             if let Some(dir) = dir {
                 checkpoint(model.store(), &adam, &state, &dir.join("checkpoint"))?;
             }
-            bail!(
-                "{}: stopped at step {} of {}; run the same command again to resume",
-                s.label,
-                state.step,
-                s.steps
-            );
+            return Err(Stopped {
+                label: s.label.clone(),
+                step: state.step,
+                steps: s.steps,
+                resumable: dir.is_some(),
+            }
+            .into());
         }
         let batch = objective.batch(state.step);
         let (mut grads, parts) = {
@@ -200,6 +222,14 @@ pub fn fit<M: Trainable, O: Objective<M>>(
         };
         // At an infinite bound clipping only measures the norm.
         let norm = clip_grad_norm(&mut grads, max_norm);
+        if !norm.is_finite() {
+            bail!(
+                "{} training diverged: the gradient norm is {norm} at step {}; {}",
+                s.label,
+                state.step,
+                s.diverged_hint
+            );
+        }
         adam.step(model.store_mut(), &grads);
         state.step += 1;
         accumulate(&mut state, &parts, norm);
@@ -231,22 +261,60 @@ pub fn fit<M: Trainable, O: Objective<M>>(
         early_stopped: state.early_stopped,
         seconds,
         steps_per_s: (state.step - first) as f64 / seconds.max(1e-9),
-        last: state.last,
+        last: state
+            .last
+            .iter()
+            .map(|(n, v)| (n.clone(), v.get()))
+            .collect(),
     })
 }
 
-/// Adds one step's numbers to the window of the next log line.
+/// The error of a fit stopped on request (Ctrl-C, SIGTERM); the sweep keeps the job's folder
+/// when this is why the job ended.
+#[derive(Debug)]
+pub struct Stopped {
+    label: String,
+    step: usize,
+    steps: usize,
+    resumable: bool,
+}
+
+impl std::fmt::Display for Stopped {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{}: stopped at step {} of {}; ",
+            self.label, self.step, self.steps
+        )?;
+        f.write_str(if self.resumable {
+            "run the same command again to resume"
+        } else {
+            "it has no checkpoints and starts over when run again"
+        })
+    }
+}
+
+impl std::error::Error for Stopped {}
+
+/// Whether `e` (or an error it wraps) is a [`Stopped`].
+pub fn is_stopped(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| c.is::<Stopped>())
+}
+
+/// Adds one step's numbers to the window of the next log line, by name.
 fn accumulate(state: &mut State, parts: &Scalars, grad_norm: f32) {
-    if state.window.is_empty() {
-        state.window = parts.iter().map(|(n, _)| (n.to_string(), 0.0)).collect();
-        state.window.push(("grad_norm".into(), 0.0));
+    for &(name, v) in parts {
+        match state.window.iter_mut().find(|(n, _)| n == name) {
+            Some((_, sum)) => *sum = (sum.get() + v).into(),
+            None => state.window.push((name.to_string(), v.into())),
+        }
     }
-    let values = parts.iter().map(|&(_, v)| v).chain([grad_norm]);
-    for ((_, sum), v) in state.window.iter_mut().zip(values) {
-        *sum += v;
-    }
+    state.window_norm = (state.window_norm.get() + grad_norm).into();
     state.window_steps += 1;
-    state.last = parts.iter().map(|&(n, v)| (n.to_string(), v)).collect();
+    state.last = parts
+        .iter()
+        .map(|&(n, v)| (n.to_string(), v.into()))
+        .collect();
 }
 
 /// The log step: validation, the metrics line, the best weights and the early-stopping count.
@@ -261,16 +329,16 @@ fn log_step<M: Trainable, O: Objective<M>>(
     let val = objective.validate(model);
     let n = state.window_steps.max(1) as f32;
     let mut line = vec![("step".to_string(), state.step.to_string())];
-    let (norm, parts) = state.window.split_last().expect("a step was taken");
-    for (name, sum) in parts {
-        line.push((format!("train_{name}"), json(sum / n)));
+    for (name, sum) in &state.window {
+        line.push((format!("train_{name}"), json(sum.get() / n)));
     }
     for (name, v) in val.iter().flat_map(|(scalars, _)| scalars) {
         line.push((format!("val_{name}"), json(*v)));
     }
-    line.push(("grad_norm".into(), json(norm.1 / n)));
+    line.push(("grad_norm".into(), json(state.window_norm.get() / n)));
     line.push(("steps_per_s".into(), steps_per_s.to_string()));
     state.window.clear();
+    state.window_norm = Bits::default();
     state.window_steps = 0;
     if let Some(dir) = dir {
         let text: Vec<String> = line
@@ -283,8 +351,8 @@ fn log_step<M: Trainable, O: Objective<M>>(
         )?;
     }
     match val {
-        Some((_, score)) if state.best_score.is_none_or(|b| score < b) => {
-            state.best_score = Some(score);
+        Some((_, score)) if state.best_score.is_none_or(|b| score < b.get()) => {
+            state.best_score = Some(score.into());
             state.best_step = state.step;
             state.stale = 0;
             if let (true, Some(dir)) = (s.keep_best, dir) {
@@ -333,6 +401,20 @@ fn trim_log(path: &Path, step: usize) -> Result<()> {
     crate::fsio::write_atomic(path, kept.as_bytes())
 }
 
+/// A checkpoint whose swap was interrupted (killed between moving the old one aside and the new
+/// one into place) is restored from the old one, which is complete.
+fn recover_checkpoint(dir: &Path) -> Result<()> {
+    let old = dir.with_extension("old");
+    if !dir.join("state.json").exists() && old.join("state.json").exists() {
+        if dir.exists() {
+            std::fs::remove_dir_all(dir)?;
+        }
+        std::fs::rename(&old, dir)
+            .with_context(|| format!("cannot restore {} from {}", dir.display(), old.display()))?;
+    }
+    Ok(())
+}
+
 fn checkpoint(store: &ParamStore, adam: &AdamW, state: &State, dir: &Path) -> Result<()> {
     let tmp = dir.with_extension("tmp");
     if tmp.exists() {
@@ -369,4 +451,29 @@ fn resume(store: &mut ParamStore, adam: &mut AdamW, dir: &Path) -> Result<State>
     )
     .with_context(ctx)?;
     Ok(state)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Bits, State};
+
+    #[test]
+    fn a_state_with_non_finite_numbers_reads_back_exactly() {
+        let state = State {
+            step: 7,
+            best_score: Some(f32::NAN.into()),
+            window: vec![
+                ("obs".into(), f32::INFINITY.into()),
+                ("acc".into(), 0.25.into()),
+            ],
+            window_norm: f32::NEG_INFINITY.into(),
+            window_steps: 3,
+            last: vec![("nll".into(), Bits::from(-0.0))],
+            ..State::default()
+        };
+        let text = serde_json::to_string(&state).unwrap();
+        let back: State = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, state, "bit patterns compare exactly, NaN included");
+        assert!(back.best_score.unwrap().get().is_nan());
+    }
 }

@@ -197,6 +197,37 @@ fn training_resumes_from_its_checkpoint_exactly() {
 }
 
 #[test]
+fn a_checkpoint_swap_killed_midway_resumes_from_the_old_checkpoint() {
+    let cfg = config();
+    let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();
+    let train = |steps: usize, dir: &std::path::Path| {
+        tempo::stages::base::train::train(
+            &small_training(&cfg, steps),
+            &d,
+            &JobContext::detached(dir),
+        )
+        .unwrap()
+        .0
+    };
+    let (straight, resumed) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let a = train(6, straight.path());
+    train(4, resumed.path());
+    // Killed between moving the old checkpoint aside and the new one into place.
+    let ckpt = resumed.path().join("checkpoint");
+    std::fs::rename(&ckpt, resumed.path().join("checkpoint.old")).unwrap();
+    std::fs::create_dir_all(&ckpt).unwrap();
+    let b = train(6, resumed.path());
+    let w = |m: &BaseModel| tempo::tensor::io::to_bytes(&m.store).unwrap();
+    assert_eq!(w(&a), w(&b), "resumed from step 4, not from scratch");
+    let lines = std::fs::read_to_string(resumed.path().join("metrics.jsonl")).unwrap();
+    assert_eq!(
+        lines.lines().count(),
+        3,
+        "the log kept its lines up to step 4"
+    );
+}
+
+#[test]
 fn a_nan_loss_stops_training_naming_the_step() {
     let cfg = config();
     let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();

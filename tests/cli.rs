@@ -164,4 +164,26 @@ fn stage_commands_check_their_upstream_folders() {
         !base.exists(),
         "nothing is written before the inputs are checked"
     );
+    // A finished run of another stage, or one missing its outputs, is not a data run.
+    let small = [
+        "--preset",
+        "ci",
+        "--set",
+        "data.episodes_per_task=1",
+        "--set",
+        "data.star_episodes_per_task=1",
+    ];
+    let run = |head: &[&str]| tempo(&[head, &small[..]].concat());
+    let o = run(&["data", "--out", data.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    std::fs::remove_file(data.join("D.mcap")).unwrap();
+    let o = run(&[
+        "base",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        base.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no D.mcap there"), "{err}");
 }

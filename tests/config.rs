@@ -157,6 +157,17 @@ fn every_key_has_a_doc_line_and_every_number_a_range() {
             doc.range.is_some(),
             "{key}: a number needs a range"
         );
+        let fits = matches!(
+            (doc.range, c.get(&key).unwrap()),
+            (
+                Some(tempo::config::Range::Int { .. }),
+                toml::Value::Integer(_)
+            ) | (
+                Some(tempo::config::Range::Float { .. }),
+                toml::Value::Float(_)
+            ) | (None, _)
+        );
+        assert!(fits, "{key}: its range does not fit its type");
     }
 }
 

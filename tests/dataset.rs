@@ -118,8 +118,16 @@ fn writing_never_overwrites() {
     let err = write_mcap(&path, &d, 0).unwrap_err();
     assert!(err.to_string().contains("already exists"), "{err}");
     assert_eq!(std::fs::read(&path).unwrap(), before);
-    let err = tempo::stages::data::run(&small(), dir.path()).unwrap_err();
+    // The data stage keeps a file made with its own settings (an interrupted run resuming) …
+    let summary = tempo::stages::data::run(&small(), dir.path()).unwrap();
+    assert_eq!(summary.d_star.episodes, d.trajectories.len());
+    assert_eq!(std::fs::read(&path).unwrap(), before);
+    // … and refuses one made with other settings, leaving it untouched.
+    let mut other = small();
+    other.data.seed = 1;
+    let err = tempo::stages::data::run(&other, dir.path()).unwrap_err();
     assert!(err.to_string().contains("refusing to overwrite"), "{err}");
+    assert_eq!(std::fs::read(&path).unwrap(), before);
 }
 
 #[test]

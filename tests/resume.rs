@@ -183,4 +183,56 @@ fn a_sweep_stopped_mid_training_resumes_its_job_to_the_same_weights() {
         weights(&job.path().join("base.safetensors"))
     };
     assert_eq!(base("a"), base("b"));
+
+    // SIGKILL gives no chance to stop cleanly: the next run still continues from the last
+    // checkpoint the dead attempt left in its work folder.
+    std::fs::write(d.join("c.toml"), sweep("c")).unwrap();
+    let mut child = tempo(d)
+        .args(["run", "c.toml", "--jobs", "1"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let work = d.join("results/c/tmp/work");
+    let t0 = Instant::now();
+    let progressed = || {
+        let state = std::fs::read_dir(&work)
+            .ok()?
+            .flatten()
+            .map(|e| e.path().join("checkpoint/state.json"))
+            .find(|p| p.exists())?;
+        let text = std::fs::read_to_string(state).ok()?;
+        (!text.contains("\"step\": 25,")).then_some(())
+    };
+    while progressed().is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(120), "no checkpoint");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    ok(tempo(d)
+        .args(["run", "c.toml", "--jobs", "1"])
+        .output()
+        .unwrap());
+    assert_eq!(base("a"), base("c"));
+    let job_file = |store: &str, file: &str| {
+        let job = std::fs::read_dir(d.join("results").join(store).join("jobs"))
+            .unwrap()
+            .flatten()
+            .find(|e| e.file_name().to_string_lossy().starts_with("base-"))
+            .unwrap();
+        std::fs::read_to_string(job.path().join(file)).unwrap()
+    };
+    let metrics = job_file("c", "metrics.jsonl");
+    assert_eq!(
+        metrics.lines().count(),
+        400 / 25,
+        "one line per validation, none twice"
+    );
+    // Both attempts wrote to the one folder's log: the second continued the first's folder.
+    for store in ["b", "c"] {
+        let log = job_file(store, "log.txt");
+        assert_eq!(log.matches(" attempt 1 of 1").count(), 2, "{store}: {log}");
+    }
+    assert!(job_file("b", "log.txt").contains("stopped at step"));
 }

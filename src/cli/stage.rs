@@ -49,7 +49,7 @@ pub fn run(registry: &Registry, stage: &dyn Stage, m: &ArgMatches) -> Result<()>
                 stage.name()
             );
         };
-        check_finished(name, dir)?;
+        check_finished(registry, name, dir)?;
         check_same_config(registry, name, dir, &config)
             .with_context(|| format!("--{name} {}", dir.display()))?;
         upstream.insert(name.to_string(), dir.clone());
@@ -70,11 +70,16 @@ pub fn run(registry: &Registry, stage: &dyn Stage, m: &ArgMatches) -> Result<()>
     Ok(())
 }
 
-/// An upstream folder must hold a finished run (its summary).
-fn check_finished(stage: &str, dir: &Path) -> Result<()> {
-    if !dir.join(SUMMARY).is_file() {
+/// An upstream folder must hold a finished run of that stage: its summary and its outputs.
+fn check_finished(registry: &Registry, stage: &str, dir: &Path) -> Result<()> {
+    let outputs = registry.get(stage).map_or(&[][..], |s| s.outputs());
+    if let Some(missing) = [SUMMARY]
+        .iter()
+        .chain(outputs)
+        .find(|f| !dir.join(f).is_file())
+    {
         bail!(
-            "--{stage} {}: not a finished `tempo {stage}` run (no {SUMMARY} there)",
+            "--{stage} {}: not a finished `tempo {stage}` run (no {missing} there)",
             dir.display()
         );
     }

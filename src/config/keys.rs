@@ -114,6 +114,12 @@ impl Range {
                     && if lo_open { *v > lo } else { *v >= lo }
                     && if hi_open { *v < hi } else { *v <= hi }
             }
+            (_, toml::Value::Integer(_) | toml::Value::Float(_)) => {
+                return Err(ConfigError::invalid(
+                    key,
+                    format!("its declared range {self} does not fit its value {value}"),
+                ));
+            }
             _ => return Ok(()),
         };
         if ok { Ok(()) } else { Err(bad()) }

@@ -18,9 +18,9 @@ pub struct DatasetSummary {
     #[serde(flatten)]
     pub failure_rates: BTreeMap<String, f64>,
     pub truncated_rate: f64,
-    /// Layouts rejected as blocked, per accepted layout.
+    /// Layouts rejected as blocked (some next colour unreachable).
     pub rejected_blocked: u64,
-    /// Layouts rejected as too long for T, per accepted layout.
+    /// Layouts rejected as too long for T.
     pub rejected_too_long: u64,
     pub seconds: f64,
     pub bytes: u64,

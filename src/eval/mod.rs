@@ -78,6 +78,10 @@ impl RolloutStats {
 
 /// Runs `spec.episodes` episodes of `policy` and measures them.
 pub fn rollout(spec: &RolloutSpec, policy: &mut dyn Policy) -> anyhow::Result<RolloutStats> {
+    anyhow::ensure!(
+        spec.batch > 0,
+        "a rollout needs a batch of at least one episode"
+    );
     let input = &spec.input;
     let rules = &input.rules;
     let dim = input.dim();

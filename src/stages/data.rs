@@ -6,7 +6,7 @@
 
 use super::{Config, Metrics, Stage, metrics, sections};
 use crate::config::{ConfigError, Preset, Section};
-use crate::data::{Dataset, DatasetMeta, DatasetSummary, Kind, write_mcap};
+use crate::data::{Dataset, DatasetMeta, DatasetSummary, Kind, read_mcap, write_mcap};
 use crate::env::{LayoutStats, Trajectory};
 use crate::job::JobContext;
 use crate::seed::Stream;
@@ -95,6 +95,10 @@ impl Stage for DataStage {
         sections(config, &["env", "data"])
     }
 
+    fn outputs(&self) -> &'static [&'static str] {
+        &["D.mcap", "Dstar.mcap"]
+    }
+
     fn streams(&self) -> &'static [Stream] {
         STREAMS
     }
@@ -179,19 +183,29 @@ pub struct DataSummary {
     pub d_star: DatasetSummary,
 }
 
-/// Writes `D.mcap` and `Dstar.mcap` into `dir` (which must not hold them yet).
+/// Writes `D.mcap` and `Dstar.mcap` into `dir`. A dataset file already there is kept when it was
+/// generated with this environment and these data settings (an interrupted run resuming), and is
+/// never overwritten otherwise.
 pub fn run(config: &Config, dir: &Path) -> anyhow::Result<DataSummary> {
     std::fs::create_dir_all(dir)?;
     let one = |kind: Kind| -> anyhow::Result<DatasetSummary> {
         let path = dir.join(kind.file_name());
-        anyhow::ensure!(
-            !path.exists(),
-            "{} already exists: refusing to overwrite it (choose another --out or remove it)",
-            path.display()
-        );
         let start = Instant::now();
-        let dataset = generate(config, kind)?;
-        write_mcap(&path, &dataset, config.data.trace_episodes)?;
+        let dataset = if path.exists() {
+            let stored = read_mcap(&path)?;
+            let made_with: Config = toml::from_str(&stored.meta.config_toml)?;
+            anyhow::ensure!(
+                (&made_with.env, &made_with.data) == (&config.env, &config.data),
+                "{} already exists and was generated with other settings: refusing to overwrite \
+                 it (choose another --out or remove it)",
+                path.display()
+            );
+            stored
+        } else {
+            let dataset = generate(config, kind)?;
+            write_mcap(&path, &dataset, config.data.trace_episodes)?;
+            dataset
+        };
         let bytes = std::fs::metadata(&path)?.len();
         Ok(DatasetSummary::of(
             &dataset,

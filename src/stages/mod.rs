@@ -56,6 +56,12 @@ pub trait Stage: Send + Sync {
         1
     }
 
+    /// Files every finished run of the stage holds besides `summary.json` (what `--NAME DIR`
+    /// must contain).
+    fn outputs(&self) -> &'static [&'static str] {
+        &[]
+    }
+
     /// The random streams the stage draws from (each a stage-and-purpose name).
     fn streams(&self) -> &'static [Stream] {
         &[]

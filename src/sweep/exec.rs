@@ -14,7 +14,7 @@ use anyhow::{Result, anyhow};
 use std::collections::BTreeMap;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 /// How an attempt to run a job ended.
@@ -112,8 +112,8 @@ impl Executor<'_> {
                     self.store.commit(&job.id, &work, lock)?;
                     return Ok(Outcome::Done { seconds });
                 }
-                Ok(Err(_)) if self.stop.load(Ordering::Relaxed) => {
-                    ctx.log("stopped on request; the next attempt resumes this folder");
+                Ok(Err(e)) if crate::train::is_stopped(&e) => {
+                    ctx.log(format!("{e:#}; the next attempt continues in this folder"));
                     drop(ctx);
                     self.store.keep_stopped(&work, lock)?;
                     return Ok(Outcome::Stopped);

@@ -6,8 +6,9 @@
 //! results/NAME/tmp/plan.json     runs and jobs of that plan (what `tempo status` reports on)
 //! results/NAME/jobs/ID/          finished jobs: job.json, config.toml, summary.json, log.txt,
 //!                                artifacts
-//! results/NAME/tmp/work/         jobs being written (renamed into jobs/ when complete; a job
-//!                                stopped on request keeps its folder, marked `.stopped`)
+//! results/NAME/tmp/work/         jobs being written (renamed into jobs/ when complete; the next
+//!                                attempt continues in a folder left with a checkpoint, or one
+//!                                stopped on request, marked `.stopped`)
 //! results/NAME/tmp/locks/ID.lock held while a process runs job ID
 //! results/NAME/tmp/failed/ID/    the last failed attempt of job ID: error.txt, log.txt
 //! results/NAME/tmp/spec/ID.json  what job ID is (stage, config, upstream): what workers run
@@ -33,6 +34,17 @@ use std::path::{Path, PathBuf};
 
 /// The marker of a work folder that a stopped attempt left to be resumed.
 const STOPPED: &str = ".stopped";
+
+/// Whether a dead attempt's work folder can be continued: it was stopped on request, or holds a
+/// training loop's checkpoint (in the folder, or in a per-layer subfolder).
+fn resumable(dir: &Path) -> bool {
+    let has_checkpoint = |d: &Path| d.join("checkpoint/state.json").is_file();
+    dir.join(STOPPED).exists()
+        || has_checkpoint(dir)
+        || fs::read_dir(dir)
+            .map(|entries| entries.flatten().any(|e| has_checkpoint(&e.path())))
+            .unwrap_or(false)
+}
 
 /// A sweep's result folder.
 #[derive(Clone, Debug)]
@@ -148,32 +160,37 @@ impl Store {
             .with_context(|| format!("cannot open {}", path.display()))
     }
 
-    /// The folder to write job `id` into: the folder of an attempt that was stopped on request
-    /// (its checkpoints let the stage resume), else a fresh one. Stale folders of dead attempts
-    /// are removed (the caller holds the job's lock, so no live process owns them).
+    /// The folder to write job `id` into. An earlier attempt's folder that can be continued — it
+    /// was stopped on request, or its process died after a training checkpoint — is kept (the
+    /// newest, if several) under this process's name, so the stage resumes there; every other
+    /// stale folder is removed. The caller holds the job's lock, so no live process owns them.
     pub fn work_dir(&self, id: &str, _lock: &JobLock) -> Result<PathBuf> {
         let work = self.root.join("tmp/work");
         let dir = work.join(format!("{id}.{}", std::process::id()));
-        let mut resumed = false;
-        for entry in fs::read_dir(&work)?.flatten() {
-            let name = entry.file_name();
-            if !name.to_string_lossy().starts_with(&format!("{id}.")) || entry.path() == dir {
-                continue;
-            }
-            let marker = entry.path().join(STOPPED);
-            if !resumed && marker.exists() {
-                fs::rename(entry.path(), &dir).with_context(|| {
-                    format!(
-                        "cannot resume {} as {}",
-                        entry.path().display(),
-                        dir.display()
-                    )
+        let stale: Vec<PathBuf> = fs::read_dir(&work)?
+            .flatten()
+            .filter(|e| {
+                e.file_name()
+                    .to_string_lossy()
+                    .starts_with(&format!("{id}."))
+            })
+            .map(|e| e.path())
+            .collect();
+        let keep = stale
+            .iter()
+            .filter(|p| resumable(p))
+            .max_by_key(|p| p.metadata().and_then(|m| m.modified()).ok())
+            .cloned();
+        for p in stale.iter().filter(|p| Some(*p) != keep.as_ref()) {
+            fs::remove_dir_all(p).ok();
+        }
+        if let Some(kept) = keep {
+            if kept != dir {
+                fs::rename(&kept, &dir).with_context(|| {
+                    format!("cannot resume {} as {}", kept.display(), dir.display())
                 })?;
-                fs::remove_file(dir.join(STOPPED))?;
-                resumed = true;
-            } else {
-                fs::remove_dir_all(entry.path()).ok();
             }
+            fs::remove_file(dir.join(STOPPED)).ok();
         }
         fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
         Ok(dir)

@@ -201,6 +201,10 @@ impl Stage for BaseStage {
         &["data"]
     }
 
+    fn outputs(&self) -> &'static [&'static str] {
+        &[WEIGHTS]
+    }
+
     fn streams(&self) -> &'static [Stream] {
         STREAMS
     }

@@ -241,6 +241,10 @@ impl Stage for MetaStage {
         }
     }
 
+    fn outputs(&self) -> &'static [&'static str] {
+        &["meta.safetensors", "traces.mcap"]
+    }
+
     fn streams(&self) -> &'static [Stream] {
         STREAMS
     }
