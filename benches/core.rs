@@ -58,16 +58,6 @@ fn fwd_flops_per_token(d: usize, layers: usize, t: usize) -> f64 {
     (2 * OBS * d + layers * per_layer + 2 * d * CLASSES) as f64
 }
 
-/// Peak resident memory of this process in MiB (VmHWM).
-fn peak_rss_mib() -> f64 {
-    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines()
-        .find(|l| l.starts_with("VmHWM:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|kb| kb.parse::<f64>().ok())
-        .map_or(0.0, |kb| kb / 1024.0)
-}
-
 fn randn(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
     (0..n).map(|_| normal(rng)).collect()
 }
@@ -187,7 +177,7 @@ fn run(a: &Args) -> String {
         a.threads,
         steps_per_s,
         steps_per_s * flops / 1e9,
-        peak_rss_mib()
+        tempo::bench::peak_rss_mib()
     )
 }
 

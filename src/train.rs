@@ -38,14 +38,27 @@ pub trait Objective<M: Trainable> {
     /// What one optimiser step consumes.
     type Batch;
 
-    /// The batch of step `step` (0-based). It draws every random number the step uses, so that
-    /// drawing the batches of steps 0..k again restores every stream exactly (resumption).
-    fn batch(&mut self, step: usize) -> Self::Batch;
+    /// The batch of step `step` (0-based), drawn with the model as it is now (an on-policy
+    /// objective collects episodes with it). It draws every random number the step uses; an error
+    /// (an episode that cannot be played) ends the fit.
+    fn batch(&mut self, model: &M, step: usize) -> Result<Self::Batch>;
 
-    /// Advances the streams past step `step` as [`Objective::batch`] would, without building the
-    /// batch when that can be avoided (resumption replays every finished step).
-    fn skip(&mut self, step: usize) {
-        self.batch(step);
+    /// Advances the objective's streams past step `step` as [`Objective::batch`] would, without
+    /// building the batch: resumption replays every finished step, so that the streams continue
+    /// exactly where they stopped.
+    fn skip(&mut self, step: usize);
+
+    /// Whether the loop may log, checkpoint or stop before step `step`. An objective whose batches
+    /// span several steps (a PPO iteration: episodes collected once, then several minibatch
+    /// updates) is only resumable at the start of such a span.
+    fn boundary(&self, _step: usize) -> bool {
+        true
+    }
+
+    /// Numbers of the objective's own progress (episodes seen, the last rollouts' success),
+    /// logged as they are at each log step.
+    fn progress(&self) -> Scalars {
+        vec![]
     }
 
     /// The scalar loss of `batch` on the tape, and the numbers to log for it.
@@ -193,7 +206,7 @@ pub fn fit<M: Trainable, O: Objective<M>>(
         f32::INFINITY
     };
     while state.step < s.steps && !state.early_stopped {
-        if job.stopping() {
+        if job.stopping() && objective.boundary(state.step) {
             if let Some(dir) = dir {
                 checkpoint(model.store(), &adam, &state, &dir.join("checkpoint"))?;
             }
@@ -205,7 +218,7 @@ pub fn fit<M: Trainable, O: Objective<M>>(
             }
             .into());
         }
-        let batch = objective.batch(state.step);
+        let batch = objective.batch(model, state.step)?;
         let (mut grads, parts) = {
             let mut t = Tape::new(model.store());
             let (loss, parts) = objective.loss(model, &mut t, &batch, state.step);
@@ -241,7 +254,8 @@ pub fn fit<M: Trainable, O: Objective<M>>(
                 .collect::<Vec<_>>()
                 .join(" "),
         );
-        if state.step.is_multiple_of(s.log_every.max(1)) || state.step == s.steps {
+        let logs = state.step.is_multiple_of(s.log_every.max(1)) || state.step == s.steps;
+        if logs && objective.boundary(state.step) {
             let rate = (state.step - first) as f64 / start.elapsed().as_secs_f64();
             log_step(model, objective, s, dir, &mut state, rate)?;
             if let Some(dir) = dir {
@@ -334,6 +348,9 @@ fn log_step<M: Trainable, O: Objective<M>>(
     }
     for (name, v) in val.iter().flat_map(|(scalars, _)| scalars) {
         line.push((format!("val_{name}"), json(*v)));
+    }
+    for (name, v) in objective.progress() {
+        line.push((name.to_string(), json(v)));
     }
     line.push(("grad_norm".into(), json(state.window_norm.get() / n)));
     line.push(("steps_per_s".into(), steps_per_s.to_string()));

@@ -185,3 +185,24 @@ fn non_finite_numbers_are_refused() {
         assert!(err.contains(key), "{o}: {err}");
     }
 }
+
+#[test]
+fn a_stored_config_from_before_a_stage_existed_is_read_with_the_current_section() {
+    let mut made = Config::preset(Preset::Ci);
+    made.meta.kl_weight = 0.3;
+    let mut table: toml::Table = toml::from_str(&made.to_toml()).unwrap();
+    table.remove("rl").expect("an rl section");
+    let old = toml::to_string(&table).unwrap();
+    assert!(
+        toml::from_str::<Config>(&old).is_err(),
+        "a plain parse needs every section"
+    );
+    let mut current = Config::preset(Preset::Ci);
+    current.rl.seed = 5;
+    let read = Config::from_stored(&old, &current).unwrap();
+    assert_eq!(read.meta, made.meta, "its own sections are kept");
+    assert_eq!(
+        read.rl, current.rl,
+        "the missing one comes from the current configuration"
+    );
+}

@@ -236,6 +236,28 @@ fn cross_entropy_with_mask() {
 }
 
 #[test]
+fn log_prob_per_row() {
+    for (shape, c) in [(vec![1], 3), (vec![6], 4), (vec![2, 5], 7)] {
+        let n: usize = shape.iter().product();
+        let targets: Vec<u32> = (0..n).map(|i| ((i * 5 + 1) % c) as u32).collect();
+        let mut full = shape.clone();
+        full.push(c);
+        run("log_prob", &[randn(&full, 3)], &move |t, v| {
+            t.log_prob(v[0], &targets)
+        });
+    }
+    // The values: ln softmax of each row at its target.
+    let rows = [[1.0f32, 2.0, 0.5], [-1.0, 0.0, 3.0]];
+    let mut t = Tape::without_params();
+    let x = t.input(rows.as_flattened(), [2, 3]);
+    let lp = t.log_prob(x, &[1, 2]);
+    for ((row, y), &got) in rows.iter().zip([1, 2]).zip(t.value(lp)) {
+        let lse = row.iter().map(|v| v.exp()).sum::<f32>().ln();
+        assert!((row[y] - lse - got).abs() < 1e-6, "{row:?}: {got}");
+    }
+}
+
+#[test]
 fn masked_rows_get_no_gradient() {
     let mut t = Tape::without_params();
     let x = t.leaf(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], [3, 2], true);

@@ -175,7 +175,10 @@ struct Imitate {
 
 impl Objective<BaseModel> for Imitate {
     type Batch = ();
-    fn batch(&mut self, _: usize) {}
+    fn batch(&mut self, _: &BaseModel, _: usize) -> anyhow::Result<()> {
+        Ok(())
+    }
+    fn skip(&mut self, _: usize) {}
     fn loss(&self, model: &BaseModel, t: &mut Tape, _: &(), _: usize) -> (Var, Scalars) {
         let x = model.inputs(t, &self.batch);
         let logits = model.forward(t, x);

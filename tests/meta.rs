@@ -6,7 +6,6 @@ mod common;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tempo::Config;
-use tempo::config::Preset;
 use tempo::data::batch::SeqBatch;
 use tempo::data::{Dataset, Kind};
 use tempo::job::JobContext;
@@ -17,23 +16,7 @@ use tempo::stages::meta::{BaseMode, Embedder};
 use tempo::tensor::Tape;
 
 fn config() -> Config {
-    let mut c = Config::preset(Preset::Ci);
-    c.data.star_episodes_per_task = 2;
-    c.base.layers = 2;
-    c.base.width = 16;
-    c.base.mlp = 32;
-    c.base.heads = 2;
-    c.meta.layer = 1;
-    c.meta.rank = 4;
-    c.meta.steps = 3;
-    c.meta.batch = 4;
-    c.meta.n_z = 3;
-    c.meta.encoder_hidden = 8;
-    c.meta.decoder_hidden = 8;
-    c.meta.switch_hidden = 8;
-    c.meta.n_h = 6;
-    c.meta.n_s = 5;
-    c
+    common::tiny_meta()
 }
 
 fn setup(c: &Config) -> (Dataset, MetaModel, BaseModel) {

@@ -116,7 +116,7 @@ fn check_same_config(registry: &Registry, stage: &str, dir: &Path, config: &Conf
     let path = dir.join("config.toml");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("cannot read {}", path.display()))?;
-    let stored: Config = toml::from_str(&text)
+    let stored = Config::from_stored(&text, config)
         .with_context(|| format!("{} is not a configuration of this tempo", path.display()))?;
     let mut differences = Vec::new();
     let mut todo = vec![stage];

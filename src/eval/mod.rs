@@ -85,10 +85,7 @@ pub fn rollout(spec: &RolloutSpec, policy: &mut dyn Policy) -> anyhow::Result<Ro
     let input = &spec.input;
     let rules = &input.rules;
     let dim = input.dim();
-    let mut stats = RolloutStats::default();
-    let kinds = rules.failure_kinds();
-    let (mut successes, mut truncated, mut steps) = (0, 0, 0);
-    let mut failures = vec![0usize; kinds.len()];
+    let mut tally = Tally::new(rules.failure_kinds());
     let mut remaining = spec.episodes;
     let mut round = 0u64;
     while remaining > 0 {
@@ -123,33 +120,70 @@ pub fn rollout(spec: &RolloutSpec, policy: &mut dyn Policy) -> anyhow::Result<Ro
             }
         }
         for i in 0..batch {
-            steps += env.steps(i);
-            match env.status(i) {
-                Status::Success => successes += 1,
-                Status::Failed(kind) => match kinds.iter().position(|k| *k == kind) {
-                    Some(k) => failures[k] += 1,
-                    None => anyhow::bail!(
-                        "the environment failed an episode by an undeclared kind `{kind}`"
-                    ),
-                },
-                Status::Truncated | Status::Running => truncated += 1,
-            }
-            count_subgoals(env.as_ref(), i, &mut stats);
+            tally.add(env.as_ref(), i)?;
         }
         remaining -= batch;
         round += 1;
     }
-    let n = spec.episodes.max(1) as f64;
-    stats.episodes = spec.episodes;
-    stats.success_rate = successes as f64 / n;
-    stats.failure_rates = kinds
-        .iter()
-        .zip(&failures)
-        .map(|(k, &f)| (format!("{k}_rate"), f as f64 / n))
-        .collect();
-    stats.truncated_rate = truncated as f64 / n;
-    stats.mean_length = steps as f64 / n;
-    Ok(stats)
+    Ok(tally.finish())
+}
+
+/// Counts finished episodes into [`RolloutStats`].
+pub struct Tally {
+    kinds: &'static [&'static str],
+    stats: RolloutStats,
+    successes: usize,
+    truncated: usize,
+    steps: usize,
+    failures: Vec<usize>,
+}
+
+impl Tally {
+    /// No episodes yet, of an environment with these failure kinds.
+    pub fn new(kinds: &'static [&'static str]) -> Tally {
+        Tally {
+            kinds,
+            stats: RolloutStats::default(),
+            successes: 0,
+            truncated: 0,
+            steps: 0,
+            failures: vec![0; kinds.len()],
+        }
+    }
+
+    /// Adds the episode in `slot` of `env` (finished).
+    pub fn add(&mut self, env: &dyn Environment, slot: usize) -> anyhow::Result<()> {
+        self.stats.episodes += 1;
+        self.steps += env.steps(slot);
+        match env.status(slot) {
+            Status::Success => self.successes += 1,
+            Status::Failed(kind) => match self.kinds.iter().position(|k| *k == kind) {
+                Some(k) => self.failures[k] += 1,
+                None => anyhow::bail!(
+                    "the environment failed an episode by an undeclared kind `{kind}`"
+                ),
+            },
+            Status::Truncated | Status::Running => self.truncated += 1,
+        }
+        count_subgoals(env, slot, &mut self.stats);
+        Ok(())
+    }
+
+    /// The rates over every episode added.
+    pub fn finish(self) -> RolloutStats {
+        let mut stats = self.stats;
+        let n = stats.episodes.max(1) as f64;
+        stats.success_rate = self.successes as f64 / n;
+        stats.failure_rates = self
+            .kinds
+            .iter()
+            .zip(&self.failures)
+            .map(|(k, &f)| (format!("{k}_rate"), f as f64 / n))
+            .collect();
+        stats.truncated_rate = self.truncated as f64 / n;
+        stats.mean_length = self.steps as f64 / n;
+        stats
+    }
 }
 
 /// Adds one episode's subgoals to the per-subgoal and transition counts.

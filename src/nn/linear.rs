@@ -1,6 +1,7 @@
 //! Affine maps: [`Linear`] (`y = x Wᵀ + b`, weights `[out, in]` as `torch.nn.Linear`),
 //! [`LayerNorm`] and the one-hidden-layer [`Mlp`].
 
+use crate::tensor::infer::{linear_forward, unary_inplace};
 use crate::tensor::{Init, ParamError, ParamId, ParamStore, Tape, Unary, Var};
 use rand::Rng;
 
@@ -32,6 +33,22 @@ impl Linear {
     pub fn forward(&self, t: &mut Tape, x: Var) -> Var {
         let (w, b) = (t.param(self.w), t.param(self.b));
         t.linear(x, w, Some(b))
+    }
+
+    /// `out = x Wᵀ + b` for the rows of `x` without a tape (`x [rows, in]`, `out [rows, out]`).
+    pub fn rows(&self, store: &ParamStore, x: &[f32], out: &mut [f32]) {
+        let shape = store.get(self.w).shape;
+        let (o, i) = (shape.dim(0), shape.dim(1));
+        let rows = x.len() / i;
+        linear_forward(
+            out,
+            x,
+            store.value(self.w),
+            Some(store.value(self.b)),
+            rows,
+            i,
+            o,
+        );
     }
 }
 
@@ -104,5 +121,12 @@ impl Mlp {
         let h = self.hidden.forward(t, x);
         let h = t.unary(h, self.act);
         self.out.forward(t, h)
+    }
+
+    /// The MLP over the rows of `x` without a tape; `hidden` is scratch of `rows × hidden` numbers.
+    pub fn rows(&self, store: &ParamStore, x: &[f32], hidden: &mut [f32], out: &mut [f32]) {
+        self.hidden.rows(store, x, hidden);
+        unary_inplace(hidden, self.act);
+        self.out.rows(store, hidden, out);
     }
 }

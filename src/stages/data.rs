@@ -193,7 +193,7 @@ pub fn run(config: &Config, dir: &Path) -> anyhow::Result<DataSummary> {
         let start = Instant::now();
         let dataset = if path.exists() {
             let stored = read_mcap(&path)?;
-            let made_with: Config = toml::from_str(&stored.meta.config_toml)?;
+            let made_with = Config::from_stored(&stored.meta.config_toml, config)?;
             anyhow::ensure!(
                 (&made_with.env, &made_with.data) == (&config.env, &config.data),
                 "{} already exists and was generated with other settings: refusing to overwrite \

@@ -13,6 +13,7 @@ pub mod control;
 pub mod data;
 pub mod meta;
 pub mod probe;
+pub mod rl;
 
 use crate::config::{self, ConfigError, Preset, Section};
 use crate::job::JobContext;
@@ -135,6 +136,8 @@ pipeline! {
     control: control::ControlConfig => control::ControlStage;
     /// The metacontroller.
     meta: meta::MetaConfig => meta::MetaStage;
+    /// RL on the post-training task.
+    rl: rl::RlConfig => rl::RlStage;
 }
 
 impl Config {
@@ -183,6 +186,20 @@ impl Config {
             .iter()
             .find(|k| k.name == name)
             .copied()
+    }
+
+    /// A configuration stored by a job (`config.toml`, a dataset's metadata). A section the text
+    /// lacks belongs to a stage added after the job was made, which the job cannot depend on: it
+    /// is taken from `current`.
+    pub fn from_stored(text: &str, current: &Config) -> Result<Config, toml::de::Error> {
+        let mut table: toml::Table = toml::from_str(text)?;
+        for (name, _) in Config::sections() {
+            if !table.contains_key(name) {
+                let section = current.get(name).expect("every section has a value");
+                table.insert(name.into(), section);
+            }
+        }
+        toml::Value::Table(table).try_into()
     }
 
     /// The whole configuration as TOML text.

@@ -226,10 +226,9 @@ struct ProbeFit<'a> {
     rng: ChaCha8Rng,
 }
 
-impl Objective<LinearProbe> for ProbeFit<'_> {
-    type Batch = (Vec<f32>, Vec<u32>);
-
-    fn batch(&mut self, _step: usize) -> Self::Batch {
+impl ProbeFit<'_> {
+    /// `batch` rows drawn with replacement.
+    fn draw(&mut self) -> (Vec<f32>, Vec<u32>) {
         let Rows { x, y, width } = self.rows;
         let mut xb = vec![0.0; self.batch * width];
         let mut yb = vec![0u32; self.batch];
@@ -239,6 +238,18 @@ impl Objective<LinearProbe> for ProbeFit<'_> {
             yb[i] = y[r] as u32;
         }
         (xb, yb)
+    }
+}
+
+impl Objective<LinearProbe> for ProbeFit<'_> {
+    type Batch = (Vec<f32>, Vec<u32>);
+
+    fn batch(&mut self, _probe: &LinearProbe, _step: usize) -> Result<Self::Batch> {
+        Ok(self.draw())
+    }
+
+    fn skip(&mut self, _step: usize) {
+        self.draw();
     }
 
     fn loss(

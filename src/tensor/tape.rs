@@ -126,6 +126,11 @@ pub(crate) enum Op {
         mu: Var,
         logvar: Var,
     },
+    LogProb {
+        logits: Var,
+        targets: Vec<u32>,
+        probs: Buf,
+    },
     KlStdNormal {
         mu: Var,
         logvar: Var,
@@ -430,6 +435,11 @@ fn dispatch(op: &Op, g: &[f32], y: &[f32], shape: Shape, v: &Vals, s: &mut Slots
             loss::cross_entropy_backward(g, *logits, dlogits, s)
         }
         Op::GaussLogLik { x, mu, logvar } => loss::gauss_loglik_backward(g, *x, *mu, *logvar, v, s),
+        Op::LogProb {
+            logits,
+            targets,
+            probs,
+        } => loss::log_prob_backward(g, *logits, targets, probs, s),
         Op::KlStdNormal { mu, logvar } => loss::kl_backward(g, *mu, *logvar, v, s),
         Op::Sum { x } => loss::sum_backward(g[0], *x, s),
         Op::Mean { x } => loss::mean_backward(g[0], *x, s),

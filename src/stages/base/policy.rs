@@ -74,34 +74,46 @@ impl Policy for ModelPolicy<'_> {
         }
         m.net.step_blocks(store, st, &mut self.e, split, layers);
         m.net.step_head(store, st, &self.e, &mut self.logits);
-        let classes = m.net.cfg.classes;
-        let rows = self.logits.chunks(classes);
-        match out {
-            Actions::Discrete(out) => {
-                let n = m.action_space().head_dim();
-                for ((a, row), &on) in out.iter_mut().zip(rows).zip(active) {
-                    if on {
-                        *a = if self.greedy {
-                            argmax(&row[..n])
-                        } else {
-                            sample(&row[..n], &mut self.rng)
-                        };
-                    }
+        choose_actions(m, &self.logits, active, self.greedy, &mut self.rng, out);
+    }
+}
+
+/// The actions of the active rows of `logits [B, classes]` (the model's head): sampled, or the
+/// arg max (discrete) / the mean (continuous) when `greedy`.
+pub fn choose_actions(
+    model: &BaseModel,
+    logits: &[f32],
+    active: &[bool],
+    greedy: bool,
+    rng: &mut impl Rng,
+    out: &mut Actions,
+) {
+    let rows = logits.chunks(model.net.cfg.classes);
+    match out {
+        Actions::Discrete(out) => {
+            let n = model.action_space().head_dim();
+            for ((a, row), &on) in out.iter_mut().zip(rows).zip(active) {
+                if on {
+                    *a = if greedy {
+                        argmax(&row[..n])
+                    } else {
+                        sample(&row[..n], rng)
+                    };
                 }
             }
-            Actions::Continuous { dim, values } => {
-                let n = *dim;
-                for ((a, row), &on) in values.chunks_mut(n).zip(rows).zip(active) {
-                    if on {
-                        // The head's mean and log-variance; greedy takes the mean.
-                        for (j, x) in a.iter_mut().enumerate() {
-                            let noise = if self.greedy {
-                                0.0
-                            } else {
-                                crate::tensor::params::normal(&mut self.rng)
-                            };
-                            *x = row[j] + (0.5 * row[n + j]).exp() * noise;
-                        }
+        }
+        Actions::Continuous { dim, values } => {
+            let n = *dim;
+            for ((a, row), &on) in values.chunks_mut(n).zip(rows).zip(active) {
+                if on {
+                    // The head's mean and log-variance; greedy takes the mean.
+                    for (j, x) in a.iter_mut().enumerate() {
+                        let noise = if greedy {
+                            0.0
+                        } else {
+                            crate::tensor::params::normal(rng)
+                        };
+                        *x = row[j] + (0.5 * row[n + j]).exp() * noise;
                     }
                 }
             }

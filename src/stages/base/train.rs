@@ -70,8 +70,8 @@ impl<'a, F: Forward> Imitation<'a, F> {
 impl<F: Forward> Objective<BaseModel> for Imitation<'_, F> {
     type Batch = SeqBatch;
 
-    fn batch(&mut self, _step: usize) -> SeqBatch {
-        self.batches.next_batch()
+    fn batch(&mut self, _model: &BaseModel, _step: usize) -> anyhow::Result<SeqBatch> {
+        Ok(self.batches.next_batch())
     }
 
     fn skip(&mut self, _step: usize) {

@@ -93,6 +93,13 @@ impl Noise {
     }
 }
 
+/// Reused buffers of the tape-free row functions (no allocation per rollout step).
+#[derive(Clone, Debug, Default)]
+pub struct RowScratch {
+    input: Vec<f32>,
+    hidden: Vec<f32>,
+}
+
 /// Temporal integration (Eq. 17): z_t = β_t z̃_t + (1 − β_t) z_{t−1}, computed as
 /// z_{t−1} + β_t (z̃_t − z_{t−1}) for `beta [B, 1]` and codes `[B, n_z]`; `ones [n_z, 1]` (a constant
 /// input of ones) broadcasts β over the code.
@@ -327,6 +334,84 @@ impl Metacontroller {
         let u = t.bmm(up, y, false, false);
         let u = t.reshape(u, s);
         t.add(e, u)
+    }
+
+    /// β_t of each of `B` running episodes without a tape (internal RL): the switch on
+    /// `e [B, d]`, `h [B, n_h]` (h_{t−1}) and `z [B, n_z]` (z_{t−1}), into `beta [B]`; 1 under
+    /// forced switching, the noise-free Gumbel-sigmoid σ(logit / τ) with `meta.gumbel`.
+    pub fn switch_rows(
+        &self,
+        store: &ParamStore,
+        (e, h, z): (&[f32], &[f32], &[f32]),
+        scratch: &mut RowScratch,
+        beta: &mut [f32],
+    ) {
+        let c = &self.cfg;
+        if c.forced_switch {
+            beta.fill(1.0);
+            return;
+        }
+        let (d, b) = (self.width, beta.len());
+        let inp = &mut scratch.input;
+        inp.clear();
+        for i in 0..b {
+            inp.extend_from_slice(&e[i * d..(i + 1) * d]);
+            inp.extend_from_slice(&h[i * c.n_h..(i + 1) * c.n_h]);
+            inp.extend_from_slice(&z[i * c.n_z..(i + 1) * c.n_z]);
+        }
+        scratch.hidden.resize(b * c.switch_hidden, 0.0);
+        self.switch.rows(store, inp, &mut scratch.hidden, beta);
+        let scale = if c.gumbel {
+            1.0 / c.gumbel_temperature as f32
+        } else {
+            1.0
+        };
+        beta.iter_mut()
+            .for_each(|x| *x = crate::tensor::Unary::Sigmoid.apply(*x * scale));
+    }
+
+    /// The history GRU's step without a tape: `h ← GRU(e, h)` for `B` rows.
+    pub fn history_rows(&self, store: &ParamStore, h: &mut [f32], e: &[f32]) {
+        crate::tensor::infer::gru_step(h, e, &self.history.refs(store));
+    }
+
+    /// The decoder's controller factors of codes `z [B, n_z]` without a tape: `up [B, d·r]`
+    /// (row-major `[d, r]` per code) and `down [B, r·d]` (`[r, d]`).
+    pub fn decode_rows(
+        &self,
+        store: &ParamStore,
+        z: &[f32],
+        scratch: &mut RowScratch,
+        up: &mut [f32],
+        down: &mut [f32],
+    ) {
+        let b = z.len() / self.cfg.n_z;
+        let h = &mut scratch.hidden;
+        h.resize(b * self.cfg.decoder_hidden, 0.0);
+        self.dec_hidden.rows(store, z, h);
+        crate::tensor::infer::unary_inplace(h, crate::tensor::Unary::Relu);
+        self.dec_up.rows(store, h, up);
+        self.dec_down.rows(store, h, down);
+    }
+
+    /// `e ← e + up · (down · e)` for each row of `e [B, d]` with its factors from
+    /// [`Metacontroller::decode_rows`] (Eq. 11).
+    pub fn control_rows(&self, up: &[f32], down: &[f32], scratch: &mut RowScratch, e: &mut [f32]) {
+        let (d, r) = (self.width, self.cfg.rank);
+        let y = &mut scratch.hidden;
+        y.resize(r, 0.0);
+        for (i, row) in e.chunks_mut(d).enumerate() {
+            let (up, down) = (
+                &up[i * d * r..(i + 1) * d * r],
+                &down[i * r * d..(i + 1) * r * d],
+            );
+            for (k, yk) in y.iter_mut().enumerate() {
+                *yk = crate::tensor::vecmath::dot(&down[k * d..(k + 1) * d], row);
+            }
+            for (j, x) in row.iter_mut().enumerate() {
+                *x += crate::tensor::vecmath::dot(&up[j * r..(j + 1) * r], y);
+            }
+        }
     }
 
     /// The dense controller matrix U = up(z) · down(z) `[d, d]` of one code (for checks and analysis).

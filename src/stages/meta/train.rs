@@ -129,11 +129,11 @@ struct SelfSupervised<'a> {
 impl Objective<MetaModel> for SelfSupervised<'_> {
     type Batch = (SeqBatch, Noise);
 
-    fn batch(&mut self, _step: usize) -> Self::Batch {
+    fn batch(&mut self, _model: &MetaModel, _step: usize) -> Result<Self::Batch> {
         let c = self.cfg;
         let batch = self.batches.next_batch();
         let noise = Noise::draw(batch.batch, batch.steps, c.n_z, c.gumbel, &mut self.noise);
-        (batch, noise)
+        Ok((batch, noise))
     }
 
     fn skip(&mut self, _step: usize) {

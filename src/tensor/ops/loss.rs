@@ -7,6 +7,9 @@
 //!   `ln N(x; μ, diag e^{v}) = −½ Σ_d ((x−μ)² e^{−v} + v + ln 2π)`; backward
 //!   `dx = −(x−μ)e^{−v}`, `dμ = (x−μ)e^{−v}`, `dv = −½(1 − (x−μ)² e^{−v})`. `v` (log-variance) may
 //!   be one row `[D]` shared by every row (a learned, state-independent variance).
+//! * Log-probability of a class per row: `ln softmax(ℓ_i)_{y_i} = ℓ_{i,y_i} − lse(ℓ_i)`, with
+//!   `dℓ_{i,j} = g_i ([j = y_i] − softmax(ℓ_i)_j)` (the softmax is kept from the forward pass).
+//!   Unlike the cross-entropy it returns every row, so a policy gradient can weight each one.
 //! * KL to the standard normal per row: `½ Σ_d (e^{v} + μ² − 1 − v)`; `dμ = μ`, `dv = ½(e^{v} − 1)`.
 //! * Sum and mean of all elements.
 
@@ -50,12 +53,7 @@ impl Tape<'_> {
                 y < c,
                 "cross_entropy: target {y} of row {i} not below {c} classes"
             );
-            let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-            let mut sum = 0.0;
-            for (d, &v) in drow.iter_mut().zip(row) {
-                *d = (v - max).exp();
-                sum += *d;
-            }
+            let (max, sum) = exp_shifted(row, drow);
             let lse = max + sum.ln();
             let w = weight(i) * inv;
             loss += f64::from(w * (lse - row[y]));
@@ -108,6 +106,43 @@ impl Tape<'_> {
             shape,
             &[x, mu, logvar],
             Op::GaussLogLik { x, mu, logvar },
+        )
+    }
+
+    /// Per-row `ln softmax(logits)_{target}` of `logits [.., C]`, one target per row; returns `[..]`.
+    pub fn log_prob(&mut self, logits: Var, targets: &[u32]) -> Var {
+        let s = self.shape(logits);
+        let (n, c) = (s.rows(), s.last());
+        assert_eq!(
+            targets.len(),
+            n,
+            "log_prob: {n} rows, {} targets",
+            targets.len()
+        );
+        let lv = self.value(logits);
+        let mut probs = Buf::scratch(n * c);
+        let mut out = Buf::scratch(n);
+        for i in 0..n {
+            let (row, p) = (&lv[i * c..(i + 1) * c], &mut probs[i * c..(i + 1) * c]);
+            let y = targets[i] as usize;
+            assert!(
+                y < c,
+                "log_prob: target {y} of row {i} not below {c} classes"
+            );
+            let (max, sum) = exp_shifted(row, p);
+            p.iter_mut().for_each(|p| *p /= sum);
+            out[i] = row[y] - max - sum.ln();
+        }
+        let shape = Shape::new(&s.dims()[..s.rank() - 1]);
+        self.push(
+            out,
+            shape,
+            &[logits],
+            Op::LogProb {
+                logits,
+                targets: targets.to_vec(),
+                probs,
+            },
         )
     }
 
@@ -198,6 +233,27 @@ pub(crate) fn gauss_loglik_backward(
     s.put(logvar, dv);
 }
 
+pub(crate) fn log_prob_backward(
+    g: &[f32],
+    logits: Var,
+    targets: &[u32],
+    probs: &[f32],
+    s: &mut Slots,
+) {
+    let mut dl = s.take(logits);
+    if let Some(dl) = dl.as_deref_mut() {
+        let c = probs.len() / targets.len().max(1);
+        for (i, &y) in targets.iter().enumerate() {
+            let (d, p) = (&mut dl[i * c..(i + 1) * c], &probs[i * c..(i + 1) * c]);
+            for (d, &p) in d.iter_mut().zip(p) {
+                *d -= g[i] * p;
+            }
+            d[y as usize] += g[i];
+        }
+    }
+    s.put(logits, dl);
+}
+
 pub(crate) fn kl_backward(g: &[f32], mu: Var, logvar: Var, v: &Vals, s: &mut Slots) {
     let (mv, lvv) = (v.get(mu), v.get(logvar));
     let d = s.shape(mu).last();
@@ -230,4 +286,15 @@ pub(crate) fn mean_backward(g: f32, x: Var, s: &mut Slots) {
         dx.iter_mut().for_each(|d| *d += gn);
     }
     s.put(x, dx);
+}
+
+/// `out = exp(row − max row)`, returning (max row, Σ out): a softmax's numerator, stable.
+fn exp_shifted(row: &[f32], out: &mut [f32]) -> (f32, f32) {
+    let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let mut sum = 0.0;
+    for (o, &v) in out.iter_mut().zip(row) {
+        *o = (v - max).exp();
+        sum += *o;
+    }
+    (max, sum)
 }
