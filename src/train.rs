@@ -196,6 +196,13 @@ pub fn fit<M: Trainable, O: Objective<M>>(
         }
         trim_log(&dir.join("metrics.jsonl"), state.step)?;
     }
+    anyhow::ensure!(
+        objective.boundary(s.steps),
+        "{}: {} steps end inside a span of the objective's steps (an RL iteration); the last \
+         step must end one",
+        s.label,
+        s.steps
+    );
     let pb = crate::progress::bar(s.steps as u64, &s.label);
     pb.set_position(state.step as u64);
     let start = Instant::now();

@@ -559,3 +559,102 @@ fn a_resumed_run_ends_with_the_same_policy() {
         "{lines}"
     );
 }
+
+#[test]
+fn the_row_functions_match_the_metacontrollers_tape_forward() {
+    use tempo::stages::meta::model::Noise;
+    for (gumbel, forced) in [(false, false), (true, false), (false, true)] {
+        let mut c = config();
+        c.meta.gumbel = gumbel;
+        c.meta.gumbel_temperature = 0.7;
+        c.meta.forced_switch = forced;
+        let m = steered(&c);
+        let (b, steps, d, n_z, n_h) = (3, 5, c.base.width, c.meta.n_z, c.meta.n_h);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let e: Vec<f32> = (0..b * steps * d)
+            .map(|_| tempo::tensor::params::normal(&mut rng))
+            .collect();
+        let mut t = Tape::new(&m.base.store);
+        t.set_grad_enabled(false);
+        let ev = t.input(&e, [b, steps, d]);
+        let out = m
+            .meta
+            .forward(&mut t, ev, &vec![steps - 1; b], &Noise::none(b, steps, n_z));
+        let (beta, z, e_hat) = (t.value(out.beta), t.value(out.z), t.value(out.e_hat));
+        let rows = |x: &[f32], s: usize, w: usize| -> Vec<f32> {
+            (0..b)
+                .flat_map(|i| x[(i * steps + s) * w..(i * steps + s + 1) * w].to_vec())
+                .collect()
+        };
+        let store = &m.base.store;
+        let mut scratch = RowScratch::default();
+        let mut h = vec![0.0; b * n_h];
+        for s in 0..steps {
+            let es = rows(&e, s, d);
+            if s > 0 {
+                let mut bs = vec![0.0; b];
+                let zp = rows(z, s - 1, n_z);
+                m.meta
+                    .switch_rows(store, (&es, &h, &zp), &mut scratch, &mut bs);
+                for i in 0..b {
+                    let want = beta[i * steps + s];
+                    assert!(
+                        (bs[i] - want).abs() < 1e-5,
+                        "β {} vs {want} (gumbel {gumbel}, forced {forced})",
+                        bs[i]
+                    );
+                }
+            }
+            m.meta.history_rows(store, &mut h, &es);
+            let dr = d * c.meta.rank;
+            let (mut up, mut down) = (vec![0.0; b * dr], vec![0.0; b * dr]);
+            m.meta
+                .decode_rows(store, &rows(z, s, n_z), &mut scratch, &mut up, &mut down);
+            let mut controlled = es.clone();
+            m.meta
+                .control_rows(&up, &down, &mut scratch, &mut controlled);
+            for (x, y) in controlled.iter().zip(rows(e_hat, s, d)) {
+                assert!((x - y).abs() < 1e-4, "ê {x} vs {y}");
+            }
+        }
+    }
+}
+
+#[test]
+fn the_first_update_of_an_iteration_starts_at_ratio_one() {
+    let c = config();
+    let m = steered(&c);
+    let tasks = m.base.input.rules.tasks(ONE_SUBGOAL).unwrap();
+    let policy = rl::policy::GaussianPolicy::new(
+        c.base.width,
+        c.meta.n_z,
+        c.rl.policy_hidden,
+        &mut ChaCha8Rng::seed_from_u64(1),
+    )
+    .unwrap();
+    let agent = rl::internal::InternalAgent {
+        env: InternalEnv::new(&m.base, &m.meta, tasks, 0.5, false),
+        rollout_batch: 32,
+        greedy: false,
+    };
+    let settings = Settings {
+        batch: 48,
+        epochs: 1,
+        minibatches: 3,
+        clip: 0.2,
+        seed: 2,
+    };
+    let mut ppo = Ppo::new(agent, settings, &["wrong_colour"]);
+    use tempo::train::Objective;
+    let rows = ppo.batch(&policy, 0).unwrap();
+    assert_eq!(rows.len(), 16, "an even split");
+    let mut t = Tape::new(&policy.store);
+    let (_, scalars) = ppo.loss(&policy, &mut t, &rows, 0);
+    let get = |name: &str| scalars.iter().find(|(n, _)| *n == name).unwrap().1;
+    assert_eq!(get("clip_fraction"), 0.0);
+    assert!(
+        get("approx_kl").abs() < 1e-6,
+        "ratios off 1: KL {}",
+        get("approx_kl")
+    );
+}

@@ -190,7 +190,7 @@ impl Config {
 
     /// A configuration stored by a job (`config.toml`, a dataset's metadata). A section the text
     /// lacks belongs to a stage added after the job was made, which the job cannot depend on: it
-    /// is taken from `current`.
+    /// is taken from `current` (whole sections only: a key missing inside a section is an error).
     pub fn from_stored(text: &str, current: &Config) -> Result<Config, toml::de::Error> {
         let mut table: toml::Table = toml::from_str(text)?;
         for (name, _) in Config::sections() {

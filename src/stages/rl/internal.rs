@@ -383,8 +383,21 @@ impl InternalAgent<'_> {
         batch: usize,
         seed: u64,
     ) -> Result<Vec<(Decisions, Outcome)>> {
+        self.play(policy, batch, EPISODES.seed(seed, &[]), seed)
+    }
+
+    /// [`InternalAgent::play_round`] on the layouts of the environment seed `layouts` (its
+    /// [`crate::env::Episodes::seed`]), the noise drawn from `seed`.
+    pub fn play(
+        &mut self,
+        policy: &GaussianPolicy,
+        batch: usize,
+        layouts: u64,
+        seed: u64,
+    ) -> Result<Vec<(Decisions, Outcome)>> {
         let (d, n_z, hp) = (self.env.width(), self.env.n_z(), policy.hidden);
-        self.env.reset(batch, seed)?;
+        self.env
+            .reset_seeded(batch, layouts, ACTIONS.seed(seed, &[]))?;
         let mut noise = ChaCha8Rng::seed_from_u64(CODES.seed(seed, &[]));
         let std = policy.std();
         let mut hidden = vec![0.0; batch * hp];
@@ -442,18 +455,26 @@ impl InternalAgent<'_> {
     }
 
     /// Success, failures and subgoal progress of `episodes` fresh episodes (in rounds of
-    /// `rollout_batch`), and the mean abstract steps per episode.
+    /// `rollout_batch`), and the mean abstract steps per episode. The layouts are those
+    /// [`crate::eval::rollout`] draws under the seed `layouts` (so other methods' evaluations
+    /// can be paired with this one); the noise comes from `seed`.
     pub fn evaluate(
         &mut self,
         policy: &GaussianPolicy,
         episodes: usize,
+        layouts: u64,
         seed: u64,
     ) -> Result<Evaluation> {
         let mut tally = Tally::new(self.env.base.input.rules.failure_kinds());
         let (mut round, mut left, mut decisions) = (0u64, episodes, 0usize);
         while left > 0 {
             let b = left.min(self.rollout_batch);
-            let played = self.play_round(policy, b, ROUND.seed(seed, &[round]))?;
+            let played = self.play(
+                policy,
+                b,
+                crate::eval::ROUND.seed(layouts, &[round]),
+                ROUND.seed(seed, &[round]),
+            )?;
             decisions += played.iter().map(|(_, o)| o.decisions).sum::<usize>();
             for i in 0..b {
                 tally.add(self.env.inner(), i)?;

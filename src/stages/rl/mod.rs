@@ -85,8 +85,9 @@ crate::section! {
         /// Width of the policy's GRU (the paper: a width-256 SSM).
         #[range = at_least(1)]
         pub policy_hidden: usize,
-        /// Take the base model's arg-max raw action under the code instead of sampling it
-        /// (internal RL and the decoder diagnostic; the paper samples).
+        /// Take the base model's most likely raw action under the code (arg max, or the mean of
+        /// continuous actions) instead of sampling it (internal RL and the decoder diagnostic;
+        /// the paper samples).
         pub greedy_actions: bool,
         /// Episodes stepped together in a rollout.
         #[range = at_least(1)]
@@ -162,7 +163,8 @@ impl Section for RlConfig {
             return Err(ConfigError::invalid(
                 "minibatches",
                 format!(
-                    "{} minibatches of a batch of {} episodes leaves some empty: at most rl.batch",
+                    "{} minibatches of a batch of {} episodes would leave some empty: at most \
+                     rl.batch",
                     self.minibatches, self.batch
                 ),
             ));
@@ -173,8 +175,8 @@ impl Section for RlConfig {
 
 /// The policy's initial weights.
 pub const INIT: Stream = Stream::new("rl", "init");
-/// The final evaluations' episodes (path: 0 greedy, 1 sampled, 2 the decoder diagnostic, 3 the
-/// code search's layouts).
+/// The final evaluations (path 0: the layouts, shared by all; 1 greedy, 2 sampled, 3 the decoder
+/// diagnostic, 4 the code search: their noise).
 pub const EVAL: Stream = Stream::new("rl", "eval");
 /// The code search's codes.
 pub const SEARCH: Stream = Stream::new("rl", "search");
@@ -195,6 +197,15 @@ pub const STREAMS: &[Stream] = &[
 /// Name of the trained policy's weights in the job's folder (the code policy, or the fine-tuned
 /// base model for raw-action RL).
 pub const WEIGHTS: &str = "policy.safetensors";
+
+/// The keys only internal RL reads.
+const INTERNAL_ONLY: &[&str] = &[
+    "threshold",
+    "policy_hidden",
+    "greedy_actions",
+    "search_codes",
+    "search_layouts",
+];
 
 /// `rl`: RL on the post-training task, internal (from a `meta` job) or raw (from a `base` job).
 pub struct RlStage;
@@ -218,6 +229,20 @@ impl Stage for RlStage {
             RlMethod::Internal => vec!["meta"],
             RlMethod::Raw => vec!["base"],
         }
+    }
+
+    /// The `rl` section; raw-action RL's leaves out the keys only internal RL reads, so changing
+    /// them does not re-run it.
+    fn section(&self, config: &Config) -> toml::Value {
+        let mut v = super::sections(config, &["rl"]);
+        if config.rl.method == RlMethod::Raw
+            && let Some(t) = v.get_mut("rl").and_then(toml::Value::as_table_mut)
+        {
+            for key in INTERNAL_ONLY {
+                t.remove(*key);
+            }
+        }
+        v
     }
 
     fn outputs(&self) -> &'static [&'static str] {
@@ -275,7 +300,8 @@ pub fn out_of_distribution(rules: &dyn Rules, task: &[u8]) -> bool {
 pub struct Curve {
     /// (episodes seen, success of those episodes' last iteration) per logged iteration.
     pub points: Vec<(usize, f64)>,
-    /// Success of the first iteration (the policy before any update).
+    /// Success of the first logged iteration (the policy before any update when
+    /// `rl.log_every` = 1).
     pub initial: f64,
     /// Success of the last iteration logged at or before 10⁴ and 10⁵ episodes (None: not reached).
     pub at_1e4: Option<f64>,
@@ -374,11 +400,15 @@ pub fn run(config: &Config, job: &JobContext) -> Result<RlReport> {
         )
     };
     let kinds = rules.failure_kinds();
+    // Every final evaluation plays the same layouts (those `eval::rollout` draws under
+    // `layouts`), paired across methods and evaluations; their noise differs.
     let eval_seed = |k: u64| EVAL.seed(c.seed, &[k]);
+    let layouts = eval_seed(0);
     let (greedy, sampled, centroid_diagnostic, code_search, train_seconds) = match c.method {
         RlMethod::Internal => {
             let meta_dir = job.upstream_dir("meta")?;
             let model = load_meta(config, meta_dir)?;
+            let centroids = code_centroids(meta_dir)?;
             let mut policy = GaussianPolicy::new(
                 model.base.width(),
                 config.meta.n_z,
@@ -401,13 +431,13 @@ pub fn run(config: &Config, job: &JobContext) -> Result<RlReport> {
             let done = fit(&mut policy, &mut ppo, &schedule, Some(&job.dir), job)?;
             let agent = &mut ppo.agent;
             agent.greedy = true;
-            let greedy = agent.evaluate(&policy, c.eval_episodes, eval_seed(0))?;
+            let greedy = agent.evaluate(&policy, c.eval_episodes, layouts, eval_seed(1))?;
             agent.greedy = false;
-            let sampled = agent.evaluate(&policy, c.eval_episodes, eval_seed(1))?;
-            let centroids = code_centroids(meta_dir)?;
-            let diagnostic = centroid_rollout(config, &model, &centroids, &tasks, eval_seed(2))?;
+            let sampled = agent.evaluate(&policy, c.eval_episodes, layouts, eval_seed(2))?;
+            let diagnostic =
+                centroid_rollout(config, &model, &centroids, &tasks, (layouts, eval_seed(3)))?;
             let search = (c.search_codes > 0)
-                .then(|| search_codes(&mut agent.env, c, eval_seed(3)))
+                .then(|| search_codes(&mut agent.env, c, (layouts, eval_seed(4))))
                 .transpose()?;
             crate::tensor::io::save(&policy.store, &job.dir.join(WEIGHTS))?;
             (greedy, sampled, Some(diagnostic), search, done.seconds)
@@ -420,26 +450,26 @@ pub fn run(config: &Config, job: &JobContext) -> Result<RlReport> {
             };
             let mut ppo = Ppo::new(agent, settings, kinds);
             let done = fit(&mut model, &mut ppo, &schedule, Some(&job.dir), job)?;
-            let spec = |seed| RolloutSpec {
+            let spec = RolloutSpec {
                 input: model.input.clone(),
                 tasks: tasks.clone(),
                 task_agnostic: false,
                 episodes: c.eval_episodes,
                 batch: c.rollout_batch,
-                seed,
+                seed: layouts,
             };
             // One decision per raw step: the decisions per episode are its mean length.
-            let actions = raw::ACTIONS.seed(c.seed, &[u64::MAX]);
             let evaluate = |k, greedy| -> Result<Evaluation> {
+                let actions = raw::ACTIONS.seed(eval_seed(k), &[]);
                 let policy = &mut ModelPolicy::new(&model, greedy, actions);
-                let stats = rollout(&spec(eval_seed(k)), policy)?;
+                let stats = rollout(&spec, policy)?;
                 let decisions_per_episode = stats.mean_length;
                 Ok(Evaluation {
                     stats,
                     decisions_per_episode,
                 })
             };
-            let (greedy, sampled) = (evaluate(0, true)?, evaluate(1, false)?);
+            let (greedy, sampled) = (evaluate(1, true)?, evaluate(2, false)?);
             model.save(&job.dir.join(WEIGHTS))?;
             (greedy, sampled, None, None, done.seconds)
         }
@@ -513,7 +543,7 @@ fn centroid_rollout(
     model: &MetaModel,
     centroids: &[Vec<f32>],
     tasks: &[Task],
-    seed: u64,
+    (layouts, seed): (u64, u64),
 ) -> Result<RolloutStats> {
     let meta = &model.meta;
     let (n_z, dr) = (meta.cfg.n_z, model.base.width() * meta.cfg.rank);
@@ -540,7 +570,7 @@ fn centroid_rollout(
         task_agnostic: false,
         episodes: config.rl.eval_episodes,
         batch: config.rl.rollout_batch,
-        seed,
+        seed: layouts,
     };
     let actions = internal::ACTIONS.seed(seed, &[]);
     let mut policy = ModelPolicy::new(&model.base, config.rl.greedy_actions, actions)
@@ -565,8 +595,12 @@ pub struct CodeSearch {
 }
 
 /// Tries `rl.search_codes` codes z ~ N(0, I), each held for a whole episode, on the same
-/// `rl.search_layouts` layouts.
-fn search_codes(env: &mut InternalEnv, c: &RlConfig, seed: u64) -> Result<CodeSearch> {
+/// `rl.search_layouts` layouts (the first ones of the final evaluations).
+fn search_codes(
+    env: &mut InternalEnv,
+    c: &RlConfig,
+    (layouts, seed): (u64, u64),
+) -> Result<CodeSearch> {
     let (n, n_z) = (c.search_layouts, env.n_z());
     let mut rng = ChaCha8Rng::seed_from_u64(SEARCH.seed(seed, &[]));
     let (mut best_sub, mut best_win) = (vec![0usize; n], vec![false; n]);
@@ -576,7 +610,7 @@ fn search_codes(env: &mut InternalEnv, c: &RlConfig, seed: u64) -> Result<CodeSe
             .map(|_| crate::tensor::params::normal(&mut rng))
             .collect();
         let codes: Vec<f32> = (0..n).flat_map(|_| z.iter().copied()).collect();
-        let episodes = ppo::EPISODES.seed(seed, &[]);
+        let episodes = crate::eval::ROUND.seed(layouts, &[0]);
         env.reset_seeded(n, episodes, internal::ACTIONS.seed(seed, &[j as u64]))?;
         while !env.finished() {
             env.step(&codes);
@@ -618,8 +652,7 @@ impl Intervention for CentroidSwitching<'_> {
 
     fn apply(&mut self, env: &dyn Environment, e: &mut [f32], width: usize) {
         for (i, row) in e.chunks_mut(width).enumerate() {
-            let g = (env.subgoal(i) as usize).min(self.factors.len().saturating_sub(1));
-            if let Some((up, down)) = self.factors.get(g) {
+            if let Some((up, down)) = self.factors.get(env.subgoal(i) as usize) {
                 self.meta.control_rows(up, down, &mut self.scratch, row);
             }
         }

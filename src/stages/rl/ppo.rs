@@ -301,17 +301,19 @@ impl<A: Agent> Objective<A::Model> for Ppo<A> {
         if within == 0 {
             self.collect(model, iteration)?;
         }
+        anyhow::ensure!(
+            !self.episodes.is_empty(),
+            "step {step} is inside iteration {iteration}, whose episodes were never collected \
+             (a fit may only start at an iteration's first step)"
+        );
         let (epoch, part) = (within / s.minibatches, within % s.minibatches);
         let mut order: Vec<usize> = (0..self.episodes.len()).collect();
         order.shuffle(&mut ChaCha8Rng::seed_from_u64(
             SHUFFLE.seed(s.seed, &[iteration as u64, epoch as u64]),
         ));
-        let size = order.len().div_ceil(s.minibatches);
-        Ok(order
-            .chunks(size.max(1))
-            .nth(part)
-            .map(<[usize]>::to_vec)
-            .unwrap_or_default())
+        // Part p of an even split: sizes differ by at most one, and none is empty.
+        let n = order.len();
+        Ok(order[part * n / s.minibatches..(part + 1) * n / s.minibatches].to_vec())
     }
 
     /// Every stream is indexed by the iteration, and resumption starts at an iteration's first
