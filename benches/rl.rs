@@ -27,7 +27,7 @@ use tempo::stages::rl::ppo::{Ppo, Settings};
 use tempo::train::Objective;
 
 const B: usize = 256;
-const ROUNDS: usize = 4;
+const ROUNDS: usize = 16;
 
 /// Counts the lockstep steps of any policy.
 struct Counting<'a> {
