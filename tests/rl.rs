@@ -171,7 +171,7 @@ fn internal_env_equals_a_rollout_by_hand_with_a_fixed_code_schedule() {
     .unwrap();
     // The internal env on the same episodes.
     let mut env = InternalEnv::new(&m.base, &m.meta, tasks, thr, true);
-    env.reset_seeded(b, tempo::eval::ROUND.seed(spec.seed, &[0]), 0)
+    env.reset(b, tempo::eval::ROUND.seed(spec.seed, &[0]), 0)
         .unwrap();
     let n_z = c.meta.n_z;
     let d = c.base.width;
@@ -406,6 +406,12 @@ fn internal_rl_trains_the_policy_and_nothing_else() {
     let job = JobContext::detached(&out).with_upstream("meta", &meta_dir);
     let report = rl::run(&c, &job).unwrap();
     assert!(!report.out_of_distribution, "0-1 is a pretraining subgoal");
+    let rules = m.base.input.rules.as_ref();
+    assert!(rl::out_of_distribution(rules, &rules.post_task()));
+    assert!(
+        !rl::out_of_distribution(rules, &[0, 1, 4, 5]),
+        "01→45 is in Table A1"
+    );
     assert_eq!(
         std::fs::read(meta_dir.join("meta.safetensors")).unwrap(),
         before

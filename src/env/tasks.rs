@@ -113,14 +113,15 @@ pub fn subgoal_labels(task: &[u8], subgoal_len: usize) -> Vec<u8> {
         .collect()
 }
 
-/// The set of subgoal-to-subgoal transitions (label pairs) that occur in the given tasks.
+/// The set of subgoal-to-subgoal transitions (label pairs) that occur in the given tasks, each
+/// labelled by `labels` (e.g. [`Rules::subgoal_labels`](super::Rules::subgoal_labels)).
 pub fn transitions<'a>(
     tasks: impl IntoIterator<Item = &'a [u8]>,
-    subgoal_len: usize,
+    labels: impl Fn(&[u8]) -> Vec<u8>,
 ) -> std::collections::BTreeSet<(u8, u8)> {
     let mut out = std::collections::BTreeSet::new();
     for task in tasks {
-        let labels = subgoal_labels(task, subgoal_len);
+        let labels = labels(task);
         for w in labels.windows(2) {
             out.insert((w[0], w[1]));
         }
@@ -134,8 +135,9 @@ mod tests {
 
     #[test]
     fn grid_post_task_transitions_never_appear_in_pretraining() {
-        let pre = transitions(GRID_PRETRAIN.iter().map(|t| &t[..]), GRID_SUBGOAL_LEN);
-        let post = transitions([&GRID_POST[..]], GRID_SUBGOAL_LEN);
+        let grid = |t: &[u8]| subgoal_labels(t, GRID_SUBGOAL_LEN);
+        let pre = transitions(GRID_PRETRAIN.iter().map(|t| &t[..]), grid);
+        let post = transitions([&GRID_POST[..]], grid);
         assert_eq!(post.len(), 4, "01→23, 23→45, 45→67, 67→01");
         assert_eq!(pre.len(), 8);
         assert!(post.is_disjoint(&pre), "{post:?} overlaps {pre:?}");
@@ -150,8 +152,9 @@ mod tests {
 
     #[test]
     fn ant_post_task_transitions_never_appear_in_pretraining() {
-        let pre = transitions(ANT_PRETRAIN.iter().map(|t| &t[..]), 1);
-        let post = transitions([&ANT_POST[..]], 1);
+        let ant = |t: &[u8]| subgoal_labels(t, 1);
+        let pre = transitions(ANT_PRETRAIN.iter().map(|t| &t[..]), ant);
+        let post = transitions([&ANT_POST[..]], ant);
         assert_eq!(post, [(0, 1), (1, 2), (2, 3)].into_iter().collect());
         assert!(post.is_disjoint(&pre));
         let expected: std::collections::BTreeSet<_> = [

@@ -84,7 +84,6 @@ pub fn rollout(spec: &RolloutSpec, policy: &mut dyn Policy) -> anyhow::Result<Ro
     );
     let input = &spec.input;
     let rules = &input.rules;
-    let dim = input.dim();
     let mut tally = Tally::new(rules.failure_kinds());
     let mut remaining = spec.episodes;
     let mut round = 0u64;
@@ -97,28 +96,7 @@ pub fn rollout(spec: &RolloutSpec, policy: &mut dyn Policy) -> anyhow::Result<Ro
             task_agnostic: spec.task_agnostic,
             encoding: input.encoding,
         })?;
-        policy.reset(batch);
-        let mut inputs = vec![0.0; batch * dim];
-        let space = rules.action_space();
-        let mut actions = Actions::zeros(space, batch);
-        let mut prev = Actions::zeros(space, batch);
-        let mut has_prev = vec![false; batch];
-        let mut active = vec![true; batch];
-        while active.iter().any(|&a| a) {
-            for i in 0..batch {
-                let row = &mut inputs[i * dim..(i + 1) * dim];
-                input.write_live(env.as_ref(), i, has_prev[i].then_some(&prev), row);
-            }
-            policy.act(env.as_ref(), &inputs, &active, &mut actions);
-            let infos = env.step(&actions).to_vec();
-            for i in 0..batch {
-                if active[i] {
-                    prev.copy_slot(&actions, i);
-                    has_prev[i] = true;
-                    active[i] = !infos[i].done;
-                }
-            }
-        }
+        play(input, env.as_mut(), policy);
         for i in 0..batch {
             tally.add(env.as_ref(), i)?;
         }
@@ -126,6 +104,35 @@ pub fn rollout(spec: &RolloutSpec, policy: &mut dyn Policy) -> anyhow::Result<Ro
         round += 1;
     }
     Ok(tally.finish())
+}
+
+/// Plays every episode of a freshly made `env` to its end with `policy` (reset first), feeding it
+/// the inputs `input` builds; returns each episode's Σ_t r_t.
+pub fn play(input: &InputSpec, env: &mut dyn Environment, policy: &mut dyn Policy) -> Vec<f32> {
+    let (batch, dim, space) = (env.batch(), input.dim(), env.action_space());
+    policy.reset(batch);
+    let mut inputs = vec![0.0; batch * dim];
+    let mut actions = Actions::zeros(space, batch);
+    let mut prev = Actions::zeros(space, batch);
+    let mut has_prev = vec![false; batch];
+    let mut active = vec![true; batch];
+    let mut returns = vec![0.0; batch];
+    while active.iter().any(|&a| a) {
+        for i in 0..batch {
+            let row = &mut inputs[i * dim..(i + 1) * dim];
+            input.write_live(env, i, has_prev[i].then_some(&prev), row);
+        }
+        policy.act(env, &inputs, &active, &mut actions);
+        for (i, info) in env.step(&actions).iter().enumerate() {
+            if active[i] {
+                returns[i] += info.reward;
+                prev.copy_slot(&actions, i);
+                has_prev[i] = true;
+                active[i] = !info.done;
+            }
+        }
+    }
+    returns
 }
 
 /// Counts finished episodes into [`RolloutStats`].

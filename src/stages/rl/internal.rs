@@ -169,14 +169,9 @@ impl<'a> InternalEnv<'a> {
     }
 
     /// Starts `batch` fresh episodes (Algorithm 2): every state reset, e_1 computed from the
-    /// first observation, and every episode waiting for its first code (β_1 ≡ 1).
-    pub fn reset(&mut self, batch: usize, seed: u64) -> Result<()> {
-        self.reset_seeded(batch, EPISODES.seed(seed, &[]), ACTIONS.seed(seed, &[]))
-    }
-
-    /// [`InternalEnv::reset`] with the environment's seed (its [`Episodes::seed`]) and the raw
-    /// actions' seed given directly.
-    pub fn reset_seeded(&mut self, batch: usize, episodes: u64, actions: u64) -> Result<()> {
+    /// first observation, and every episode waiting for its first code (β_1 ≡ 1). `episodes` is
+    /// the environment's seed (its [`Episodes::seed`]), `actions` the raw actions' seed.
+    pub fn reset(&mut self, batch: usize, episodes: u64, actions: u64) -> Result<()> {
         let (b, d, m) = (batch, self.width(), &self.meta.cfg);
         let rules = &self.base.input.rules;
         self.env = Some(rules.make(&Episodes {
@@ -236,11 +231,6 @@ impl<'a> InternalEnv<'a> {
     /// The real environment (its episodes' status and subgoals).
     pub fn inner(&self) -> &dyn Environment {
         self.env.as_deref().expect("reset before use")
-    }
-
-    /// The code in force in each episode `[B, n_z]`.
-    pub fn codes(&self) -> &[f32] {
-        &self.z
     }
 
     /// Raw steps taken by the whole batch since the environment was made (each advances every
@@ -396,8 +386,7 @@ impl InternalAgent<'_> {
         seed: u64,
     ) -> Result<Vec<(Decisions, Outcome)>> {
         let (d, n_z, hp) = (self.env.width(), self.env.n_z(), policy.hidden);
-        self.env
-            .reset_seeded(batch, layouts, ACTIONS.seed(seed, &[]))?;
+        self.env.reset(batch, layouts, ACTIONS.seed(seed, &[]))?;
         let mut noise = ChaCha8Rng::seed_from_u64(CODES.seed(seed, &[]));
         let std = policy.std();
         let mut hidden = vec![0.0; batch * hp];

@@ -25,6 +25,7 @@ use super::meta::model::{Metacontroller, RowScratch};
 use super::meta::train::MetaModel;
 use super::{Config, Metrics, Stage};
 use crate::config::{ConfigError, Preset, Section};
+use crate::env::tasks::transitions;
 use crate::env::{Environment, Rules, Task};
 use crate::eval::{RolloutSpec, RolloutStats, rollout};
 use crate::job::JobContext;
@@ -282,17 +283,10 @@ fn tasks(rules: &dyn Rules, spec: &str) -> Result<Vec<Task>, ConfigError> {
 /// Whether some subgoal transition of `task` never occurs in the pretraining tasks (the paper's
 /// post-training task consists only of such transitions).
 pub fn out_of_distribution(rules: &dyn Rules, task: &[u8]) -> bool {
-    let pairs = |t: &[u8]| {
-        let labels = rules.subgoal_labels(t);
-        labels.windows(2).map(|w| (w[0], w[1])).collect::<Vec<_>>()
-    };
-    let pretrain: Vec<(u8, u8)> = rules
-        .tasks("pretrain")
-        .unwrap_or_default()
-        .iter()
-        .flat_map(|t| pairs(t))
-        .collect();
-    pairs(task).iter().any(|p| !pretrain.contains(p))
+    let labels = |t: &[u8]| rules.subgoal_labels(t);
+    let pretrain = rules.tasks("pretrain").unwrap_or_default();
+    let seen = transitions(pretrain.iter().map(Vec::as_slice), labels);
+    !transitions([task], labels).is_subset(&seen)
 }
 
 /// Success against episodes, from the run's `metrics.jsonl`.
@@ -611,7 +605,7 @@ fn search_codes(
             .collect();
         let codes: Vec<f32> = (0..n).flat_map(|_| z.iter().copied()).collect();
         let episodes = crate::eval::ROUND.seed(layouts, &[0]);
-        env.reset_seeded(n, episodes, internal::ACTIONS.seed(seed, &[j as u64]))?;
+        env.reset(n, episodes, internal::ACTIONS.seed(seed, &[j as u64]))?;
         while !env.finished() {
             env.step(&codes);
         }

@@ -1,16 +1,15 @@
 //! Raw-action RL (App. C.5.3, the paper's "GRPO" baseline): the same critic-free PPO fine-tuning
 //! the base model itself, one decision — one ratio ρ_t = π_θ(a_t | o_{1:t}) / π_θold(a_t | o_{1:t})
-//! — per raw step, and no metacontroller. Episodes are played on the tape-free incremental path
-//! with actions sampled from the head; ln π is recomputed on the tape by the training forward.
+//! — per raw step, and no metacontroller. Episodes are the base model's own rollouts (the
+//! tape-free incremental path, actions sampled from the head), recorded; ln π is recomputed on the
+//! tape by the training forward.
 
 use super::ppo::{Agent, EPISODES, Outcome, in_rounds};
-use crate::env::{ActionSpace, Actions, Episodes, Task};
+use crate::env::{ActionSpace, Actions, Environment, Episodes, Policy, Task};
 use crate::stages::base::BaseModel;
-use crate::stages::base::policy::choose_actions;
+use crate::stages::base::policy::ModelPolicy;
 use crate::tensor::{Tape, Var};
 use anyhow::Result;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 
 /// The raw actions sampled from the base model's head.
 pub const ACTIONS: crate::seed::Stream = crate::seed::Stream::new("rl", "raw_actions");
@@ -32,6 +31,8 @@ pub struct RawAgent {
 }
 
 impl RawAgent {
+    /// One round of `batch` episodes of the base model sampling its actions
+    /// ([`crate::eval::play`]), recorded.
     fn play_round(
         &self,
         model: &BaseModel,
@@ -39,7 +40,6 @@ impl RawAgent {
         seed: u64,
     ) -> Result<Vec<(RawEpisode, Outcome)>> {
         let input = &model.input;
-        let (dim, space) = (input.dim(), model.action_space());
         let mut env = input.rules.make(&Episodes {
             tasks: self.tasks.clone(),
             batch,
@@ -47,60 +47,58 @@ impl RawAgent {
             task_agnostic: false,
             encoding: input.encoding,
         })?;
-        let mut rng = ChaCha8Rng::seed_from_u64(ACTIONS.seed(seed, &[]));
-        let mut st = model.net.begin(batch);
-        let mut inputs = vec![0.0; batch * dim];
-        let mut logits = vec![0.0; batch * model.net.cfg.classes];
-        let mut actions = Actions::zeros(space, batch);
-        let mut prev = Actions::zeros(space, batch);
-        let mut active = vec![true; batch];
-        let mut out: Vec<(RawEpisode, Outcome)> = (0..batch)
-            .map(|_| {
-                (
-                    RawEpisode::default(),
-                    Outcome {
-                        ret: 0.0,
-                        status: crate::env::Status::Running,
-                        raw_steps: 0,
-                        decisions: 0,
-                    },
-                )
+        let mut recording = Recording {
+            policy: ModelPolicy::new(model, false, ACTIONS.seed(seed, &[])),
+            dim: input.dim(),
+            episodes: vec![],
+        };
+        let returns = crate::eval::play(input, env.as_mut(), &mut recording);
+        Ok(recording
+            .episodes
+            .into_iter()
+            .zip(returns)
+            .enumerate()
+            .map(|(i, (episode, ret))| {
+                let outcome = Outcome {
+                    ret,
+                    status: env.status(i),
+                    raw_steps: env.steps(i),
+                    decisions: env.steps(i),
+                };
+                (episode, outcome)
             })
-            .collect();
-        while active.iter().any(|&a| a) {
-            for i in 0..batch {
-                let prev = (out[i].1.raw_steps > 0).then_some(&prev);
-                input.write_live(env.as_ref(), i, prev, &mut inputs[i * dim..(i + 1) * dim]);
+            .collect())
+    }
+}
+
+/// The base model as a policy, keeping each running episode's inputs and actions.
+struct Recording<'a> {
+    policy: ModelPolicy<'a>,
+    dim: usize,
+    episodes: Vec<RawEpisode>,
+}
+
+impl Policy for Recording<'_> {
+    fn reset(&mut self, batch: usize) {
+        self.policy.reset(batch);
+        self.episodes = vec![RawEpisode::default(); batch];
+    }
+
+    fn act(&mut self, env: &dyn Environment, inputs: &[f32], active: &[bool], out: &mut Actions) {
+        self.policy.act(env, inputs, active, out);
+        let d = self.dim;
+        for (i, ep) in self.episodes.iter_mut().enumerate() {
+            if !active[i] {
+                continue;
             }
-            model.net.step(&model.store, &mut st, &inputs, &mut logits);
-            choose_actions(model, &logits, &active, false, &mut rng, &mut actions);
-            let infos = env.step(&actions).to_vec();
-            for (i, info) in infos.iter().enumerate() {
-                if !active[i] {
-                    continue;
-                }
-                let (ep, o) = &mut out[i];
-                ep.inputs.extend_from_slice(&inputs[i * dim..(i + 1) * dim]);
-                match (&actions, space) {
-                    (Actions::Discrete(a), _) => ep.actions.push(a[i] as f32),
-                    (Actions::Continuous { values, .. }, ActionSpace::Continuous(n)) => {
-                        ep.actions.extend_from_slice(&values[i * n..(i + 1) * n])
-                    }
-                    (Actions::Continuous { .. }, ActionSpace::Discrete(_)) => {
-                        unreachable!("continuous actions of a discrete space")
-                    }
-                }
-                o.ret += info.reward;
-                o.raw_steps += 1;
-                o.decisions += 1;
-                prev.copy_slot(&actions, i);
-                active[i] = !info.done;
+            ep.inputs.extend_from_slice(&inputs[i * d..(i + 1) * d]);
+            match out {
+                Actions::Discrete(a) => ep.actions.push(a[i] as f32),
+                Actions::Continuous { dim, values } => ep
+                    .actions
+                    .extend_from_slice(&values[i * *dim..(i + 1) * *dim]),
             }
         }
-        for (i, (_, o)) in out.iter_mut().enumerate() {
-            o.status = env.status(i);
-        }
-        Ok(out)
     }
 }
 
