@@ -8,6 +8,7 @@
 //! loop), [`nn`] (layers) on [`tensor`] (the differentiable core), and [`config`] (presets,
 //! sections, overrides). [`cli`] is the command line.
 
+pub mod analysis;
 pub mod bench;
 pub mod cli;
 pub mod config;

@@ -219,3 +219,82 @@ fn shipped_sweeps_parse_and_plan() {
         "every shipped sweep file is checked ({files} found)"
     );
 }
+
+#[test]
+fn an_ablation_may_pin_a_grid_axis_and_choose_its_own_stages() {
+    let spec = parse(
+        r#"
+name = "groups"
+preset = "ci"
+stages = ["meta"]
+seeds = [0, 1]
+seed_keys = ["meta.seed", "rl.seed"]
+[grid]
+meta.kl_weight = [0, 0.17, 1]
+[ablations.frozen]
+[ablations.rl]
+stages = ["rl"]
+meta.kl_weight = 0.17
+"#,
+    )
+    .unwrap();
+    let runs = expand(&spec).unwrap();
+    // 3 α × 2 seeds for `frozen`; `rl` pins α, so 2 seeds only, labelled with the pinned α.
+    assert_eq!(runs.len(), 8);
+    let rl: Vec<_> = runs
+        .iter()
+        .filter(|(l, _)| {
+            l.iter()
+                .any(|(k, v)| k == "ablation" && v.as_str() == Some("rl"))
+        })
+        .collect();
+    assert_eq!(rl.len(), 2);
+    for (labels, config) in &rl {
+        assert_eq!(config.meta.kl_weight, 0.17);
+        let alpha = labels.iter().find(|(k, _)| k == "meta.kl_weight").unwrap();
+        assert_eq!(alpha.1.as_float(), Some(0.17));
+    }
+    let p = plan(&spec, &registry_for(&spec), &[]).unwrap();
+    let stages_of = |group: &str| -> Vec<Vec<String>> {
+        p.runs
+            .iter()
+            .filter(|r| {
+                r.labels
+                    .iter()
+                    .any(|(k, v)| k == "ablation" && v.as_str() == Some(group))
+            })
+            .map(|r| r.jobs.keys().cloned().collect())
+            .collect()
+    };
+    assert!(
+        stages_of("frozen")
+            .iter()
+            .all(|s| !s.contains(&"rl".to_string()))
+    );
+    assert!(
+        stages_of("rl")
+            .iter()
+            .all(|s| s.contains(&"rl".to_string()))
+    );
+    // The rl group's metacontrollers are the frozen group's at α = 0.17: shared, not retrained.
+    assert_eq!(p.jobs.iter().filter(|j| j.stage == "meta").count(), 6);
+    assert_eq!(p.jobs.iter().filter(|j| j.stage == "rl").count(), 2);
+}
+
+#[test]
+fn an_ablation_stage_list_is_checked() {
+    let e = parse(
+        "name = \"x\"\npreset = \"ci\"\nstages = [\"data\"]\n[ablations.a]\nstages = [\"nosuch\"]\n",
+    )
+    .and_then(|spec| plan(&spec, &Registry::standard(), &[]).map(|_| ()))
+    .unwrap_err();
+    assert!(e.to_string().contains("unknown stage `nosuch`"), "{e}");
+    assert!(e.to_string().starts_with("sweeps/test.toml:5:"), "{e}");
+    // A pinned zip key is still a clash: zip axes vary together.
+    let e = parse(
+        "name = \"x\"\npreset = \"ci\"\n[zip]\nenv.grid = [6, 7]\nenv.walls = [3, 4]\n\
+         [ablations.a]\nenv.grid = 6\n",
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("is set in both"), "{e}");
+}

@@ -5,6 +5,7 @@
 //! subcommands look at files (`inspect`, `env show`, `config`), run sweeps ([`sweep`]) or
 //! measure throughput (`bench`).
 
+mod report;
 mod stage;
 pub mod sweep;
 
@@ -67,6 +68,10 @@ enum Command {
     Submit(sweep::SubmitArgs),
     /// Run one job of a store (what each Slurm array task calls).
     Worker(sweep::WorkerArgs),
+    /// Write a store's REPORT.md: tables per condition, SVG figures, the claims table.
+    Report(report::ReportArgs),
+    /// Check the paper's claims C1–C6 on a store; exits non-zero when one fails.
+    Claims(report::ClaimsArgs),
     /// Measure throughput (prints numbers; nothing is asserted).
     #[command(subcommand)]
     Bench(BenchCmd),
@@ -204,6 +209,8 @@ pub fn main() -> Result<()> {
         Command::Status(args) => args.run(),
         Command::Submit(args) => args.run(),
         Command::Worker(args) => args.run(),
+        Command::Report(args) => args.run(),
+        Command::Claims(args) => args.run(),
         Command::Bench(BenchCmd::Env {
             config,
             batch,

@@ -2,6 +2,8 @@
 //! glue from them to [`crate::sweep`].
 
 use super::stop_flag;
+use crate::analysis::report::{Invocation, record_invocation};
+use crate::analysis::table::Spread;
 use crate::stages::Registry;
 use crate::sweep::exec::{Executor, Outcome, job_pool};
 use crate::sweep::local::{LocalOptions, Report, run_local};
@@ -176,8 +178,16 @@ impl RunArgs {
             retries: self.retries,
             report,
         };
+        let started = std::time::SystemTime::now();
         let s = run_local(&l.plan, &store, &l.registry, &opts, &stop)?;
         store.write_index(&l.plan)?;
+        let invocation = Invocation {
+            started,
+            seconds: s.seconds,
+            ran: s.ran.len(),
+            failed: s.failed.len(),
+        };
+        record_invocation(store.root(), &invocation)?;
         println!(
             "{}: ran {}, already done {}, failed {}, skipped {}, not started {} ({:.1}s); index: {}",
             l.spec.name,
@@ -201,6 +211,11 @@ impl RunArgs {
         }
         if s.stopped > 0 {
             bail!("stopped with {} jobs not started", s.stopped);
+        }
+        // A finished sweep ends with its claims table and report.
+        match crate::cli::report::report(store.root(), Spread::Iqr) {
+            Ok(text) => print!("{text}"),
+            Err(e) => eprintln!("no report written: {e:#}"),
         }
         Ok(())
     }
@@ -269,6 +284,8 @@ impl SubmitArgs {
             dry_run: self.dry_run,
             tempo: std::env::current_exe().context("cannot locate the tempo binary")?,
         };
+        let started = std::time::SystemTime::now();
+        let clock = std::time::Instant::now();
         let submission = submit(&l.plan, &store, &l.spec.slurm, &opts)?;
         if submission.arrays.is_empty() {
             println!("nothing to submit: all {} jobs are done", l.plan.jobs.len());
@@ -290,6 +307,14 @@ impl SubmitArgs {
         }
         if self.wait && !self.dry_run {
             wait(&submission)?;
+            let states = store.states(&l.plan)?;
+            let invocation = Invocation {
+                started,
+                seconds: clock.elapsed().as_secs_f64(),
+                ran: submission.arrays.iter().map(|a| a.jobs.len()).sum(),
+                failed: states.iter().filter(|s| s.label() == "failed").count(),
+            };
+            record_invocation(store.root(), &invocation)?;
             print!("{}", status_text(store.root())?);
         }
         Ok(())

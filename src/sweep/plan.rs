@@ -115,7 +115,11 @@ pub fn plan(spec: &SweepSpec, registry: &Registry, only: &[Only]) -> Result<Plan
     } else {
         spec.stages.iter().map(|s| s.get_ref().clone()).collect()
     };
-    for s in &spec.stages {
+    let group_stages = spec
+        .ablations
+        .iter()
+        .flat_map(|g| g.stages.iter().flatten());
+    for s in spec.stages.iter().chain(group_stages) {
         if registry.get(s.get_ref()).is_none() {
             return Err(loc.error(
                 Some(s.span()),
@@ -180,7 +184,16 @@ pub fn plan(spec: &SweepSpec, registry: &Registry, only: &[Only]) -> Result<Plan
             continue;
         }
         let mut run = run;
-        for t in &targets {
+        let ablation = run
+            .labels
+            .iter()
+            .find(|(k, _)| k == "ablation")
+            .and_then(|(_, v)| v.as_str())
+            .and_then(|name| spec.ablations.iter().find(|g| g.name == name));
+        let group_targets: Option<Vec<String>> = ablation
+            .and_then(|g| g.stages.as_ref())
+            .map(|st| st.iter().map(|s| s.get_ref().clone()).collect());
+        for t in group_targets.as_ref().unwrap_or(&targets) {
             planner
                 .job(t, &mut run, &mut Vec::new())
                 .map_err(|m| loc.error(None, Some("stages"), m))?;
@@ -226,6 +239,16 @@ pub fn expand(spec: &SweepSpec) -> Result<Vec<(Labels, Config)>, SpecError> {
     loop {
         for z in 0..zip_len {
             for ablation in &ablations {
+                // A group that pins a grid axis runs at the axis's first point only.
+                let pinned = |key: &str| ablation.and_then(|g| g.pinned(key));
+                if spec
+                    .grid
+                    .iter()
+                    .zip(&point)
+                    .any(|(a, &i)| i > 0 && pinned(&a.key).is_some())
+                {
+                    continue;
+                }
                 for seed in &seeds {
                     let mut config = base.clone();
                     let mut labels = Vec::new();
@@ -233,7 +256,7 @@ pub fn expand(spec: &SweepSpec) -> Result<Vec<(Labels, Config)>, SpecError> {
                         .grid
                         .iter()
                         .zip(&point)
-                        .map(|(a, &i)| (&a.key, &a.values[i]))
+                        .map(|(a, &i)| (&a.key, pinned(&a.key).unwrap_or(&a.values[i])))
                         .chain(spec.zip.iter().map(|a| (&a.key, &a.values[z])));
                     for (key, value) in varied {
                         config

@@ -1,7 +1,10 @@
 //! Sweep files: `sweeps/NAME.toml` parsed into a [`SweepSpec`] (the first step of the data flow).
 //!
 //! A sweep names a preset, fixed overrides (`[set]`), `[grid]` axes (cartesian product), `[zip]`
-//! axes (varied together), named `[ablations.NAME]` groups, a seed list and excludes. Every key is
+//! axes (varied together), named `[ablations.NAME]` groups, a seed list and excludes. A group
+//! may reach its own stages (`stages = [..]` inside it) and pin a `[grid]` axis by setting its
+//! key (its runs are then not repeated along that axis): how one sweep trains the metacontroller
+//! over an α grid and runs RL at one α only. Every key is
 //! a config key spelled as `--set` spells it, and is checked against [`Config`] while parsing, so
 //! an unknown key, a type clash or a malformed file is reported with the file, line and key
 //! before anything runs. Sections that the config does not have yet (`meta.*` before the
@@ -79,8 +82,18 @@ pub struct Axis {
 pub struct Ablation {
     /// The group's name (the `ablation` column of the index).
     pub name: String,
-    /// Its overrides.
+    /// Its overrides. One that names a `[grid]` key pins that axis for this group: its runs take
+    /// the pinned value and are not repeated along the axis.
     pub set: Vec<Entry>,
+    /// The stages this group's runs reach (`stages = [..]` in the group); None: the sweep's.
+    pub stages: Option<Vec<Spanned<String>>>,
+}
+
+impl Ablation {
+    /// The value this group pins `key` to, if it sets it.
+    pub fn pinned(&self, key: &str) -> Option<&Value> {
+        self.set.iter().find(|e| e.key == key).map(|e| &e.value)
+    }
 }
 
 /// Slurm resources: defaults plus per-stage overrides (`[slurm.stages.base]`).
@@ -292,8 +305,10 @@ impl SweepSpec {
             .flat_map(|g| g.set.iter().map(|e| (&e.key, &e.span, "ablations")));
         for (key, span, place) in fixed.chain(grid).chain(zip).chain(abl) {
             if place == "ablations" {
-                // Several groups may set the same key; that is what groups are for.
-                if seen_ablation.contains(&key.as_str()) {
+                // Several groups may set the same key; that is what groups are for. A group
+                // may also pin a grid axis (see `Ablation::set`).
+                if seen_ablation.contains(&key.as_str()) || self.grid.iter().any(|a| a.key == *key)
+                {
                     continue;
                 }
                 seen_ablation.push(key);
@@ -388,10 +403,7 @@ impl<'a> Reader<'a> {
 
     fn stages(&self) -> Result<Vec<Spanned<String>>, SpecError> {
         match self.get("stages") {
-            Some(v) => array(&self.loc, "stages", v)?
-                .iter()
-                .map(|s| Ok(Spanned::new(s.span(), string(&self.loc, "stages", s)?)))
-                .collect(),
+            Some(v) => stage_list(&self.loc, "stages", v),
             None => Ok(vec![]),
         }
     }
@@ -464,12 +476,18 @@ impl<'a> Reader<'a> {
         if let Some(v) = self.get("ablations") {
             for (name, group) in table(&self.loc, "ablations", v)?.iter() {
                 let label = format!("ablations.{}", name.get_ref());
-                table(&self.loc, &label, group)?;
-                let set = entries(&self.loc, Some(group), &label)?;
+                let mut rest = table(&self.loc, &label, group)?.clone();
+                let stages = match rest.remove("stages") {
+                    Some(v) => Some(stage_list(&self.loc, &format!("{label}.stages"), &v)?),
+                    None => None,
+                };
+                let rest = Spanned::new(group.span(), DeValue::Table(rest));
+                let set = entries(&self.loc, Some(&rest), &label)?;
                 set.iter().try_for_each(|e| self.check(e))?;
                 ablations.push(Ablation {
                     name: name.get_ref().to_string(),
                     set,
+                    stages,
                 });
             }
         }
@@ -598,6 +616,18 @@ fn deserialize<'de, T: Deserialize<'de>>(
             e.message().to_string(),
         )
     })
+}
+
+/// A list of stage names, each with where it was written.
+fn stage_list(
+    loc: &Locator,
+    key: &str,
+    v: &Spanned<DeValue>,
+) -> Result<Vec<Spanned<String>>, SpecError> {
+    array(loc, key, v)?
+        .iter()
+        .map(|s| Ok(Spanned::new(s.span(), string(loc, key, s)?)))
+        .collect()
 }
 
 /// `[slurm]`: its own keys are the default resources, `[slurm.stages.NAME]` override them.

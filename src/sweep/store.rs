@@ -423,7 +423,11 @@ impl Store {
 
 /// Numbers, strings and booleans of a metrics tree as `KEY.SUBKEY` paths (lists are skipped:
 /// curves belong in artifacts, not in the index).
-fn flatten_scalars(v: &serde_json::Value, path: &str, out: &mut Vec<(String, serde_json::Value)>) {
+pub fn flatten_scalars(
+    v: &serde_json::Value,
+    path: &str,
+    out: &mut Vec<(String, serde_json::Value)>,
+) {
     match v {
         serde_json::Value::Object(m) => {
             for (k, x) in m {

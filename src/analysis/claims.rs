@@ -1,0 +1,898 @@
+//! The paper's claims C1–C6 as checks over a sweep store (docs/analysis.md, "Claims"): each
+//! names the paper's figure, measures the store's figure with its spread over seeds, compares it
+//! with a threshold and says PASS, FAIL or NOT MEASURED (the store lacks the stage or the
+//! condition the check needs). `tempo claims` prints them and fails on any FAIL.
+//!
+//! A claim the paper states in several parts (C3: aligned, sparse, quasi-binary) is checked part
+//! by part, so a partial reproduction shows which part holds.
+
+use super::frontier::{self, Frontier};
+use super::runs::{Family, RlKind, Sweep, number};
+use super::table::{Spread, Stat, fmt};
+use crate::env::tasks::transitions;
+use crate::sweep::plan::Job;
+use std::collections::BTreeMap;
+
+/// Every threshold of the claim checks, in one place.
+pub mod thresholds {
+    /// C1: a probe is "decodable" this far above chance (1 / subgoals). The paper's probes go
+    /// from ≈30% to ≈50% over four subgoal classes, i.e. up to 0.25 above chance; 0.1 is well
+    /// above a probe's seed-to-seed spread (±0.02 at the cpu preset).
+    pub const PROBE_ABOVE_CHANCE: f64 = 0.1;
+    /// C1: "best from mid-depth on": the best layer at or past L/2 beats the embedding by this.
+    pub const PROBE_PAST_EMBEDDING: f64 = 0.05;
+    /// C2: a controller steers through an unseen transition when it completes the post task's
+    /// first unseen transition in at least this fraction of episodes (the paper's Fig. 4 shows
+    /// full post-training successes of 0.2–0.6; the first transition is a necessary part of it)…
+    pub const STEER_MIN_RATE: f64 = 0.05;
+    /// … and at least this many times as often as the uncontrolled base model.
+    pub const STEER_FACTOR: f64 = 5.0;
+    /// C3/C5: a run's switching is subgoal-aligned when its boundary F1 (β > 0.5 against the
+    /// true subgoal changes, ±2 steps) reaches this. The paper labels runs by eye (Fig. 7's ★);
+    /// at the cpu preset aligned runs have F1 ≥ 0.99 and the nearest unaligned ones ≤ 0.95.
+    pub const ALIGNED_F1: f64 = 0.9;
+    /// C3: sparse = at most this many switches per trajectory beyond the true changes plus the
+    /// first step (β_1 ≡ 1).
+    pub const SPARSE_EXTRA_SWITCHES: f64 = 1.0;
+    /// C3: quasi-binary = at most this fraction of β values in [0.1, 0.9] (Fig. 6/A3 show β
+    /// near 0 or 1 almost everywhere).
+    pub const QUASI_BINARY_AMBIGUOUS: f64 = 0.1;
+    /// C4: internal RL "solves" the post-training task at this final success (training success
+    /// of the last iteration, median over seeds): a majority of episodes.
+    pub const RL_SOLVED: f64 = 0.5;
+    /// C4: a baseline "fails" at or below this final success. The paper's baselines stay near
+    /// zero within 10⁶ episodes.
+    pub const RL_FAILED: f64 = 0.05;
+    /// C5: co-training "collapses" where a run makes at most this many switches per trajectory
+    /// (one switch at the start, plus rounding over trajectories)…
+    pub const COLLAPSED_SWITCHES: f64 = 1.2;
+    /// … and the claim's "for most α" means more than this fraction of the α > 0 swept.
+    pub const COLLAPSED_MOST: f64 = 0.5;
+    /// C6: forced switching "starts above chance": any success in the first iteration. Chance
+    /// for the sparse post-training task is about 10⁻⁶ per episode (the paper's random play),
+    /// so one success in a few hundred episodes is far above it.
+    pub const FORCED_START: f64 = 0.0;
+    /// C6: "does not improve": final minus initial success at most this.
+    pub const FORCED_GAIN: f64 = 0.05;
+}
+use thresholds as t;
+
+/// A check's outcome.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Verdict {
+    Pass,
+    Fail,
+    /// The store lacks what the check needs (a stage, a condition, a layer).
+    NotMeasured,
+}
+
+impl Verdict {
+    fn of(pass: bool) -> Verdict {
+        if pass { Verdict::Pass } else { Verdict::Fail }
+    }
+
+    /// As printed in the claims table.
+    pub fn label(self) -> &'static str {
+        match self {
+            Verdict::Pass => "PASS",
+            Verdict::Fail => "FAIL",
+            Verdict::NotMeasured => "NOT MEASURED",
+        }
+    }
+}
+
+/// One row of the claims table.
+#[derive(Clone, Debug)]
+pub struct Check {
+    /// `C1` … `C6`.
+    pub id: &'static str,
+    /// The part of the claim this row checks.
+    pub claim: String,
+    /// The paper's figure and number.
+    pub paper: &'static str,
+    /// The store's figure, with its spread over seeds; or why it is not measured.
+    pub measured: String,
+    /// What the measured figure must satisfy.
+    pub threshold: String,
+    pub verdict: Verdict,
+}
+
+impl Check {
+    fn missing(id: &'static str, claim: &str, paper: &'static str, why: String) -> Check {
+        Check {
+            id,
+            claim: claim.into(),
+            paper,
+            measured: why,
+            threshold: "–".into(),
+            verdict: Verdict::NotMeasured,
+        }
+    }
+}
+
+/// Every check, C1 to C6, on `sweep`.
+pub fn check(sweep: &Sweep) -> Vec<Check> {
+    let mut out = Vec::new();
+    out.extend(c1(sweep));
+    out.extend(c2(sweep));
+    out.extend(c3(sweep));
+    out.extend(c4(sweep));
+    out.extend(c5(sweep));
+    out.extend(c6(sweep));
+    out
+}
+
+/// The claims table as Markdown.
+pub fn markdown(checks: &[Check]) -> String {
+    let mut s = String::from(
+        "| id | claim | paper | measured | threshold | verdict |\n|---|---|---|---|---|---|\n",
+    );
+    for c in checks {
+        s += &format!(
+            "| {} | {} | {} | {} | {} | {} |\n",
+            c.id,
+            c.claim,
+            c.paper,
+            c.measured,
+            c.threshold,
+            c.verdict.label()
+        );
+    }
+    s
+}
+
+/// "not run": a stage absent from the plan; "not finished": planned, no job done yet.
+fn absent(sweep: &Sweep, stage: &str) -> String {
+    if sweep.plans(stage) {
+        format!("no {stage} job has finished yet")
+    } else {
+        format!("the sweep has no {stage} stage")
+    }
+}
+
+/// " (N finished STAGE jobs lack a metric …)" when some summaries could not be read, else "".
+fn dropped(sweep: &Sweep, stage: &str, kept: usize) -> String {
+    let n = sweep.finished(stage).len().saturating_sub(kept);
+    if n == 0 {
+        String::new()
+    } else {
+        format!(" ({n} finished {stage} jobs lack a metric: null or missing in summary.json)")
+    }
+}
+
+fn stat_of(values: &[f64]) -> Stat {
+    Stat::of(values).expect("callers pass at least one value")
+}
+
+/// Per-layer statistics over the jobs of a per-layer stage: layer → values over jobs.
+fn by_layer(
+    jobs: &[(&Job, &serde_json::Value)],
+    value: impl Fn(&Job, &serde_json::Value) -> Option<f64>,
+) -> BTreeMap<usize, Vec<f64>> {
+    let mut out: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+    for (job, s) in jobs {
+        for l in s["layers"].as_array().into_iter().flatten() {
+            if let (Some(layer), Some(v)) = (l["layer"].as_u64(), value(job, l)) {
+                out.entry(layer as usize).or_default().push(v);
+            }
+        }
+    }
+    out
+}
+
+/// The probes' held-out accuracy per layer (over probe jobs), the chance level and the depth L.
+pub fn probe_layers(sweep: &Sweep) -> Option<(BTreeMap<usize, Stat>, f64, usize)> {
+    let jobs = sweep.finished("probe");
+    let (job, first) = jobs.first()?;
+    let chance = number(first, "chance")?;
+    let layers = by_layer(&jobs, |_, l| number(l, "val_acc"))
+        .into_iter()
+        .map(|(l, v)| (l, stat_of(&v)))
+        .collect();
+    Some((layers, chance, job.config.base.layers))
+}
+
+fn c1(sweep: &Sweep) -> Vec<Check> {
+    const PAPER: &str = "Fig. 3, A1: ≈0.3 → ≈0.5, best from layer 4 of 6";
+    let claims = [
+        "the subgoal is linearly decodable from the residual stream",
+        "decoding is best from mid-depth on",
+    ];
+    let Some((layers, chance, depth)) = probe_layers(sweep) else {
+        let why = absent(sweep, "probe");
+        return claims
+            .iter()
+            .map(|c| Check::missing("C1", c, PAPER, why.clone()))
+            .collect();
+    };
+    let acc: Vec<String> = layers
+        .iter()
+        .map(|(l, s)| format!("{l}: {}", fmt(s.median)))
+        .collect();
+    let (best_layer, best) = layers
+        .iter()
+        .max_by(|a, b| a.1.median.total_cmp(&b.1.median))
+        .map(|(l, s)| (*l, s.median))
+        .expect("a probe job has layers");
+    let embedding = layers.get(&0).map_or(f64::NAN, |s| s.median);
+    vec![
+        Check {
+            id: "C1",
+            claim: claims[0].into(),
+            paper: PAPER,
+            measured: format!(
+                "best held-out accuracy {} at layer {best_layer} (chance {}; by layer {})",
+                fmt(best),
+                fmt(chance),
+                acc.join(", ")
+            ),
+            threshold: format!("≥ chance + {}", t::PROBE_ABOVE_CHANCE),
+            verdict: Verdict::of(best >= chance + t::PROBE_ABOVE_CHANCE),
+        },
+        Check {
+            id: "C1",
+            claim: claims[1].into(),
+            paper: PAPER,
+            measured: format!(
+                "best layer {best_layer} of {depth}, {} vs {} at the embedding",
+                fmt(best),
+                fmt(embedding)
+            ),
+            threshold: format!(
+                "best layer ≥ L/2 = {}, ≥ embedding + {}",
+                depth / 2,
+                t::PROBE_PAST_EMBEDDING
+            ),
+            verdict: Verdict::of(
+                best_layer >= depth / 2 && best >= embedding + t::PROBE_PAST_EMBEDDING,
+            ),
+        },
+    ]
+}
+
+/// The post-training task's first subgoal transition that pretraining never shows, as the
+/// `g->h` key of [`crate::eval::RolloutStats::transitions`].
+pub fn first_unseen_transition(config: &crate::Config) -> Option<String> {
+    let rules = config.env.rules();
+    let labels = |t: &[u8]| rules.subgoal_labels(t);
+    let pretrain = rules.tasks(&config.data.tasks).ok()?;
+    let seen = transitions(pretrain.iter().map(Vec::as_slice), labels);
+    let post = rules.subgoal_labels(&rules.post_task());
+    post.windows(2)
+        .find(|w| !seen.contains(&(w[0], w[1])))
+        .map(|w| format!("{}->{}", w[0], w[1]))
+}
+
+/// The fraction of episodes of a rollout that completed transition `key`.
+fn transition_rate(stats: &serde_json::Value, key: &str) -> Option<f64> {
+    let completed = stats["transitions"][key][1].as_f64().unwrap_or(0.0);
+    Some(completed / number(stats, "episodes")?)
+}
+
+/// Controllers per layer: (first unseen transition rate, post success) medians, the
+/// uncontrolled rate, the transition and the depth.
+pub struct ControlLayers {
+    pub transition: String,
+    pub rate: BTreeMap<usize, Stat>,
+    pub success: BTreeMap<usize, Stat>,
+    pub uncontrolled: Stat,
+    pub depth: usize,
+}
+
+/// What the control jobs measured, per controlled layer.
+pub fn control_layers(sweep: &Sweep) -> Option<ControlLayers> {
+    let jobs = sweep.finished("control");
+    let (job, _) = jobs.first()?;
+    let key = first_unseen_transition(&job.config)?;
+    let rate = by_layer(&jobs, |_, l| transition_rate(&l["post"], &key));
+    let success = by_layer(&jobs, |_, l| number(&l["post"], "success_rate"));
+    let uncontrolled: Vec<f64> = jobs
+        .iter()
+        .filter_map(|(_, s)| transition_rate(&s["uncontrolled_post"], &key))
+        .collect();
+    let stats =
+        |m: BTreeMap<usize, Vec<f64>>| m.into_iter().map(|(l, v)| (l, stat_of(&v))).collect();
+    Some(ControlLayers {
+        transition: key,
+        rate: stats(rate),
+        success: stats(success),
+        uncontrolled: stat_of(&uncontrolled),
+        depth: job.config.base.layers,
+    })
+}
+
+fn c2(sweep: &Sweep) -> Vec<Check> {
+    const PAPER: &str = "Fig. 4: post-training success 0.2–0.6, best at mid-depth";
+    let claims = [
+        "a linear controller at L/2 steers the frozen model through an unseen transition",
+        "mid-depth control beats control at the last layer",
+    ];
+    let Some(c) = control_layers(sweep) else {
+        let why = absent(sweep, "control");
+        return claims
+            .iter()
+            .map(|x| Check::missing("C2", x, PAPER, why.clone()))
+            .collect();
+    };
+    let mid = c.depth / 2;
+    let show = |l: usize| {
+        format!(
+            "layer {l}: {} take {} (post success {})",
+            c.rate[&l].show(Spread::Iqr),
+            c.transition,
+            c.success[&l].show(Spread::Iqr)
+        )
+    };
+    let mut out = Vec::new();
+    match c.rate.get(&mid) {
+        None => out.push(Check::missing(
+            "C2",
+            claims[0],
+            PAPER,
+            format!("no controller at L/2 = {mid} (set control.layers)"),
+        )),
+        Some(r) => out.push(Check {
+            id: "C2",
+            claim: claims[0].into(),
+            paper: PAPER,
+            measured: format!("{}; uncontrolled {}", show(mid), fmt(c.uncontrolled.median)),
+            threshold: format!(
+                "≥ {} of episodes and ≥ {}× uncontrolled",
+                t::STEER_MIN_RATE,
+                t::STEER_FACTOR
+            ),
+            verdict: Verdict::of(
+                r.median >= t::STEER_MIN_RATE
+                    && r.median >= t::STEER_FACTOR * c.uncontrolled.median,
+            ),
+        }),
+    }
+    match (c.rate.get(&mid), c.rate.get(&c.depth)) {
+        (Some(m), Some(last)) => out.push(Check {
+            id: "C2",
+            claim: claims[1].into(),
+            paper: PAPER,
+            measured: format!("{}; {}", show(mid), show(c.depth)),
+            threshold: "L/2 > L".into(),
+            verdict: Verdict::of(m.median > last.median),
+        }),
+        _ => out.push(Check::missing(
+            "C2",
+            claims[1],
+            PAPER,
+            format!(
+                "needs controllers at L/2 = {mid} and L = {} (set control.layers)",
+                c.depth
+            ),
+        )),
+    }
+    out
+}
+
+/// A finished meta job as the analysis uses it.
+#[derive(Clone, Debug)]
+pub struct MetaRun {
+    pub id: String,
+    pub family: Family,
+    pub alpha: f64,
+    pub seed: u64,
+    pub distortion: f64,
+    pub rate: f64,
+    pub f1: f64,
+    pub switches: f64,
+    pub true_switches: f64,
+    pub ambiguous: f64,
+    /// The controlled layer and the base model's depth L.
+    pub layer: usize,
+    pub depth: usize,
+}
+
+impl MetaRun {
+    /// Switching subgoal-aligned by measurement ([`thresholds::ALIGNED_F1`]).
+    pub fn aligned(&self) -> bool {
+        self.f1 >= t::ALIGNED_F1
+    }
+}
+
+/// Every finished meta job; a summary that lacks a metric is left out.
+pub fn meta_runs(sweep: &Sweep) -> Vec<MetaRun> {
+    sweep
+        .finished("meta")
+        .into_iter()
+        .filter_map(|(job, s)| {
+            let m = |k: &str| number(s, &format!("metrics.{k}"));
+            Some(MetaRun {
+                id: job.id.clone(),
+                family: Family::of(&job.config),
+                alpha: job.config.meta.kl_weight,
+                seed: job.config.meta.seed,
+                distortion: m("distortion")?,
+                rate: m("rate")?,
+                f1: m("f1")?,
+                switches: m("switches_per_trajectory")?,
+                true_switches: m("true_switches_per_trajectory")?,
+                ambiguous: m("beta_ambiguous")?,
+                layer: job.config.meta.layer,
+                depth: job.config.base.layers,
+            })
+        })
+        .collect()
+}
+
+/// The α values of `runs` of `family`, ascending, each with its runs.
+pub fn by_alpha(runs: &[MetaRun], family: Family) -> Vec<(f64, Vec<&MetaRun>)> {
+    alphas(runs.iter().filter(|r| r.family == family))
+}
+
+/// The α values of `runs`, ascending, each with its runs.
+pub fn alphas<'a>(runs: impl Iterator<Item = &'a MetaRun>) -> Vec<(f64, Vec<&'a MetaRun>)> {
+    let mut out: Vec<(f64, Vec<&MetaRun>)> = Vec::new();
+    for r in runs {
+        match out.iter_mut().find(|(a, _)| *a == r.alpha) {
+            Some((_, v)) => v.push(r),
+            None => out.push((r.alpha, vec![r])),
+        }
+    }
+    out.sort_by(|a, b| a.0.total_cmp(&b.0));
+    out
+}
+
+/// The median of `f` over `runs`.
+fn median<T>(runs: &[T], f: impl Fn(&T) -> f64) -> Stat {
+    stat_of(&runs.iter().map(f).collect::<Vec<_>>())
+}
+
+/// The α C3 is checked at: the one internal RL used (the sweep's operating point), else the α
+/// with the best median F1 (an α grid without RL: the paper's reading is that a wide range of
+/// α lands in the aligned region, so the best one stands for it), with the reason.
+fn operating_alpha(sweep: &Sweep, frozen: &[(f64, Vec<&MetaRun>)]) -> Option<(f64, &'static str)> {
+    let rl_alpha = sweep
+        .plan
+        .jobs
+        .iter()
+        .filter(|j| j.stage == "rl" && RlKind::of(&j.config) == RlKind::Internal(Family::Frozen))
+        .map(|j| j.config.meta.kl_weight)
+        .find(|a| frozen.iter().any(|(x, _)| x == a));
+    if let Some(a) = rl_alpha {
+        return Some((a, "the α internal RL uses"));
+    }
+    frozen
+        .iter()
+        .max_by(|a, b| {
+            median(&a.1, |r| r.f1)
+                .median
+                .total_cmp(&median(&b.1, |r| r.f1).median)
+        })
+        .map(|(a, _)| (*a, "the α with the best median F1"))
+}
+
+fn c3(sweep: &Sweep) -> Vec<Check> {
+    const PAPER: &str = "Fig. 6, A3: switches at the subgoal changes, β ≈ 0 or 1";
+    let claims = [
+        "β is aligned with the subgoal switches, without labels (frozen base)",
+        "β is sparse",
+        "β is quasi-binary",
+    ];
+    let runs = at_paper_layer(meta_runs(sweep));
+    let frozen = by_alpha(&runs, Family::Frozen);
+    let Some((alpha, why)) = operating_alpha(sweep, &frozen) else {
+        let why = if sweep.finished("meta").is_empty() {
+            absent(sweep, "meta")
+        } else {
+            "no frozen-base metacontroller with learned switching".to_string()
+                + &dropped(sweep, "meta", runs.len())
+        };
+        return claims
+            .iter()
+            .map(|c| Check::missing("C3", c, PAPER, why.clone()))
+            .collect();
+    };
+    let at = &frozen
+        .iter()
+        .find(|(a, _)| *a == alpha)
+        .expect("chosen above")
+        .1;
+    let f1 = median(at, |r| r.f1);
+    let switches = median(at, |r| r.switches);
+    let truth = median(at, |r| r.true_switches).median;
+    let ambiguous = median(at, |r| r.ambiguous);
+    let head = format!("α = {alpha} ({why}), n = {}:", at.len());
+    vec![
+        Check {
+            id: "C3",
+            claim: claims[0].into(),
+            paper: PAPER,
+            measured: format!("{head} boundary F1 {}", f1.show(Spread::Iqr)),
+            threshold: format!("median F1 ≥ {}", t::ALIGNED_F1),
+            verdict: Verdict::of(f1.median >= t::ALIGNED_F1),
+        },
+        Check {
+            id: "C3",
+            claim: claims[1].into(),
+            paper: PAPER,
+            measured: format!(
+                "{head} {} switches per trajectory ({} true changes + the first step)",
+                switches.show(Spread::Iqr),
+                fmt(truth)
+            ),
+            threshold: format!("≤ true + 1 + {}", t::SPARSE_EXTRA_SWITCHES),
+            verdict: Verdict::of(switches.median <= truth + 1.0 + t::SPARSE_EXTRA_SWITCHES),
+        },
+        Check {
+            id: "C3",
+            claim: claims[2].into(),
+            paper: PAPER,
+            measured: format!(
+                "{head} {} of β values in [0.1, 0.9]",
+                ambiguous.show(Spread::Iqr)
+            ),
+            threshold: format!("≤ {}", t::QUASI_BINARY_AMBIGUOUS),
+            verdict: Verdict::of(ambiguous.median <= t::QUASI_BINARY_AMBIGUOUS),
+        },
+    ]
+}
+
+/// A finished rl job as the analysis uses it.
+#[derive(Clone, Debug)]
+pub struct RlRun {
+    pub id: String,
+    pub kind: RlKind,
+    pub task: String,
+    pub episodes: usize,
+    pub seed: u64,
+    /// (episodes, success) per logged iteration.
+    pub curve: Vec<(f64, f64)>,
+    pub initial: f64,
+    pub last: f64,
+}
+
+/// Every finished rl job.
+pub fn rl_runs(sweep: &Sweep) -> Vec<RlRun> {
+    sweep
+        .finished("rl")
+        .into_iter()
+        .filter_map(|(job, s)| {
+            let curve = s["curve"]["points"]
+                .as_array()?
+                .iter()
+                .filter_map(|p| Some((p[0].as_f64()?, p[1].as_f64()?)))
+                .collect();
+            Some(RlRun {
+                id: job.id.clone(),
+                kind: RlKind::of(&job.config),
+                task: job.config.rl.task.clone(),
+                episodes: job.config.rl.episodes,
+                seed: job.config.rl.seed,
+                curve,
+                initial: number(s, "curve.initial")?,
+                last: number(s, "curve.last")?,
+            })
+        })
+        .collect()
+}
+
+/// The runs C4 and C6 compare: those on the post-training task ([`crate::stages::rl`]'s
+/// `post`), grouped by kind.
+fn post_task_runs(sweep: &Sweep) -> BTreeMap<RlKind, Vec<RlRun>> {
+    let mut out: BTreeMap<RlKind, Vec<RlRun>> = BTreeMap::new();
+    for r in rl_runs(sweep).into_iter().filter(|r| r.task == "post") {
+        out.entry(r.kind).or_default().push(r);
+    }
+    out
+}
+
+fn c4(sweep: &Sweep) -> Vec<Check> {
+    const PAPER: &str =
+        "Fig. 8, A5: internal RL succeeds; every baseline fails within 10⁶ episodes";
+    let runs = post_task_runs(sweep);
+    let rows = [
+        (
+            RlKind::Internal(Family::Frozen),
+            "internal RL solves the sparse-reward post-training task",
+        ),
+        (RlKind::Raw, "raw-action RL does not"),
+        (
+            RlKind::Internal(Family::Forced),
+            "internal RL with forced switching (β ≡ 1) does not",
+        ),
+        (
+            RlKind::Internal(Family::Cotrained),
+            "internal RL on a co-trained metacontroller does not",
+        ),
+    ];
+    // The baselines are compared on the budget internal RL had.
+    let budget = runs
+        .get(&rows[0].0)
+        .and_then(|v| v.first())
+        .map(|r| r.episodes);
+    let mut out: Vec<Check> = rows
+        .iter()
+        .enumerate()
+        .map(|(i, (kind, claim))| {
+            let same: Vec<&RlRun> = runs
+                .get(kind)
+                .into_iter()
+                .flatten()
+                .filter(|r| budget.is_none_or(|b| r.episodes == b))
+                .collect();
+            if same.is_empty() {
+                let why = if !sweep.plans("rl") {
+                    absent(sweep, "rl")
+                } else {
+                    format!(
+                        "no finished {} run on the post task at this budget",
+                        kind.name()
+                    )
+                };
+                return Check::missing("C4", claim, PAPER, why);
+            }
+            let last = median(&same, |r| r.last);
+            let measured = format!(
+                "final success {} (n = {}) after {} episodes",
+                last.show(Spread::Iqr),
+                same.len(),
+                same[0].episodes
+            );
+            let (threshold, pass) = if i == 0 {
+                (
+                    format!("median ≥ {}", t::RL_SOLVED),
+                    last.median >= t::RL_SOLVED,
+                )
+            } else {
+                (
+                    format!("median ≤ {}", t::RL_FAILED),
+                    last.median <= t::RL_FAILED,
+                )
+            };
+            Check {
+                id: "C4",
+                claim: (*claim).into(),
+                paper: PAPER,
+                measured,
+                threshold,
+                verdict: Verdict::of(pass),
+            }
+        })
+        .collect();
+    out.push(Check::missing(
+        "C4",
+        "CompILE's codes under internal RL do not",
+        PAPER,
+        "tempo has no CompILE stage yet".into(),
+    ));
+    out
+}
+
+/// The runs of one frontier: one family, at one controlled layer when the sweep varies it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub struct FrontierGroup {
+    pub family: Family,
+    /// The controlled layer; None when every run controls the same one.
+    pub layer: Option<usize>,
+}
+
+impl FrontierGroup {
+    /// Whether `run` belongs to the group.
+    pub fn contains(&self, run: &MetaRun) -> bool {
+        run.family == self.family && self.layer.is_none_or(|l| l == run.layer)
+    }
+
+    /// The name used in tables and legends.
+    pub fn name(&self) -> String {
+        match self.layer {
+            Some(l) => format!("{}, layer {l}", self.family.name()),
+            None => self.family.name().into(),
+        }
+    }
+}
+
+/// Each group's fitted frontier over its runs' (distortion, rate) points (per layer where the
+/// sweep varies `meta.layer`).
+pub fn frontiers(
+    runs: &[MetaRun],
+) -> Vec<(FrontierGroup, Result<Frontier, frontier::FrontierError>)> {
+    let layered = runs.iter().any(|r| r.layer != runs[0].layer);
+    let mut groups: Vec<FrontierGroup> = runs
+        .iter()
+        .map(|r| FrontierGroup {
+            family: r.family,
+            layer: layered.then_some(r.layer),
+        })
+        .collect();
+    groups.sort();
+    groups.dedup();
+    groups
+        .into_iter()
+        .map(|g| {
+            let points: Vec<(f64, f64)> = runs
+                .iter()
+                .filter(|r| g.contains(r))
+                .map(|r| (r.distortion, r.rate))
+                .collect();
+            (g, frontier::fit(&points))
+        })
+        .collect()
+}
+
+/// The runs C3 and C5 read: all of them, or those at L/2 (the paper's layer, Tables A9–A10)
+/// when the sweep varies the controlled layer.
+fn at_paper_layer(runs: Vec<MetaRun>) -> Vec<MetaRun> {
+    if runs.iter().all(|r| r.layer == runs[0].layer) {
+        return runs;
+    }
+    runs.into_iter()
+        .filter(|r| r.layer == r.depth / 2)
+        .collect()
+}
+
+fn c5(sweep: &Sweep) -> Vec<Check> {
+    const PAPER: &str = "Fig. 7: a horizontal gap before the ★ runs; co-training collapses";
+    let claims = [
+        "frozen base: the rate–distortion curve has a subgoal-aligned region",
+        "frozen base: the largest slope discontinuity of the frontier is at an aligned run",
+        "co-training collapses to one switch for most α",
+    ];
+    let runs = at_paper_layer(meta_runs(sweep));
+    let frozen = by_alpha(&runs, Family::Frozen);
+    let mut out = Vec::new();
+    if frozen.len() < 2 {
+        let why = if sweep.finished("meta").is_empty() {
+            absent(sweep, "meta")
+        } else {
+            format!("needs ≥ 2 α on the frozen base, has {}", frozen.len())
+                + &dropped(sweep, "meta", runs.len())
+        };
+        out.push(Check::missing("C5", claims[0], PAPER, why.clone()));
+        out.push(Check::missing("C5", claims[1], PAPER, why));
+    } else {
+        let aligned: Vec<String> = frozen
+            .iter()
+            .filter(|(_, rs)| median(rs, |r| r.f1).median >= t::ALIGNED_F1)
+            .map(|(a, _)| fmt(*a))
+            .collect();
+        out.push(Check {
+            id: "C5",
+            claim: claims[0].into(),
+            paper: PAPER,
+            measured: format!(
+                "aligned α (median F1 ≥ {}): {} of {} swept",
+                t::ALIGNED_F1,
+                if aligned.is_empty() {
+                    "none".into()
+                } else {
+                    aligned.join(", ")
+                },
+                frozen.len()
+            ),
+            threshold: "≥ 1 aligned α".into(),
+            verdict: Verdict::of(!aligned.is_empty()),
+        });
+        let frozen_runs: Vec<MetaRun> = runs
+            .iter()
+            .filter(|r| r.family == Family::Frozen)
+            .cloned()
+            .collect();
+        let points: Vec<(f64, f64)> = frozen_runs.iter().map(|r| (r.distortion, r.rate)).collect();
+        out.push(match frontier::fit(&points).map(|f| f.largest_kink()) {
+            Err(e) => Check::missing("C5", claims[1], PAPER, format!("frontier fit: {e}")),
+            Ok(None) => Check::missing(
+                "C5",
+                claims[1],
+                PAPER,
+                "the frozen frontier has fewer than 3 knots".into(),
+            ),
+            Ok(Some(k)) => {
+                let at = frozen_runs
+                    .iter()
+                    .find(|r| r.distortion == k.x && r.rate <= k.y + 1e-9 * k.y.abs().max(1.0))
+                    .or_else(|| {
+                        frozen_runs.iter().min_by(|a, b| {
+                            (a.distortion - k.x)
+                                .abs()
+                                .total_cmp(&(b.distortion - k.x).abs())
+                        })
+                    });
+                let at = at.expect("a frontier has points");
+                Check {
+                    id: "C5",
+                    claim: claims[1].into(),
+                    paper: PAPER,
+                    measured: format!(
+                        "slope {} → {} at distortion {}, rate {} (α = {}, seed {}, F1 {})",
+                        fmt(k.left),
+                        fmt(k.right),
+                        fmt(k.x),
+                        fmt(k.y),
+                        at.alpha,
+                        at.seed,
+                        fmt(at.f1)
+                    ),
+                    threshold: format!("that run's F1 ≥ {}", t::ALIGNED_F1),
+                    verdict: Verdict::of(at.aligned()),
+                }
+            }
+        });
+    }
+    let cotrain: Vec<_> = by_alpha(&runs, Family::Cotrained)
+        .into_iter()
+        .filter(|(a, _)| *a > 0.0)
+        .collect();
+    if cotrain.is_empty() {
+        out.push(Check::missing(
+            "C5",
+            claims[2],
+            PAPER,
+            "no co-trained metacontroller at α > 0".into(),
+        ));
+    } else {
+        let collapsed: Vec<String> = cotrain
+            .iter()
+            .filter(|(_, rs)| median(rs, |r| r.switches).median <= t::COLLAPSED_SWITCHES)
+            .map(|(a, _)| fmt(*a))
+            .collect();
+        let share = collapsed.len() as f64 / cotrain.len() as f64;
+        out.push(Check {
+            id: "C5",
+            claim: claims[2].into(),
+            paper: PAPER,
+            measured: format!(
+                "collapsed (median ≤ {} switches/trajectory) at α = {} : {} of {} α > 0",
+                t::COLLAPSED_SWITCHES,
+                if collapsed.is_empty() {
+                    "none".into()
+                } else {
+                    collapsed.join(", ")
+                },
+                collapsed.len(),
+                cotrain.len()
+            ),
+            threshold: format!("> {} of α", t::COLLAPSED_MOST),
+            verdict: Verdict::of(share > t::COLLAPSED_MOST),
+        });
+    }
+    out
+}
+
+fn c6(sweep: &Sweep) -> Vec<Check> {
+    const PAPER: &str = "Fig. A5: forced switching starts above chance, then stays flat";
+    let claims = [
+        "forced switching starts with a success above chance",
+        "forced switching does not improve",
+    ];
+    let runs = post_task_runs(sweep);
+    let Some(forced) = runs.get(&RlKind::Internal(Family::Forced)) else {
+        let why = if sweep.plans("rl") {
+            "no finished internal-RL run on a forced-switch metacontroller (post task)".into()
+        } else {
+            absent(sweep, "rl")
+        };
+        return claims
+            .iter()
+            .map(|c| Check::missing("C6", c, PAPER, why.clone()))
+            .collect();
+    };
+    let initial = median(forced, |r| r.initial);
+    let gain = median(forced, |r| r.last - r.initial);
+    vec![
+        Check {
+            id: "C6",
+            claim: claims[0].into(),
+            paper: PAPER,
+            measured: format!(
+                "first-iteration success {} (n = {})",
+                initial.show(Spread::Iqr),
+                forced.len()
+            ),
+            threshold: format!("median > {} (chance ≈ 1e-6)", t::FORCED_START),
+            verdict: Verdict::of(initial.median > t::FORCED_START),
+        },
+        Check {
+            id: "C6",
+            claim: claims[1].into(),
+            paper: PAPER,
+            measured: format!("final − first success {}", gain.show(Spread::Iqr)),
+            threshold: format!("median ≤ {}", t::FORCED_GAIN),
+            verdict: Verdict::of(gain.median <= t::FORCED_GAIN),
+        },
+    ]
+}

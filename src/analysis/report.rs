@@ -1,0 +1,582 @@
+//! `tempo report results/NAME`: the store's REPORT.md with its tables (Markdown, and CSV
+//! beside it), its SVG figures and the claims table (docs/analysis.md, "The report").
+//!
+//! A report is derived output and is rewritten on every call, but only over a REPORT.md that
+//! tempo wrote (it starts with [`MARKER`]): a hand-written one is never replaced.
+
+use super::claims::{self, Check, MetaRun, RlRun};
+use super::frontier;
+use super::plot::{self, Band, RdFamily, RdPoint, Trace};
+use super::runs::{Family, RlKind, Sweep};
+use super::table::{self, Column, Spread, Stat, fmt};
+use crate::fsio::write_atomic;
+use anyhow::{Context, Result, bail};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// The first line of every REPORT.md tempo writes.
+pub const MARKER: &str = "<!-- written by `tempo report`; rerun it to refresh -->";
+
+/// The store's invocation log: one JSON line per `tempo run` / `tempo submit` on it.
+pub const RUNS_LOG: &str = "runs.jsonl";
+
+/// What [`write`] produced.
+pub struct Written {
+    pub path: PathBuf,
+    pub checks: Vec<Check>,
+    /// Figures that could not be drawn, with the reason (the report says so too).
+    pub skipped: Vec<String>,
+}
+
+/// The headline columns of the metacontroller table (App. C.4 metrics, docs/analysis.md).
+fn meta_columns() -> Vec<Column> {
+    [
+        ("distortion (nats/step)", "metrics.distortion"),
+        ("rate (nats/step)", "metrics.rate"),
+        ("rate (nats/traj.)", "metrics.rate_per_trajectory"),
+        ("switches/traj.", "metrics.switches_per_trajectory"),
+        ("β ∈ [0.1, 0.9]", "metrics.beta_ambiguous"),
+        ("precision", "metrics.precision"),
+        ("recall", "metrics.recall"),
+        ("F1", "metrics.f1"),
+    ]
+    .iter()
+    .map(|(h, p)| Column::new(h, "meta", p))
+    .collect()
+}
+
+/// The headline columns of the RL table.
+fn rl_columns() -> Vec<Column> {
+    [
+        ("success at start", "curve.initial"),
+        ("at 10⁴ episodes", "curve.at_1e4"),
+        ("final (training)", "curve.last"),
+        ("greedy eval", "greedy.stats.success_rate"),
+        ("sampled eval", "sampled.stats.success_rate"),
+        ("episodes", "episodes"),
+    ]
+    .iter()
+    .map(|(h, p)| Column::new(h, "rl", p))
+    .collect()
+}
+
+/// Writes `root/REPORT.md`, `root/tables/*.csv` and `root/figures/*.svg`.
+pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
+    let path = sweep.root.join("REPORT.md");
+    if let Ok(old) = std::fs::read_to_string(&path)
+        && !old.starts_with(MARKER)
+    {
+        bail!(
+            "{} was not written by `tempo report`; move it away to write the report here",
+            path.display()
+        );
+    }
+    let checks = claims::check(sweep);
+    let mut md = format!("{MARKER}\n# {}: report\n\n", sweep.plan.name);
+    md += &provenance(sweep);
+    md += "\n## Claims\n\n";
+    md += "`tempo claims` checks these (thresholds and their reasons: `src/analysis/claims.rs`, \
+           docs/analysis.md).\n\n";
+    md += &claims::markdown(&checks);
+
+    let figures = sweep.root.join("figures");
+    let tables = sweep.root.join("tables");
+    for dir in [&figures, &tables] {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    let mut skipped = Vec::new();
+    let mut figure = |md: &mut String, name: &str, caption: &str, svg: plot::PlotResult| match svg {
+        Ok(svg) => match write_atomic(&figures.join(format!("{name}.svg")), svg.as_bytes()) {
+            Ok(()) => *md += &format!("\n![{caption}](figures/{name}.svg)\n\n*{caption}*\n"),
+            Err(e) => skipped.push(format!("{name}: {e}")),
+        },
+        Err(e) => {
+            *md += &format!("\n*{caption}: not drawn ({e}).*\n");
+            skipped.push(format!("{name}: {e}"));
+        }
+    };
+
+    if let Some((layers, chance, depth)) = claims::probe_layers(sweep) {
+        md += "\n## Probes (Fig. 3)\n\nHeld-out accuracy of a linear probe of the subgoal per \
+               layer (0 = the embedding), over probe jobs.\n\n| layer | accuracy |\n|---|---|\n";
+        for (l, s) in &layers {
+            let _ = writeln!(md, "| {l} | {} |", s.show(spread));
+        }
+        let _ = writeln!(
+            md,
+            "\nchance {} (1/subgoals), depth L = {depth}",
+            fmt(chance)
+        );
+        let band = band_of("probe", layers.iter().map(|(l, s)| (*l as f64, *s)));
+        figure(
+            &mut md,
+            "probe-layers",
+            "Probe accuracy by layer, median and IQR over probe jobs, with chance",
+            plot::bands(
+                "Subgoal probe accuracy by layer (Fig. 3)",
+                "layer (0 = embedding)",
+                "held-out accuracy",
+                &[band],
+                false,
+                Some((0.0, 1.0)),
+                Some(("chance", chance)),
+            ),
+        );
+    }
+
+    if let Some(c) = claims::control_layers(sweep) {
+        let _ = write!(
+            md,
+            "\n## Supervised controllers (Fig. 4)\n\nPer controlled layer: the fraction of \
+             post-training episodes that complete the task's first unseen transition ({}), \
+             and full post-training success.\n\n| layer | takes {} | post success |\n|---|---|---|\n",
+            c.transition, c.transition
+        );
+        for (l, r) in &c.rate {
+            let _ = writeln!(
+                md,
+                "| {l} | {} | {} |",
+                r.show(spread),
+                c.success[l].show(spread)
+            );
+        }
+        let _ = writeln!(
+            md,
+            "\nuncontrolled base: {} take {}",
+            c.uncontrolled.show(spread),
+            c.transition
+        );
+        let series = [
+            band_of(
+                &format!("takes {}", c.transition),
+                c.rate.iter().map(|(l, s)| (*l as f64, *s)),
+            ),
+            band_of(
+                "post-training success",
+                c.success.iter().map(|(l, s)| (*l as f64, *s)),
+            ),
+        ];
+        figure(
+            &mut md,
+            "control-layers",
+            "Controllers by layer: first unseen transition and post-training success, with the \
+             uncontrolled base's transition rate",
+            plot::bands(
+                "Supervised controllers by layer (Fig. 4)",
+                "controlled layer",
+                "fraction of episodes",
+                &series,
+                false,
+                Some((0.0, 1.0)),
+                Some(("uncontrolled", c.uncontrolled.median)),
+            ),
+        );
+    }
+
+    let metas = claims::meta_runs(sweep);
+    if !metas.is_empty() {
+        md += "\n## Metacontroller (Figs. 6, 7, A3)\n\nPer condition, over seeds ";
+        md += spread_text(spread);
+        md += "; metrics on held-out D* trajectories; switches count β > 0.5 including the \
+               first step; boundaries match within ±2 steps.\n\n";
+        let cols = meta_columns();
+        let rows = table::aggregate(sweep, &cols);
+        md += &table::markdown(&rows, &cols, spread);
+        write_atomic(
+            &tables.join("meta.csv"),
+            table::csv(&rows, &cols).as_bytes(),
+        )?;
+        md += &frontier_section(&metas);
+        figure(
+            &mut md,
+            "rate-distortion",
+            "Rate–distortion plane: every metacontroller run, the fitted lower frontier per \
+             family, subgoal-aligned runs starred",
+            plot::rate_distortion(
+                "Rate–distortion (Fig. 7)",
+                "distortion: action NLL (nats/step)",
+                "rate: KL (nats/step)",
+                &rd_families(&metas),
+                true,
+            ),
+        );
+        if let Some(traces) = beta_traces(sweep, &metas) {
+            figure(
+                &mut md,
+                "beta-traces",
+                &traces.0,
+                plot::beta_traces("β under the true subgoal changes (Fig. 6)", &traces.1),
+            );
+        }
+    }
+
+    let rls = claims::rl_runs(sweep);
+    if !rls.is_empty() {
+        md += "\n## RL on the post-training task (Fig. 8, A5)\n\nPer condition, over RL seeds ";
+        md += spread_text(spread);
+        md += ".\n\n";
+        let cols = rl_columns();
+        let rows = table::aggregate(sweep, &cols);
+        md += &table::markdown(&rows, &cols, spread);
+        write_atomic(&tables.join("rl.csv"), table::csv(&rows, &cols).as_bytes())?;
+        let mut tasks: Vec<&str> = rls.iter().map(|r| r.task.as_str()).collect();
+        tasks.sort();
+        tasks.dedup();
+        for task in tasks {
+            let name = format!(
+                "rl-success-{}",
+                task.replace(|c: char| !c.is_alphanumeric(), "-")
+            );
+            figure(
+                &mut md,
+                &name,
+                &format!(
+                    "Training success against episodes on task `{task}`, median and IQR over \
+                     RL seeds"
+                ),
+                plot::bands(
+                    &format!("RL success, task {task} (Fig. 8)"),
+                    "episodes",
+                    "success rate",
+                    &rl_bands(&rls, task),
+                    true,
+                    Some((0.0, 1.0)),
+                    None,
+                ),
+            );
+        }
+    }
+
+    let all = Column::every(sweep);
+    let rows = table::aggregate(sweep, &all);
+    write_atomic(&tables.join("all.csv"), table::csv(&rows, &all).as_bytes())?;
+    md += "\n## Files\n\n`tables/all.csv`: every numeric metric of the index per condition \
+           (n, median, quartiles, mean, sd); `tables/meta.csv`, `tables/rl.csv`: the tables \
+           above; `index.csv`: one row per run.\n";
+    write_atomic(&path, md.as_bytes())?;
+    Ok(Written {
+        path,
+        checks,
+        skipped,
+    })
+}
+
+fn spread_text(spread: Spread) -> &'static str {
+    match spread {
+        Spread::Iqr => "(median [25th, 75th percentile])",
+        Spread::Sd => "(mean ± population sd)",
+    }
+}
+
+/// A by-layer (or by-x) series from per-x statistics.
+fn band_of(name: &str, points: impl Iterator<Item = (f64, Stat)>) -> Band {
+    let mut b = Band {
+        name: name.into(),
+        x: vec![],
+        median: vec![],
+        lo: vec![],
+        hi: vec![],
+    };
+    for (x, s) in points {
+        b.x.push(x);
+        b.median.push(s.median);
+        b.lo.push(s.q25);
+        b.hi.push(s.q75);
+    }
+    b
+}
+
+/// Per RL kind on `task`: success against episodes, median and IQR over seeds at the episode
+/// counts every seed logged.
+fn rl_bands(rls: &[RlRun], task: &str) -> Vec<Band> {
+    let mut kinds: BTreeMap<RlKind, Vec<&RlRun>> = BTreeMap::new();
+    for r in rls.iter().filter(|r| r.task == task) {
+        kinds.entry(r.kind).or_default().push(r);
+    }
+    kinds
+        .into_iter()
+        .map(|(kind, runs)| {
+            let xs: Vec<f64> = runs[0]
+                .curve
+                .iter()
+                .map(|p| p.0)
+                .filter(|x| runs.iter().all(|r| r.curve.iter().any(|p| p.0 == *x)))
+                .collect();
+            let points = xs.iter().map(|x| {
+                let at: Vec<f64> = runs
+                    .iter()
+                    .map(|r| r.curve.iter().find(|p| p.0 == *x).expect("filtered").1)
+                    .collect();
+                (*x, Stat::of(&at).expect("one run at least"))
+            });
+            band_of(&format!("{} (n = {})", kind.name(), runs.len()), points)
+        })
+        .collect()
+}
+
+/// The frontier per family: its knots with the slope on each side, the largest slope
+/// discontinuity, and the tangent check of every α (docs/frontier.md).
+fn frontier_section(metas: &[MetaRun]) -> String {
+    let mut md = String::from(
+        "\n### Rate–distortion frontier\n\nPer family, the lower frontier of the (distortion, \
+         rate) points of every run (nats/step), fitted as a non-increasing convex \
+         piecewise-linear function by a linear program solved with clarabel (docs/frontier.md). \
+         A run is subgoal-aligned when its boundary F1 ≥ ",
+    );
+    md += &format!(
+        "{}. Minimising distortion + α·rate puts the run for α where the frontier's slope is \
+         −1/α: the last table gives, per α, the α range the frontier's slopes at each run's \
+         distortion imply and how far α lies outside it (decades, median over seeds).\n",
+        claims::thresholds::ALIGNED_F1
+    );
+    for (group, fit) in claims::frontiers(metas) {
+        let _ = write!(md, "\n**{}**: ", group.name());
+        let f = match fit {
+            Ok(f) => f,
+            Err(e) => {
+                let _ = writeln!(md, "no frontier ({e}).");
+                continue;
+            }
+        };
+        md += "knots (distortion, rate, slope left → right): ";
+        let knots: Vec<String> = (0..f.knots.len())
+            .map(|i| {
+                let (l, r) = f.slopes_at(i);
+                format!(
+                    "({}, {}, {} → {})",
+                    fmt(f.knots[i].0),
+                    fmt(f.knots[i].1),
+                    fmt(l),
+                    fmt(r)
+                )
+            })
+            .collect();
+        md += &knots.join("; ");
+        match f.largest_kink() {
+            Some(k) => {
+                let _ = writeln!(
+                    md,
+                    ". Largest slope discontinuity {} (from {} to {}) at distortion {}.",
+                    fmt(k.jump),
+                    fmt(k.left),
+                    fmt(k.right),
+                    fmt(k.x)
+                );
+            }
+            None => md += ". Fewer than 3 knots: no interior discontinuity.\n",
+        }
+        md += "\n| α | runs | aligned | implied α range (median run) | inside | deviation (decades) |\n|---|---|---|---|---|---|\n";
+        for (alpha, runs) in claims::alphas(metas.iter().filter(|r| group.contains(r))) {
+            let tangents: Vec<frontier::Tangent> = runs
+                .iter()
+                .map(|r| f.tangent(r.distortion, alpha))
+                .collect();
+            let inside = tangents.iter().filter(|t| t.inside).count();
+            let dev = Stat::of(
+                &tangents
+                    .iter()
+                    .map(|t| t.log10_deviation)
+                    .collect::<Vec<_>>(),
+            )
+            .expect("runs are non-empty");
+            let mut mid: Vec<&frontier::Tangent> = tangents.iter().collect();
+            mid.sort_by(|a, b| a.x.total_cmp(&b.x));
+            let m = mid[mid.len() / 2];
+            let aligned = runs.iter().filter(|r| r.aligned()).count();
+            let _ = writeln!(
+                md,
+                "| {alpha} | {} | {aligned} | [{}, {}] | {inside}/{} | {} |",
+                runs.len(),
+                fmt(m.alpha_lo),
+                fmt(m.alpha_hi),
+                runs.len(),
+                fmt(dev.median)
+            );
+        }
+    }
+    md
+}
+
+/// The rate–distortion figure's families: every run's point, starred when aligned, labelled by
+/// α once per α (the first seed), with the family's frontier.
+fn rd_families(metas: &[MetaRun]) -> Vec<RdFamily> {
+    claims::frontiers(metas)
+        .into_iter()
+        .map(|(group, fit)| {
+            let mut labelled: Vec<f64> = Vec::new();
+            let points = metas
+                .iter()
+                .filter(|r| group.contains(r))
+                .map(|r| {
+                    let label = (!labelled.contains(&r.alpha)).then(|| {
+                        labelled.push(r.alpha);
+                        format!("α={}", r.alpha)
+                    });
+                    RdPoint {
+                        x: r.distortion,
+                        y: r.rate,
+                        aligned: r.aligned(),
+                        label,
+                    }
+                })
+                .collect();
+            RdFamily {
+                name: group.name(),
+                points,
+                frontier: fit.map(|f| f.knots).unwrap_or_default(),
+            }
+        })
+        .collect()
+}
+
+/// How many held-out trajectories the β figure shows.
+const TRACES_SHOWN: usize = 4;
+
+/// β traces of the frozen, learned-switch run at the aligned α with the best F1 (else the best
+/// run), from its traces.mcap, with the caption naming the run.
+fn beta_traces(sweep: &Sweep, metas: &[MetaRun]) -> Option<(String, Vec<Trace>)> {
+    let run = metas
+        .iter()
+        .filter(|r| r.family == Family::Frozen)
+        .max_by(|a, b| a.f1.total_cmp(&b.f1))?;
+    let file = sweep.job_dir(&run.id).join("traces.mcap");
+    let traces = crate::stages::meta::traces::read_traces(&file).ok()??;
+    let shown: Vec<Trace> = traces
+        .iter()
+        .take(TRACES_SHOWN)
+        .map(|t| Trace {
+            title: format!("trajectory {}", t.index),
+            beta: t.beta.iter().map(|&b| b as f64).collect(),
+            boundaries: (1..t.switches.len()).filter(|&s| t.switches[s]).collect(),
+            threshold: 0.5,
+        })
+        .collect();
+    if shown.is_empty() {
+        return None;
+    }
+    Some((
+        format!(
+            "β of the frozen-base metacontroller α = {}, seed {} (F1 {}) on held-out \
+             trajectories; dashed: the true subgoal changes",
+            run.alpha,
+            run.seed,
+            fmt(run.f1)
+        ),
+        shown,
+    ))
+}
+
+/// The provenance: what produced the store (its invocation log), and how far it got.
+fn provenance(sweep: &Sweep) -> String {
+    let mut md = String::from("Store `");
+    md += &sweep.root.display().to_string();
+    md += "`, sweep file `sweep.toml` beside this report.\n\n";
+    let log = read_runs_log(&sweep.root);
+    if log.is_empty() {
+        md += "No invocation log (`runs.jsonl`): the store was made before tempo recorded one.\n";
+    } else {
+        md += "| command | commit | started (UTC) | wall | ran | failed |\n|---|---|---|---|---|---|\n";
+        let mut total = 0.0;
+        for r in &log {
+            let s = r["seconds"].as_f64().unwrap_or(0.0);
+            total += s;
+            let _ = writeln!(
+                md,
+                "| `{}` | {} | {} | {:.0} s | {} | {} |",
+                r["command"].as_str().unwrap_or("?"),
+                r["commit"].as_str().unwrap_or("?"),
+                r["started"].as_str().unwrap_or("?"),
+                s,
+                r["ran"],
+                r["failed"]
+            );
+        }
+        let _ = writeln!(
+            md,
+            "\nWall time over these invocations: {:.1} min.",
+            total / 60.0
+        );
+    }
+    md += "\n| stage | jobs done / planned |\n|---|---|\n";
+    for (stage, done, planned) in sweep.progress() {
+        let _ = writeln!(md, "| {stage} | {done} / {planned} |");
+    }
+    md
+}
+
+fn read_runs_log(root: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(root.join(RUNS_LOG))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+/// One `tempo run`/`tempo submit` invocation, as [`record_invocation`] logs it.
+pub struct Invocation {
+    pub started: std::time::SystemTime,
+    pub seconds: f64,
+    pub ran: usize,
+    pub failed: usize,
+}
+
+/// Appends an invocation to the store's `runs.jsonl` (appended, never rewritten): the command
+/// line, the commit of the working directory (`git describe`, "unknown" outside a checkout, a
+/// `-dirty` suffix for uncommitted changes), when it started and how long it took.
+pub fn record_invocation(root: &Path, inv: &Invocation) -> Result<()> {
+    use std::io::Write as _;
+    let command = std::env::args()
+        .enumerate()
+        .map(|(i, a)| if i == 0 { "tempo".into() } else { a })
+        .collect::<Vec<_>>()
+        .join(" ");
+    let line = serde_json::json!({
+        "command": command,
+        "commit": commit(),
+        "started": utc(inv.started),
+        "seconds": inv.seconds,
+        "ran": inv.ran,
+        "failed": inv.failed,
+    });
+    let path = root.join(RUNS_LOG);
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    writeln!(f, "{line}").with_context(|| format!("cannot append to {}", path.display()))
+}
+
+fn commit() -> String {
+    std::process::Command::new("git")
+        .args(["describe", "--always", "--dirty", "--abbrev=7"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// `YYYY-MM-DD HH:MM:SS` in UTC (civil-from-days, Howard Hinnant's algorithm).
+fn utc(t: std::time::SystemTime) -> String {
+    let secs = t
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs()) as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + (m <= 2) as i64;
+    format!(
+        "{y:04}-{m:02}-{d:02} {:02}:{:02}:{:02}",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}

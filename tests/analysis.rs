@@ -1,0 +1,487 @@
+//! The analysis on stores whose summaries are written by hand: aggregation against a hand
+//! computation, every claim check passing on a store built to satisfy it, failing on one
+//! doctored to violate it and NOT MEASURED without its stage; degenerate stores; the report's
+//! figures as XML.
+
+use serde_json::{Value, json};
+use std::path::Path;
+use tempo::analysis::claims::{Check, Verdict, check};
+use tempo::analysis::report::write;
+use tempo::analysis::runs::{Family, RlKind, Sweep};
+use tempo::analysis::table::{Column, Spread, Stat, aggregate, quantile};
+use tempo::stages::Config;
+use tempo::sweep::plan::{Job, plan};
+use tempo::sweep::{Store, SweepSpec, registry_for};
+
+/// The claims sweep's shape at the ci preset: probes, controllers at 0, 2, 4, three α on the
+/// frozen base and co-trained, forced switching and the four RL groups, 3 seeds.
+const SWEEP: &str = r#"
+name = "doctored"
+preset = "ci"
+stages = ["data", "base", "probe", "control", "meta"]
+seeds = [0, 1, 2]
+seed_keys = ["meta.seed", "rl.seed"]
+[set]
+control.layers = [0, 2, 4]
+[grid]
+meta.kl_weight = [0, 0.17, 1]
+[ablations.frozen]
+[ablations.cotrain]
+meta.base = "cotrain"
+[ablations.forced]
+meta.kl_weight = 0.17
+meta.forced_switch = true
+[ablations.internal]
+stages = ["rl"]
+meta.kl_weight = 0.17
+[ablations.internal-forced]
+stages = ["rl"]
+meta.kl_weight = 0.17
+meta.forced_switch = true
+[ablations.internal-cotrain]
+stages = ["rl"]
+meta.kl_weight = 0.17
+meta.base = "cotrain"
+[ablations.raw]
+stages = ["rl"]
+meta.kl_weight = 0.17
+rl.method = "raw"
+[[exclude]]
+ablation = "cotrain"
+"meta.kl_weight" = 0
+"#;
+
+/// Makes a store of `text` in `dir` whose finished jobs have the summaries `summary` returns
+/// (None: the job is not finished).
+fn store(dir: &Path, text: &str, summary: impl Fn(&Job) -> Option<Value>) -> Sweep {
+    let spec = SweepSpec::parse(Path::new("doctored.toml"), text.to_string()).unwrap();
+    let plan = plan(&spec, &registry_for(&spec), &[]).unwrap();
+    let root = dir.join(&plan.name);
+    let store = Store::open(&root).unwrap();
+    store.save_plan(&plan, text).unwrap();
+    for job in &plan.jobs {
+        if let Some(s) = summary(job) {
+            let d = root.join("jobs").join(&job.id);
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join("summary.json"), s.to_string()).unwrap();
+        }
+    }
+    Sweep::open(&root).unwrap()
+}
+
+fn rollout(episodes: f64, success: f64, first_transition: f64) -> Value {
+    json!({
+        "episodes": episodes,
+        "success_rate": success,
+        "transitions": { "0->1": [episodes, first_transition * episodes] },
+    })
+}
+
+/// Summaries that satisfy every claim (the paper's picture).
+fn paper_like(job: &Job) -> Option<Value> {
+    let c: &Config = &job.config;
+    Some(match job.stage.as_str() {
+        "probe" => {
+            let layers: Vec<Value> = [0.30, 0.40, 0.50, 0.55, 0.52]
+                .iter()
+                .enumerate()
+                .map(|(l, a)| json!({"layer": l, "val_acc": a}))
+                .collect();
+            json!({"chance": 0.25, "layers": layers})
+        }
+        "control" => {
+            let layers: Vec<Value> = [(0, 0.2), (2, 0.5), (4, 0.1)]
+                .iter()
+                .map(|(l, r)| json!({"layer": l, "post": rollout(500.0, r / 2.0, *r)}))
+                .collect();
+            json!({"uncontrolled_post": rollout(500.0, 0.0, 0.01), "layers": layers})
+        }
+        "meta" => {
+            let a = c.meta.kl_weight;
+            let seed = c.meta.seed as f64;
+            let (f1, switches) = match Family::of(c) {
+                Family::Frozen if a == 0.17 => (0.99, 3.0),
+                Family::Frozen => (0.3, if a == 0.0 { 6.0 } else { 1.0 }),
+                Family::Cotrained => (0.0, 1.0),
+                Family::Forced => (0.12, 30.0),
+            };
+            // The frozen curve: a steep drop to the aligned runs, then a shallow tail.
+            let (d, r) = match (Family::of(c), a) {
+                (Family::Frozen, 0.0) => (0.25, 30.0),
+                (Family::Frozen, 1.0) => (0.40, 0.0),
+                (Family::Frozen, _) => (0.29, 0.2),
+                (_, a) => (0.5 + a, 1.0 - a),
+            };
+            json!({"metrics": {
+                "distortion": d + 0.001 * seed, "rate": r + 0.001 * seed, "f1": f1,
+                "switches_per_trajectory": switches, "true_switches_per_trajectory": 2.0,
+                "beta_ambiguous": 0.05,
+            }})
+        }
+        "rl" => {
+            let (initial, last) = match RlKind::of(c) {
+                RlKind::Internal(Family::Frozen) => (0.01, 0.8),
+                RlKind::Internal(Family::Forced) => (0.02, 0.02),
+                _ => (0.0, 0.0),
+            };
+            json!({"curve": {
+                "points": [[0, initial], [6400, (initial + last) / 2.0], [12800, last]],
+                "initial": initial, "last": last,
+            }, "episodes": 12800})
+        }
+        _ => json!({}),
+    })
+}
+
+/// A store's summaries by job.
+type Summaries = dyn Fn(&Job) -> Option<Value>;
+
+fn verdicts(checks: &[Check], id: &str) -> Vec<Verdict> {
+    checks
+        .iter()
+        .filter(|c| c.id == id)
+        .map(|c| c.verdict)
+        .collect()
+}
+
+/// Applies `f` to the summary of every job of `stage` for which `when` holds.
+fn doctor(
+    stage: &'static str,
+    when: impl Fn(&Config) -> bool,
+    f: impl Fn(&mut Value),
+) -> impl Fn(&Job) -> Option<Value> {
+    move |job| {
+        let mut s = paper_like(job)?;
+        if job.stage == stage && when(&job.config) {
+            f(&mut s);
+        }
+        Some(s)
+    }
+}
+
+#[test]
+fn quantiles_and_aggregation_match_a_hand_computation() {
+    assert_eq!(quantile(&[1.0, 2.0, 4.0], 0.5), 2.0);
+    assert_eq!(quantile(&[1.0, 2.0, 4.0], 0.25), 1.5);
+    let dir = tempfile::tempdir().unwrap();
+    let text = "name = \"agg\"\npreset = \"ci\"\nstages = [\"meta\"]\nseeds = [0, 1, 2, 3]\n\
+                seed_keys = [\"meta.seed\"]\n[grid]\nmeta.kl_weight = [0.1, 0.3]\n";
+    let sweep = store(dir.path(), text, |job| {
+        (job.stage == "meta").then(|| {
+            let f1 = [0.1, 0.2, 0.4, 0.8][job.config.meta.seed as usize];
+            let f1 = if job.config.meta.kl_weight == 0.3 {
+                f1 + 1.0
+            } else {
+                f1
+            };
+            json!({"metrics": {"f1": f1}})
+        })
+    });
+    let cols = [Column::new("F1", "meta", "metrics.f1")];
+    let rows = aggregate(&sweep, &cols);
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[0].condition, "meta.kl_weight=0.1");
+    assert_eq!(rows[0].seeds, vec![0, 1, 2, 3]);
+    let s: Stat = rows[0].cells[0].unwrap();
+    // Sorted 0.1 0.2 0.4 0.8: median (0.2+0.4)/2, q25 at position 0.75, q75 at 2.25.
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+    assert!(close(s.median, 0.3), "{s:?}");
+    assert!(close(s.q25, 0.175), "{s:?}");
+    assert!(close(s.q75, 0.5), "{s:?}");
+    assert!(close(s.mean, 0.375), "{s:?}");
+    let sd =
+        ((0.275f64.powi(2) + 0.175f64.powi(2) + 0.025f64.powi(2) + 0.425f64.powi(2)) / 4.0).sqrt();
+    assert!(close(s.sd, sd), "{s:?}");
+    assert!(close(rows[1].cells[0].unwrap().median, 1.3));
+    assert_eq!(s.show(Spread::Iqr), "0.300 [0.175, 0.500]");
+    assert_eq!(s.show(Spread::Sd), format!("0.375 ± {:.3}", sd));
+}
+
+#[test]
+fn every_claim_passes_on_a_store_that_satisfies_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let checks = check(&store(dir.path(), SWEEP, paper_like));
+    for c in &checks {
+        let expected = if c.claim.contains("CompILE") {
+            Verdict::NotMeasured
+        } else {
+            Verdict::Pass
+        };
+        assert_eq!(c.verdict, expected, "{c:?}");
+    }
+    assert_eq!(checks.iter().filter(|c| c.id == "C4").count(), 5);
+}
+
+#[test]
+fn each_claim_fails_on_a_store_doctored_to_violate_it() {
+    let any = |_: &Config| true;
+    let frozen = |c: &Config| Family::of(c) == Family::Frozen;
+    let cases: Vec<(&str, Box<Summaries>)> = vec![
+        // C1: the probes at chance everywhere.
+        (
+            "C1",
+            Box::new(doctor("probe", any, |s| {
+                for l in s["layers"].as_array_mut().unwrap() {
+                    l["val_acc"] = json!(0.26);
+                }
+            })),
+        ),
+        // C2: the mid-depth controller no better than none, the last layer best.
+        (
+            "C2",
+            Box::new(doctor("control", any, |s| {
+                s["layers"][1]["post"] = rollout(500.0, 0.0, 0.01);
+                s["layers"][2]["post"] = rollout(500.0, 0.0, 0.4);
+            })),
+        ),
+        // C3: β off the changes, dense and ambiguous at the operating α.
+        (
+            "C3",
+            Box::new(doctor("meta", frozen, |s| {
+                s["metrics"]["f1"] = json!(0.3);
+                s["metrics"]["switches_per_trajectory"] = json!(9.0);
+                s["metrics"]["beta_ambiguous"] = json!(0.4);
+            })),
+        ),
+        // C4: internal RL stays at zero, raw-action RL succeeds; forced and co-trained too.
+        (
+            "C4",
+            Box::new(|job: &Job| {
+                let mut s = paper_like(job)?;
+                if job.stage == "rl" {
+                    let (initial, last) = match RlKind::of(&job.config) {
+                        RlKind::Internal(Family::Frozen) => (0.0, 0.0),
+                        // Forced switching starts where it ends: C6 still holds.
+                        _ => (0.9, 0.9),
+                    };
+                    s["curve"]["initial"] = json!(initial);
+                    s["curve"]["last"] = json!(last);
+                }
+                Some(s)
+            }),
+        ),
+        // C5: no aligned run anywhere; co-training never collapses.
+        (
+            "C5",
+            Box::new(|job: &Job| {
+                let mut s = paper_like(job)?;
+                if job.stage == "meta" {
+                    s["metrics"]["f1"] = json!(0.5);
+                    s["metrics"]["switches_per_trajectory"] = json!(5.0);
+                }
+                Some(s)
+            }),
+        ),
+        // C6: forced switching starts at zero and then learns.
+        (
+            "C6",
+            Box::new(doctor(
+                "rl",
+                |c| RlKind::of(c) == RlKind::Internal(Family::Forced),
+                |s| {
+                    s["curve"]["initial"] = json!(0.0);
+                    s["curve"]["last"] = json!(0.6);
+                },
+            )),
+        ),
+    ];
+    for (id, summary) in cases {
+        let dir = tempfile::tempdir().unwrap();
+        let checks = check(&store(dir.path(), SWEEP, summary));
+        let v = verdicts(&checks, id);
+        let measured: Vec<&Verdict> = v.iter().filter(|v| **v != Verdict::NotMeasured).collect();
+        assert!(!measured.is_empty(), "{id}: {checks:?}");
+        assert!(
+            measured.iter().all(|v| **v == Verdict::Fail),
+            "{id} should fail in every measured part: {:?}",
+            checks.iter().filter(|c| c.id == id).collect::<Vec<_>>()
+        );
+        // The other claims are untouched, but for the one reading the same runs (C3 and C5
+        // share the meta runs, C4 and C6 the forced-switch RL runs).
+        let partner = match id {
+            "C3" => "C5",
+            "C5" => "C3",
+            "C4" => "C6",
+            "C6" => "C4",
+            _ => "",
+        };
+        for other in ["C1", "C2", "C3", "C4", "C5", "C6"]
+            .iter()
+            .filter(|o| **o != id && **o != partner)
+        {
+            assert!(
+                verdicts(&checks, other).iter().all(|v| *v != Verdict::Fail),
+                "{id}'s doctoring failed {other}"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_claim_without_its_stage_is_not_measured() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = "name = \"meta-only\"\npreset = \"ci\"\nstages = [\"meta\"]\nseeds = [0, 1]\n\
+                seed_keys = [\"meta.seed\"]\n";
+    let checks = check(&store(dir.path(), text, paper_like));
+    for id in ["C1", "C2", "C4", "C6"] {
+        for c in checks.iter().filter(|c| c.id == id) {
+            assert_eq!(c.verdict, Verdict::NotMeasured, "{c:?}");
+            assert!(c.measured.contains("has no"), "{c:?}");
+        }
+    }
+    // One α: C5 needs at least two.
+    assert!(
+        verdicts(&checks, "C5")
+            .iter()
+            .all(|v| *v == Verdict::NotMeasured)
+    );
+    assert_eq!(
+        verdicts(&checks, "C3")[0],
+        Verdict::Fail,
+        "α = 0.1 is not aligned here"
+    );
+}
+
+#[test]
+fn degenerate_stores_give_clear_messages() {
+    let dir = tempfile::tempdir().unwrap();
+    // No store, and a folder that is not one.
+    let e = Sweep::open(&dir.path().join("nosuch")).err().unwrap();
+    assert!(e.to_string().contains("not a sweep store"), "{e}");
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let e = Sweep::open(&empty).err().unwrap();
+    assert!(
+        format!("{e:#}").contains("has this sweep been run"),
+        "{e:#}"
+    );
+    // Planned, nothing finished: every check NOT MEASURED, and a report is still written.
+    let sweep = store(dir.path(), SWEEP, |_| None);
+    let checks = check(&sweep);
+    assert!(checks.iter().all(|c| c.verdict == Verdict::NotMeasured));
+    assert!(
+        checks
+            .iter()
+            .any(|c| c.measured.contains("no meta job has finished yet"))
+    );
+    let w = write(&sweep, Spread::Iqr).unwrap();
+    assert!(
+        std::fs::read_to_string(&w.path)
+            .unwrap()
+            .contains("| meta | 0 / 18 |")
+    );
+}
+
+#[test]
+fn a_missing_or_null_metric_is_reported_not_a_panic() {
+    // serde_json writes NaN as null: a NaN distortion reaches the analysis as a null.
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = store(
+        dir.path(),
+        SWEEP,
+        doctor(
+            "meta",
+            |c| Family::of(c) == Family::Frozen,
+            |s| {
+                s["metrics"]["distortion"] = json!(f64::NAN);
+            },
+        ),
+    );
+    assert!(
+        sweep
+            .summaries
+            .values()
+            .any(|s| s["metrics"]["distortion"].is_null())
+    );
+    let checks = check(&sweep);
+    let kink = checks
+        .iter()
+        .find(|c| c.claim.contains("slope discontinuity"))
+        .unwrap();
+    assert_eq!(kink.verdict, Verdict::NotMeasured, "{kink:?}");
+    assert!(
+        kink.measured.contains("9 finished meta jobs lack a metric"),
+        "{kink:?}"
+    );
+    write(&sweep, Spread::Iqr).unwrap();
+}
+
+#[test]
+fn the_report_writes_its_figures_and_refuses_a_hand_written_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = store(dir.path(), SWEEP, paper_like);
+    let w = write(&sweep, Spread::Sd).unwrap();
+    assert!(w.skipped.is_empty(), "{:?}", w.skipped);
+    let md = std::fs::read_to_string(&w.path).unwrap();
+    for name in [
+        "probe-layers",
+        "control-layers",
+        "rate-distortion",
+        "rl-success-post",
+    ] {
+        assert!(md.contains(&format!("figures/{name}.svg")), "{name}");
+        let svg = std::fs::read_to_string(sweep.root.join(format!("figures/{name}.svg"))).unwrap();
+        let doc = roxmltree::Document::parse(&svg).unwrap();
+        let texts: Vec<&str> = doc.descendants().filter_map(|n| n.text()).collect();
+        let expect: &[&str] = match name {
+            "rate-distortion" => &[
+                "frozen",
+                "co-trained",
+                "forced switching",
+                "subgoal-aligned",
+            ],
+            "rl-success-post" => &["internal RL (frozen) (n = 3)", "raw-action RL (n = 3)"],
+            "probe-layers" => &["probe", "chance"],
+            _ => &["takes 0->1", "post-training success", "uncontrolled"],
+        };
+        for e in expect {
+            assert!(
+                texts.iter().any(|t| t.contains(e)),
+                "{name} lacks {e}: {texts:?}"
+            );
+        }
+    }
+    assert!(md.contains("Largest slope discontinuity"), "{md}");
+    assert!(sweep.root.join("tables/meta.csv").is_file());
+    assert!(sweep.root.join("tables/all.csv").is_file());
+    // A REPORT.md not written by tempo is never replaced.
+    std::fs::write(&w.path, "# my notes\n").unwrap();
+    let e = write(&sweep, Spread::Iqr).err().unwrap();
+    assert!(
+        e.to_string().contains("not written by `tempo report`"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read_to_string(&w.path).unwrap(), "# my notes\n");
+}
+
+#[test]
+fn a_swept_layer_gets_a_frontier_per_layer_and_the_claims_read_l_over_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = "name = \"layers\"\npreset = \"ci\"\nstages = [\"meta\"]\nseeds = [0, 1]\n\
+                seed_keys = [\"meta.seed\"]\n[grid]\nmeta.layer = [1, 2]\n\
+                meta.kl_weight = [0, 0.17, 1]\n";
+    let sweep = store(dir.path(), text, |job| {
+        let mut s = paper_like(job)?;
+        // Layer 1 is never aligned: only L/2 = 2 may count for C3 and C5.
+        if job.stage == "meta" && job.config.meta.layer == 1 {
+            s["metrics"]["f1"] = json!(0.2);
+        }
+        Some(s)
+    });
+    let runs = tempo::analysis::claims::meta_runs(&sweep);
+    let groups: Vec<String> = tempo::analysis::claims::frontiers(&runs)
+        .iter()
+        .map(|(g, f)| {
+            assert!(f.is_ok());
+            g.name()
+        })
+        .collect();
+    assert_eq!(groups, ["frozen, layer 1", "frozen, layer 2"]);
+    let checks = check(&sweep);
+    let aligned = checks
+        .iter()
+        .find(|c| c.claim.starts_with("β is aligned"))
+        .unwrap();
+    assert_eq!(aligned.verdict, Verdict::Pass, "{aligned:?}");
+    assert!(aligned.measured.contains("n = 2"), "{aligned:?}");
+}
