@@ -485,3 +485,52 @@ fn a_swept_layer_gets_a_frontier_per_layer_and_the_claims_read_l_over_2() {
     assert_eq!(aligned.verdict, Verdict::Pass, "{aligned:?}");
     assert!(aligned.measured.contains("n = 2"), "{aligned:?}");
 }
+
+#[test]
+fn odd_summaries_are_not_measured_rather_than_a_panic_or_a_pass() {
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = store(dir.path(), SWEEP, |job| {
+        let mut s = paper_like(job)?;
+        match job.stage.as_str() {
+            "probe" => s["layers"] = json!([]),
+            "control" => {
+                s["layers"][1]["post"]["success_rate"] = Value::Null;
+                s.as_object_mut().unwrap().remove("uncontrolled_post");
+            }
+            // Raw-action RL logged nothing: it must not count as a failed baseline.
+            "rl" if RlKind::of(&job.config) == RlKind::Raw => {
+                s["curve"]["points"] = json!([]);
+            }
+            _ => {}
+        }
+        Some(s)
+    });
+    let checks = check(&sweep);
+    let find = |start: &str| checks.iter().find(|c| c.claim.starts_with(start)).unwrap();
+    for c in checks.iter().filter(|c| c.id == "C1" || c.id == "C2") {
+        assert_eq!(c.verdict, Verdict::NotMeasured, "{c:?}");
+    }
+    let raw = find("raw-action RL does not");
+    assert_eq!(raw.verdict, Verdict::NotMeasured, "{raw:?}");
+    assert!(
+        raw.measured.contains("3 finished rl jobs lack a metric"),
+        "{raw:?}"
+    );
+    write(&sweep, Spread::Iqr).unwrap();
+}
+
+#[test]
+fn a_probe_must_beat_the_majority_guess_when_the_labels_are_imbalanced() {
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = store(dir.path(), SWEEP, |job| {
+        let mut s = paper_like(job)?;
+        if job.stage == "probe" {
+            // Accuracy 0.55 is chance + 0.3 but only majority + 0.05.
+            s["majority"] = json!(0.5);
+        }
+        Some(s)
+    });
+    let checks = check(&sweep);
+    let c = checks.iter().find(|c| c.id == "C1").unwrap();
+    assert_eq!(c.verdict, Verdict::Fail, "{c:?}");
+}

@@ -1,17 +1,21 @@
 //! The CI regression of the paper's claims: `sweeps/ci.toml` run from scratch by the real
-//! binary (about 17 minutes on 2 cores), then every claim that holds at the `ci` preset must
+//! binary (about 27 minutes on 2 cores), then every claim that holds at the `ci` preset must
 //! PASS (docs/analysis.md, "The claims"). The others are measured and printed but not asserted:
-//! at this scale internal RL does not solve the 12-colour task (C4, C6's start) and β is not
-//! quasi-binary (results/paper-grid/REPORT.md says the same at the cpu preset).
+//! at this scale internal RL does not solve the 12-colour task (C4, C6's start; the cpu preset
+//! says the same, results/rl-cpu/REPORT.md), β is not quasi-binary, the mid-depth controller
+//! completes the first unseen transition only 2× as often as the uncontrolled base (C2), and
+//! co-training is measured at one α only (C5). results/ci/REPORT.md holds the whole table.
 
 use std::process::Command;
 use tempo::analysis::claims::{Verdict, check, markdown};
 use tempo::analysis::runs::Sweep;
 
-/// The claim parts that hold at the ci preset, by the start of their text.
+/// The claim parts that hold at the ci preset, by the start of their text (measured: every
+/// other part FAILs there, CompILE's is NOT MEASURED).
 const HOLD: &[(&str, &str)] = &[
     ("C1", "the subgoal is linearly decodable"),
     ("C1", "decoding is best from mid-depth on"),
+    ("C2", "mid-depth control beats control at the last layer"),
     ("C3", "β is aligned with the subgoal switches"),
     ("C3", "β is sparse"),
     ("C4", "raw-action RL does not"),
@@ -21,6 +25,7 @@ const HOLD: &[(&str, &str)] = &[
         "C5",
         "frozen base: the rate–distortion curve has a subgoal-aligned region",
     ),
+    ("C5", "frozen base: the largest slope discontinuity"),
     ("C6", "forced switching does not improve"),
 ];
 

@@ -181,15 +181,18 @@ fn by_layer(
 }
 
 /// The probes' held-out accuracy per layer (over probe jobs), the chance level and the depth L.
+/// The probes' held-out accuracy per layer (over probe jobs), the level a probe must beat (the
+/// larger of chance, 1/subgoals, and always guessing the most frequent held-out subgoal) and the
+/// depth L; None without a finished probe job that has both.
 pub fn probe_layers(sweep: &Sweep) -> Option<(BTreeMap<usize, Stat>, f64, usize)> {
     let jobs = sweep.finished("probe");
     let (job, first) = jobs.first()?;
-    let chance = number(first, "chance")?;
-    let layers = by_layer(&jobs, |_, l| number(l, "val_acc"))
+    let chance = number(first, "chance")?.max(number(first, "majority").unwrap_or(0.0));
+    let layers: BTreeMap<usize, Stat> = by_layer(&jobs, |_, l| number(l, "val_acc"))
         .into_iter()
         .map(|(l, v)| (l, stat_of(&v)))
         .collect();
-    Some((layers, chance, job.config.base.layers))
+    (!layers.is_empty()).then_some((layers, chance, job.config.base.layers))
 }
 
 fn c1(sweep: &Sweep) -> Vec<Check> {
@@ -199,7 +202,11 @@ fn c1(sweep: &Sweep) -> Vec<Check> {
         "decoding is best from mid-depth on",
     ];
     let Some((layers, chance, depth)) = probe_layers(sweep) else {
-        let why = absent(sweep, "probe");
+        let why = if sweep.finished("probe").is_empty() {
+            absent(sweep, "probe")
+        } else {
+            "no probe summary has `chance` and a layer's `val_acc`".into()
+        };
         return claims
             .iter()
             .map(|c| Check::missing("C1", c, PAPER, why.clone()))
@@ -214,19 +221,27 @@ fn c1(sweep: &Sweep) -> Vec<Check> {
         .max_by(|a, b| a.1.median.total_cmp(&b.1.median))
         .map(|(l, s)| (*l, s.median))
         .expect("a probe job has layers");
-    let embedding = layers.get(&0).map_or(f64::NAN, |s| s.median);
+    let Some(embedding) = layers.get(&0).map(|s| s.median) else {
+        return vec![Check::missing(
+            "C1",
+            claims[0],
+            PAPER,
+            "no probe of layer 0 (the embedding)".into(),
+        )];
+    };
     vec![
         Check {
             id: "C1",
             claim: claims[0].into(),
             paper: PAPER,
             measured: format!(
-                "best held-out accuracy {} at layer {best_layer} (chance {}; by layer {})",
+                "best held-out accuracy {} at layer {best_layer} (chance or majority {}; by \
+                 layer {})",
                 fmt(best),
                 fmt(chance),
                 acc.join(", ")
             ),
-            threshold: format!("≥ chance + {}", t::PROBE_ABOVE_CHANCE),
+            threshold: format!("≥ chance or majority + {}", t::PROBE_ABOVE_CHANCE),
             verdict: Verdict::of(best >= chance + t::PROBE_ABOVE_CHANCE),
         },
         Check {
@@ -265,8 +280,10 @@ pub fn first_unseen_transition(config: &crate::Config) -> Option<String> {
 
 /// The fraction of episodes of a rollout that completed transition `key`.
 fn transition_rate(stats: &serde_json::Value, key: &str) -> Option<f64> {
-    let completed = stats["transitions"][key][1].as_f64().unwrap_or(0.0);
-    Some(completed / number(stats, "episodes")?)
+    let episodes = number(stats, "episodes").filter(|&e| e > 0.0)?;
+    // A transition never started is absent from the map: none completed.
+    let completed = stats.get("transitions")?[key][1].as_f64().unwrap_or(0.0);
+    Some(completed / episodes)
 }
 
 /// Controllers per layer: (first unseen transition rate, post success) medians, the
@@ -296,7 +313,7 @@ pub fn control_layers(sweep: &Sweep) -> Option<ControlLayers> {
         transition: key,
         rate: stats(rate),
         success: stats(success),
-        uncontrolled: stat_of(&uncontrolled),
+        uncontrolled: Stat::of(&uncontrolled)?,
         depth: job.config.base.layers,
     })
 }
@@ -308,7 +325,12 @@ fn c2(sweep: &Sweep) -> Vec<Check> {
         "mid-depth control beats control at the last layer",
     ];
     let Some(c) = control_layers(sweep) else {
-        let why = absent(sweep, "control");
+        let why = if sweep.finished("control").is_empty() {
+            absent(sweep, "control")
+        } else {
+            "no control summary has the uncontrolled rollout with its episodes and transitions"
+                .into()
+        };
         return claims
             .iter()
             .map(|x| Check::missing("C2", x, PAPER, why.clone()))
@@ -316,11 +338,13 @@ fn c2(sweep: &Sweep) -> Vec<Check> {
     };
     let mid = c.depth / 2;
     let show = |l: usize| {
+        let at =
+            |m: &BTreeMap<usize, Stat>| m.get(&l).map_or("–".into(), |s| s.show(Spread::Iqr));
         format!(
             "layer {l}: {} take {} (post success {})",
-            c.rate[&l].show(Spread::Iqr),
+            at(&c.rate),
             c.transition,
-            c.success[&l].show(Spread::Iqr)
+            at(&c.success)
         )
     };
     let mut out = Vec::new();
@@ -473,14 +497,18 @@ fn c3(sweep: &Sweep) -> Vec<Check> {
         "β is sparse",
         "β is quasi-binary",
     ];
-    let runs = at_paper_layer(meta_runs(sweep));
+    let all = meta_runs(sweep);
+    let read = all.len();
+    let runs = at_paper_layer(all);
     let frozen = by_alpha(&runs, Family::Frozen);
     let Some((alpha, why)) = operating_alpha(sweep, &frozen) else {
         let why = if sweep.finished("meta").is_empty() {
             absent(sweep, "meta")
         } else {
-            "no frozen-base metacontroller with learned switching".to_string()
-                + &dropped(sweep, "meta", runs.len())
+            "no frozen-base metacontroller with learned switching (at L/2 where the layer \
+             varies)"
+                .to_string()
+                + &dropped(sweep, "meta", read)
         };
         return claims
             .iter()
@@ -538,6 +566,7 @@ pub struct RlRun {
     pub id: String,
     pub kind: RlKind,
     pub task: String,
+    /// Episodes actually trained (the summary's, not the configured budget).
     pub episodes: usize,
     pub seed: u64,
     /// (episodes, success) per logged iteration.
@@ -552,16 +581,20 @@ pub fn rl_runs(sweep: &Sweep) -> Vec<RlRun> {
         .finished("rl")
         .into_iter()
         .filter_map(|(job, s)| {
-            let curve = s["curve"]["points"]
+            let curve: Vec<(f64, f64)> = s["curve"]["points"]
                 .as_array()?
                 .iter()
                 .filter_map(|p| Some((p[0].as_f64()?, p[1].as_f64()?)))
                 .collect();
+            // A run that logged nothing measured nothing (its `initial` and `last` default to 0).
+            if curve.is_empty() {
+                return None;
+            }
             Some(RlRun {
                 id: job.id.clone(),
                 kind: RlKind::of(&job.config),
                 task: job.config.rl.task.clone(),
-                episodes: job.config.rl.episodes,
+                episodes: number(s, "episodes")? as usize,
                 seed: job.config.rl.seed,
                 curve,
                 initial: number(s, "curve.initial")?,
@@ -622,7 +655,7 @@ fn c4(sweep: &Sweep) -> Vec<Check> {
                     format!(
                         "no finished {} run on the post task at this budget",
                         kind.name()
-                    )
+                    ) + &dropped(sweep, "rl", rl_runs(sweep).len())
                 };
                 return Check::missing("C4", claim, PAPER, why);
             }
@@ -732,7 +765,9 @@ fn c5(sweep: &Sweep) -> Vec<Check> {
         "frozen base: the largest slope discontinuity of the frontier is at an aligned run",
         "co-training collapses to one switch for most α",
     ];
-    let runs = at_paper_layer(meta_runs(sweep));
+    let all = meta_runs(sweep);
+    let read = all.len();
+    let runs = at_paper_layer(all);
     let frozen = by_alpha(&runs, Family::Frozen);
     let mut out = Vec::new();
     if frozen.len() < 2 {
@@ -740,7 +775,7 @@ fn c5(sweep: &Sweep) -> Vec<Check> {
             absent(sweep, "meta")
         } else {
             format!("needs ≥ 2 α on the frozen base, has {}", frozen.len())
-                + &dropped(sweep, "meta", runs.len())
+                + &dropped(sweep, "meta", read)
         };
         out.push(Check::missing("C5", claims[0], PAPER, why.clone()));
         out.push(Check::missing("C5", claims[1], PAPER, why));
@@ -862,7 +897,8 @@ fn c6(sweep: &Sweep) -> Vec<Check> {
     let runs = post_task_runs(sweep);
     let Some(forced) = runs.get(&RlKind::Internal(Family::Forced)) else {
         let why = if sweep.plans("rl") {
-            "no finished internal-RL run on a forced-switch metacontroller (post task)".into()
+            "no finished internal-RL run on a forced-switch metacontroller (post task)".to_string()
+                + &dropped(sweep, "rl", rl_runs(sweep).len())
         } else {
             absent(sweep, "rl")
         };

@@ -134,12 +134,8 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
             c.transition, c.transition
         );
         for (l, r) in &c.rate {
-            let _ = writeln!(
-                md,
-                "| {l} | {} | {} |",
-                r.show(spread),
-                c.success[l].show(spread)
-            );
+            let success = c.success.get(l).map_or("–".into(), |s| s.show(spread));
+            let _ = writeln!(md, "| {l} | {} | {success} |", r.show(spread));
         }
         let _ = writeln!(
             md,
@@ -373,13 +369,10 @@ fn frontier_section(metas: &[MetaRun]) -> String {
                 .map(|r| f.tangent(r.distortion, alpha))
                 .collect();
             let inside = tangents.iter().filter(|t| t.inside).count();
-            let dev = Stat::of(
-                &tangents
-                    .iter()
-                    .map(|t| t.log10_deviation)
-                    .collect::<Vec<_>>(),
-            )
-            .expect("runs are non-empty");
+            // The median by order (deviations may be +∞: α = 0 off the leftmost knot).
+            let mut devs: Vec<f64> = tangents.iter().map(|t| t.log10_deviation).collect();
+            devs.sort_by(f64::total_cmp);
+            let dev = devs[devs.len() / 2];
             let mut mid: Vec<&frontier::Tangent> = tangents.iter().collect();
             mid.sort_by(|a, b| a.x.total_cmp(&b.x));
             let m = mid[mid.len() / 2];
@@ -391,7 +384,7 @@ fn frontier_section(metas: &[MetaRun]) -> String {
                 fmt(m.alpha_lo),
                 fmt(m.alpha_hi),
                 runs.len(),
-                fmt(dev.median)
+                fmt(dev)
             );
         }
     }

@@ -28,6 +28,9 @@ pub struct Stat {
 /// The q-quantile of sorted values by linear interpolation between order statistics (position
 /// q·(n−1), numpy's default): the median of 1, 2, 4 is 2, its 25th percentile 1.5.
 pub fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
     let pos = q * (sorted.len() - 1) as f64;
     let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
     sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
@@ -157,26 +160,31 @@ pub struct Row {
     pub cells: Vec<Option<Stat>>,
 }
 
-/// Rows per condition, in the order the conditions first appear in the plan; a run whose job
-/// of a column's stage is not finished contributes nothing to that column.
+/// Rows per condition, in the order the conditions first appear in the plan. A value counts
+/// once per job: a job shared by the seeds of a condition (the one base model under three
+/// metacontroller seeds) is one sample, not three. A run whose job of a column's stage is not
+/// finished contributes nothing to that column.
 pub fn aggregate(sweep: &Sweep, columns: &[Column]) -> Vec<Row> {
+    type Group<'a> = (Vec<u64>, Vec<Vec<f64>>, Vec<Vec<&'a str>>);
     let mut order: Vec<String> = Vec::new();
-    let mut groups: BTreeMap<String, (Vec<u64>, Vec<Vec<f64>>)> = BTreeMap::new();
+    let mut groups: BTreeMap<String, Group> = BTreeMap::new();
     for view in sweep.runs() {
         let entry = groups.entry(view.condition.clone()).or_insert_with(|| {
             order.push(view.condition.clone());
-            (Vec::new(), vec![Vec::new(); columns.len()])
+            let n = columns.len();
+            (Vec::new(), vec![Vec::new(); n], vec![Vec::new(); n])
         });
         let mut any = false;
         for (c, col) in columns.iter().enumerate() {
-            let value = view
-                .run
-                .jobs
-                .get(&col.stage)
-                .and_then(|id| sweep.summaries.get(id))
-                .and_then(|s| number(s, &col.path));
-            if let Some(v) = value {
+            let Some(id) = view.run.jobs.get(&col.stage) else {
+                continue;
+            };
+            let value = sweep.summaries.get(id).and_then(|s| number(s, &col.path));
+            if let Some(v) = value
+                && !entry.2[c].contains(&id.as_str())
+            {
                 entry.1[c].push(v);
+                entry.2[c].push(id);
                 any = true;
             }
         }
@@ -187,7 +195,7 @@ pub fn aggregate(sweep: &Sweep, columns: &[Column]) -> Vec<Row> {
     order
         .into_iter()
         .map(|condition| {
-            let (seeds, values) = groups.remove(&condition).expect("grouped above");
+            let (seeds, values, _) = groups.remove(&condition).expect("grouped above");
             Row {
                 condition,
                 seeds,

@@ -478,7 +478,18 @@ impl<'a> Reader<'a> {
                 let label = format!("ablations.{}", name.get_ref());
                 let mut rest = table(&self.loc, &label, group)?.clone();
                 let stages = match rest.remove("stages") {
-                    Some(v) => Some(stage_list(&self.loc, &format!("{label}.stages"), &v)?),
+                    Some(v) => {
+                        let key = format!("{label}.stages");
+                        let list = stage_list(&self.loc, &key, &v)?;
+                        if list.is_empty() {
+                            return Err(self.loc.error(
+                                Some(v.span()),
+                                Some(&key),
+                                "names no stage (leave it out to reach the sweep's stages)",
+                            ));
+                        }
+                        Some(list)
+                    }
                     None => None,
                 };
                 let rest = Spanned::new(group.span(), DeValue::Table(rest));
