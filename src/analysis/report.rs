@@ -105,7 +105,7 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
         }
         let _ = writeln!(
             md,
-            "\nchance {} (1/subgoals), depth L = {depth}",
+            "\nchance {} (the larger of 1/subgoals and the majority guess), depth L = {depth}",
             fmt(chance)
         );
         let band = band_of("probe", layers.iter().map(|(l, s)| (*l as f64, *s)));
@@ -509,14 +509,16 @@ fn read_runs_log(root: &Path) -> Vec<serde_json::Value> {
 /// One `tempo run`/`tempo submit` invocation, as [`record_invocation`] logs it.
 pub struct Invocation {
     pub started: std::time::SystemTime,
+    /// The commit of the working directory when it started ([`commit`]).
+    pub commit: String,
     pub seconds: f64,
     pub ran: usize,
     pub failed: usize,
 }
 
 /// Appends an invocation to the store's `runs.jsonl` (appended, never rewritten): the command
-/// line, the commit of the working directory (`git describe`, "unknown" outside a checkout, a
-/// `-dirty` suffix for uncommitted changes), when it started and how long it took.
+/// line, the commit of the working directory when it started (a `-dirty` suffix for
+/// uncommitted changes), when it started and how long it took.
 pub fn record_invocation(root: &Path, inv: &Invocation) -> Result<()> {
     use std::io::Write as _;
     let command = std::env::args()
@@ -526,7 +528,7 @@ pub fn record_invocation(root: &Path, inv: &Invocation) -> Result<()> {
         .join(" ");
     let line = serde_json::json!({
         "command": command,
-        "commit": commit(),
+        "commit": inv.commit,
         "started": utc(inv.started),
         "seconds": inv.seconds,
         "ran": inv.ran,
@@ -541,7 +543,9 @@ pub fn record_invocation(root: &Path, inv: &Invocation) -> Result<()> {
     writeln!(f, "{line}").with_context(|| format!("cannot append to {}", path.display()))
 }
 
-fn commit() -> String {
+/// `git describe --always --dirty` of the working directory ("unknown" outside a checkout): taken
+/// when a run starts, so edits made while it runs do not change what it records.
+pub fn commit() -> String {
     std::process::Command::new("git")
         .args(["describe", "--always", "--dirty", "--abbrev=7"])
         .output()

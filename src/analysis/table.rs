@@ -77,9 +77,10 @@ impl Stat {
         }
     }
 
-    /// `0.999 [0.998, 0.999]` or `0.999 ± 0.001`; a single seed shows the value alone.
+    /// `0.999 [0.998, 0.999]` or `0.999 ± 0.001`; a single seed, or seeds that all agree, show
+    /// the value alone.
     pub fn show(&self, spread: Spread) -> String {
-        if self.n == 1 {
+        if self.n == 1 || self.sd == 0.0 {
             return fmt(self.median);
         }
         match spread {
@@ -102,6 +103,8 @@ pub fn fmt(v: f64) -> String {
     let a = v.abs();
     if a == 0.0 {
         "0".into()
+    } else if a >= 100.0 && v.fract() == 0.0 {
+        format!("{v:.0}")
     } else if a >= 100.0 {
         format!("{v:.1}")
     } else if a >= 1e-3 {

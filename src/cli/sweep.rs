@@ -2,7 +2,7 @@
 //! glue from them to [`crate::sweep`].
 
 use super::stop_flag;
-use crate::analysis::report::{Invocation, record_invocation};
+use crate::analysis::report::{Invocation, commit, record_invocation};
 use crate::analysis::table::Spread;
 use crate::stages::Registry;
 use crate::sweep::exec::{Executor, Outcome, job_pool};
@@ -178,11 +178,12 @@ impl RunArgs {
             retries: self.retries,
             report,
         };
-        let started = std::time::SystemTime::now();
+        let (started, commit) = (std::time::SystemTime::now(), commit());
         let s = run_local(&l.plan, &store, &l.registry, &opts, &stop)?;
         store.write_index(&l.plan)?;
         let invocation = Invocation {
             started,
+            commit,
             seconds: s.seconds,
             ran: s.ran.len(),
             failed: s.failed.len(),
@@ -284,7 +285,7 @@ impl SubmitArgs {
             dry_run: self.dry_run,
             tempo: std::env::current_exe().context("cannot locate the tempo binary")?,
         };
-        let started = std::time::SystemTime::now();
+        let (started, commit) = (std::time::SystemTime::now(), commit());
         let clock = std::time::Instant::now();
         let submission = submit(&l.plan, &store, &l.spec.slurm, &opts)?;
         if submission.arrays.is_empty() {
@@ -310,6 +311,7 @@ impl SubmitArgs {
             let states = store.states(&l.plan)?;
             let invocation = Invocation {
                 started,
+                commit,
                 seconds: clock.elapsed().as_secs_f64(),
                 ran: submission.arrays.iter().map(|a| a.jobs.len()).sum(),
                 failed: states.iter().filter(|s| s.label() == "failed").count(),
