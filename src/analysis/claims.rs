@@ -807,8 +807,11 @@ fn c5(sweep: &Sweep) -> Vec<Check> {
             .filter(|r| r.family == Family::Frozen)
             .cloned()
             .collect();
-        let points: Vec<(f64, f64)> = frozen_runs.iter().map(|r| (r.distortion, r.rate)).collect();
-        out.push(match frontier::fit(&points).map(|f| f.largest_kink()) {
+        let (_, fit) = frontiers(&frozen_runs)
+            .into_iter()
+            .next()
+            .expect("frozen runs make one group");
+        out.push(match fit.map(|f| f.largest_kink()) {
             Err(e) => Check::missing("C5", claims[1], PAPER, format!("frontier fit: {e}")),
             Ok(None) => Check::missing(
                 "C5",

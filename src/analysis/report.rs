@@ -15,6 +15,12 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+/// A frontier group with its fit, as [`claims::frontiers`] returns them.
+type Fit = (
+    claims::FrontierGroup,
+    Result<frontier::Frontier, frontier::FrontierError>,
+);
+
 /// The first line of every REPORT.md tempo writes.
 pub const MARKER: &str = "<!-- written by `tempo report`; rerun it to refresh -->";
 
@@ -183,7 +189,8 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
             &tables.join("meta.csv"),
             table::csv(&rows, &cols).as_bytes(),
         )?;
-        md += &frontier_section(&metas);
+        let fits = claims::frontiers(&metas);
+        md += &frontier_section(&metas, &fits);
         figure(
             &mut md,
             "rate-distortion",
@@ -193,7 +200,7 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
                 "Rate–distortion (Fig. 7)",
                 "distortion: action NLL (nats/step)",
                 "rate: KL (nats/step)",
-                &rd_families(&metas),
+                &rd_families(&metas, &fits),
                 true,
             ),
         );
@@ -313,7 +320,7 @@ fn rl_bands(rls: &[RlRun], task: &str) -> Vec<Band> {
 
 /// The frontier per family: its knots with the slope on each side, the largest slope
 /// discontinuity, and the tangent check of every α (docs/frontier.md).
-fn frontier_section(metas: &[MetaRun]) -> String {
+fn frontier_section(metas: &[MetaRun], fits: &[Fit]) -> String {
     let mut md = String::from(
         "\n### Rate–distortion frontier\n\nPer family, the lower frontier of the (distortion, \
          rate) points of every run (nats/step), fitted as a non-increasing convex \
@@ -326,7 +333,7 @@ fn frontier_section(metas: &[MetaRun]) -> String {
          distortion imply and how far α lies outside it (decades, median over seeds).\n",
         claims::thresholds::ALIGNED_F1
     );
-    for (group, fit) in claims::frontiers(metas) {
+    for (group, fit) in fits {
         let _ = write!(md, "\n**{}**: ", group.name());
         let f = match fit {
             Ok(f) => f,
@@ -393,9 +400,8 @@ fn frontier_section(metas: &[MetaRun]) -> String {
 
 /// The rate–distortion figure's families: every run's point, starred when aligned, labelled by
 /// α once per α (the first seed), with the family's frontier.
-fn rd_families(metas: &[MetaRun]) -> Vec<RdFamily> {
-    claims::frontiers(metas)
-        .into_iter()
+fn rd_families(metas: &[MetaRun], fits: &[Fit]) -> Vec<RdFamily> {
+    fits.iter()
         .map(|(group, fit)| {
             let mut labelled: Vec<f64> = Vec::new();
             let points = metas
@@ -417,7 +423,7 @@ fn rd_families(metas: &[MetaRun]) -> Vec<RdFamily> {
             RdFamily {
                 name: group.name(),
                 points,
-                frontier: fit.map(|f| f.knots).unwrap_or_default(),
+                frontier: fit.as_ref().map(|f| f.knots.clone()).unwrap_or_default(),
             }
         })
         .collect()
