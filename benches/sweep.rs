@@ -5,6 +5,12 @@
 //!    store: locks, work folder, job files, atomic rename, per-job rayon pool.
 //! 3. Speed-up of `--jobs 2` over `--jobs 1` on small real stage jobs: eight datasets, and a
 //!    small pipeline (data → base → probe, control, four metacontrollers).
+//! 4. The thread budget on the README's main job (sweeps/quick.toml): its wall time with the
+//!    budget against `--jobs 1` (one job at a time on every core) and against the fixed split
+//!    (`cores / jobs` threads per job, what tempo did before the budget), interleaved.
+//!
+//! `cargo bench --bench sweep -- [planning] [speedup] [budget] [--reps N]` runs the named parts
+//! (default: all, `--reps 1`; the budget part takes ≈ 12 minutes per rep on 2 cores).
 
 use std::path::Path;
 use std::sync::Arc;
@@ -15,7 +21,7 @@ use tempo::job::JobContext;
 use tempo::stages::{Metrics, Registry, Stage};
 use tempo::sweep::local::{LocalOptions, Report, run_local};
 use tempo::sweep::plan::plan;
-use tempo::sweep::{Store, SweepSpec};
+use tempo::sweep::{Plan, Store, SweepSpec};
 
 /// A stage that does nothing: what is left is the framework's own cost.
 struct Noop;
@@ -47,7 +53,35 @@ fn seeds(n: usize) -> String {
 }
 
 fn main() -> anyhow::Result<()> {
+    let argv: Vec<String> = std::env::args().skip(1).collect();
+    let reps = argv
+        .iter()
+        .position(|a| a == "--reps")
+        .and_then(|i| argv.get(i + 1))
+        .map_or(1, |v| v.parse().expect("--reps N"));
+    let parts = ["planning", "speedup", "budget"];
+    let named: Vec<&str> = parts
+        .into_iter()
+        .filter(|p| argv.iter().any(|a| a == p))
+        .collect();
+    let wanted = |part: &str| named.is_empty() || named.contains(&part);
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    println!("load average at start: {}", load_average());
+    if wanted("planning") {
+        planning(cores)?;
+    }
+    if wanted("speedup") {
+        speedups(cores)?;
+    }
+    if wanted("budget") {
+        budget(cores, reps)?;
+    }
+    println!("load average at end: {}", load_average());
+    Ok(())
+}
+
+/// Planning and scheduling 10,000 trivial jobs.
+fn planning(cores: usize) -> anyhow::Result<()> {
     let n = 10_000;
     let registry = Registry::new(vec![Box::new(Noop)]);
     let text = format!(
@@ -105,7 +139,11 @@ fn main() -> anyhow::Result<()> {
             resume / n as f64 * 1e6
         );
     }
+    Ok(())
+}
 
+/// `--jobs 2` against `--jobs 1` on small real jobs.
+fn speedups(cores: usize) -> anyhow::Result<()> {
     speedup(
         "data jobs (ci preset, 8 seeds)",
         format!(
@@ -131,6 +169,7 @@ fn quiet(jobs: usize, cores: usize) -> LocalOptions {
     LocalOptions {
         jobs,
         cores,
+        threads_per_job: None,
         retries: 0,
         report: Report::Quiet,
     }
@@ -144,24 +183,12 @@ fn speedup(what: &str, text: String, cores: usize) -> anyhow::Result<()> {
     let k = p.jobs.len();
     let mut best = [f64::INFINITY; 2];
     for jobs in [1, 2, 1, 2, 1, 2] {
-        let dir = tempfile::tempdir()?;
-        let store = Store::open(&dir.path().join("store"))?;
-        let t = Instant::now();
-        let s = run_local(
-            &p,
-            &store,
-            &standard,
-            &quiet(jobs, cores),
-            &Arc::new(AtomicBool::new(false)),
-        )?;
-        let secs = t.elapsed().as_secs_f64();
-        assert_eq!(s.ran.len(), k, "{:?}", s.failed);
+        let secs = timed(&p, &standard, &quiet(jobs, cores))?;
         best[jobs - 1] = best[jobs - 1].min(secs);
     }
     for jobs in [1, 2] {
         println!(
-            "{k} {what}, --jobs {jobs} × {} threads on {cores} cores: {:.2} s",
-            (cores / jobs).max(1),
+            "{k} {what}, --jobs {jobs} on {cores} cores: {:.2} s",
             best[jobs - 1]
         );
     }
@@ -170,4 +197,70 @@ fn speedup(what: &str, text: String, cores: usize) -> anyhow::Result<()> {
         best[0] / best[1]
     );
     Ok(())
+}
+
+/// Wall time of running every job of `p` into a fresh store.
+fn timed(p: &Plan, registry: &Registry, opts: &LocalOptions) -> anyhow::Result<f64> {
+    let dir = tempfile::tempdir()?;
+    let store = Store::open(&dir.path().join("store"))?;
+    let t = Instant::now();
+    let s = run_local(p, &store, registry, opts, &Arc::new(AtomicBool::new(false)))?;
+    let secs = t.elapsed().as_secs_f64();
+    assert_eq!(s.ran.len(), p.jobs.len(), "{:?}", s.failed);
+    Ok(secs)
+}
+
+/// The quick sweep three ways, interleaved `reps` times: the thread budget (`tempo run`'s
+/// default), one job at a time on every core, and the fixed split of `cores / jobs` threads.
+fn budget(cores: usize, reps: usize) -> anyhow::Result<()> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("sweeps/quick.toml");
+    let spec = SweepSpec::load(&path)?;
+    let registry = Registry::standard();
+    let p = plan(&spec, &registry, &[])?;
+    let ways: [(&str, LocalOptions); 3] = [
+        ("thread budget (default)", quiet(cores, cores)),
+        ("--jobs 1", quiet(1, cores)),
+        (
+            "fixed split (cores / jobs = 1 thread per job)",
+            LocalOptions {
+                threads_per_job: Some(1),
+                ..quiet(cores, cores)
+            },
+        ),
+    ];
+    let mut seconds = vec![Vec::new(); ways.len()];
+    for rep in 0..reps {
+        for (w, (name, opts)) in ways.iter().enumerate() {
+            let secs = timed(&p, &registry, opts)?;
+            println!("  rep {}: {name}: {secs:.1} s", rep + 1);
+            seconds[w].push(secs);
+        }
+    }
+    let median = |v: &[f64]| {
+        let mut v = v.to_vec();
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        (v[(n - 1) / 2] + v[n / 2]) / 2.0
+    };
+    println!(
+        "quick sweep ({} jobs) on {cores} cores, median of {reps}:",
+        p.jobs.len()
+    );
+    let budgeted = median(&seconds[0]);
+    for (w, (name, _)) in ways.iter().enumerate() {
+        let m = median(&seconds[w]);
+        println!(
+            "  {name}: {m:.1} s; the budget takes {:.2}× this time",
+            budgeted / m
+        );
+    }
+    Ok(())
+}
+
+/// The 1-minute load average, as `uptime` prints it.
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().map(str::to_string))
+        .unwrap_or_else(|| "unknown".into())
 }

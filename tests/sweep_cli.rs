@@ -339,3 +339,38 @@ fn slurm_scripts_run_by_hand_give_the_same_store() {
         String::from_utf8_lossy(&bad.stderr).contains("beta-0000000000000000 was never planned")
     );
 }
+
+#[test]
+fn status_shows_each_running_jobs_threads() {
+    let dir = tempfile::tempdir().unwrap();
+    write_sweep(dir.path(), 2, 2500);
+    let child = tempo()
+        .current_dir(dir.path())
+        .args(["run", "s.toml", "--cores", "2"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The lone alpha holds both cores; the two betas after it one each.
+    let mut seen = Vec::new();
+    let t0 = Instant::now();
+    while seen.len() < 2 {
+        assert!(t0.elapsed() < Duration::from_secs(60), "saw only {seen:?}");
+        let store = dir.path().join("results/s");
+        if store.join("tmp/plan.json").is_file() {
+            let text = status_text(dir.path());
+            let running: Vec<&str> = text.lines().filter(|l| l.starts_with("running ")).collect();
+            if running.len() == 1 && running[0].starts_with("running alpha-") {
+                if running[0].contains(": 2 threads (pid ") && !seen.contains(&"alpha") {
+                    seen.push("alpha");
+                }
+            } else if running.len() == 2 && running.iter().all(|l| l.contains(": 1 thread (pid ")) {
+                seen.push("betas");
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(seen, ["alpha", "betas"]);
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+}

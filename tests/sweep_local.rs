@@ -56,6 +56,7 @@ fn opts(jobs: usize, retries: usize) -> LocalOptions {
     LocalOptions {
         jobs,
         cores: 2,
+        threads_per_job: None,
         retries,
         report: Report::Quiet,
     }
@@ -227,4 +228,123 @@ fn a_stop_request_starts_nothing_and_loses_nothing() {
     )
     .unwrap();
     assert_eq!(s.ran.len(), 3);
+}
+
+/// One finished job as the thread budget's tests see it: its threads (job.json), the pool the
+/// stage really ran in (its summary), and when it ran.
+struct Ran {
+    stage: String,
+    threads: usize,
+    pool: usize,
+    from: f64,
+    to: f64,
+}
+
+/// Runs a selftest sweep on `cores` cores (`fixed`: `--threads-per-job`); every job, plan order.
+fn run_budgeted(text: &str, cores: usize, fixed: Option<usize>) -> Vec<Ran> {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, registry, p) = planned(text);
+    let store = Store::open(&dir.path().join("store")).unwrap();
+    let opts = LocalOptions {
+        jobs: cores,
+        cores,
+        threads_per_job: fixed,
+        ..opts(1, 0)
+    };
+    let s = run_local(
+        &p,
+        &store,
+        &registry,
+        &opts,
+        &Arc::new(AtomicBool::new(false)),
+    )
+    .unwrap();
+    assert_eq!(s.ran.len(), p.jobs.len(), "{:?}", s.failed);
+    p.jobs
+        .iter()
+        .map(|j| {
+            let text = std::fs::read_to_string(store.job_dir(&j.id).join("job.json")).unwrap();
+            let desc: serde_json::Value = serde_json::from_str(&text).unwrap();
+            let summary = store.metrics(&j.id).unwrap();
+            let from = desc["started_unix"].as_f64().unwrap();
+            Ran {
+                stage: j.stage.clone(),
+                threads: desc["threads"].as_u64().unwrap() as usize,
+                pool: summary["pool_threads"].as_u64().unwrap() as usize,
+                from,
+                to: from + desc["seconds"].as_f64().unwrap(),
+            }
+        })
+        .collect()
+}
+
+/// The most threads held at once, over every job's start (a job holds its threads from its start
+/// to its end; 2 ms of slack for the two clocks a job's times come from).
+fn peak(jobs: &[Ran]) -> usize {
+    jobs.iter()
+        .map(|a| {
+            jobs.iter()
+                .filter(|b| b.from <= a.from && a.from < b.to - 0.002)
+                .map(|b| b.threads)
+                .sum()
+        })
+        .max()
+        .unwrap_or(0)
+}
+
+fn threads_of(jobs: &[Ran], stage: &str) -> Vec<usize> {
+    jobs.iter()
+        .filter(|j| j.stage == stage)
+        .map(|j| j.threads)
+        .collect()
+}
+
+#[test]
+fn the_thread_budget_gives_free_cores_to_the_jobs_that_can_start() {
+    let sweep = |seeds: usize, extra: &str| {
+        format!(
+            "preset = \"ci\"\nseed_keys = [\"data.seed\"]\nseeds = [{}]\n{extra}\
+             [selftest]\nsleep_ms = 120\n",
+            (0..seeds)
+                .map(|s| s.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
+    };
+    // A chain: each job is alone, and gets every core.
+    let chain = run_budgeted(&sweep(1, ""), 3, None);
+    assert_eq!(threads_of(&chain, "alpha"), vec![3]);
+    assert_eq!(threads_of(&chain, "beta"), vec![3]);
+    // A level of k ≥ cores jobs: one thread each, after the lone alpha's two.
+    let wide = run_budgeted(&sweep(6, ""), 2, None);
+    assert_eq!(threads_of(&wide, "alpha"), vec![2]);
+    assert_eq!(threads_of(&wide, "beta"), vec![1; 6]);
+    // Three jobs starting together on four cores share them, the first in plan order taking
+    // the remainder.
+    let three = run_budgeted(&sweep(3, ""), 4, None);
+    assert_eq!(threads_of(&three, "beta"), vec![2, 1, 1]);
+    // A wider DAG (three alphas, nine betas) on three cores.
+    let grid = run_budgeted(&sweep(3, "[grid]\nenv.grid = [5, 6, 7]\n"), 3, None);
+    assert_eq!(grid.len(), 12);
+    // A fixed count is what every job gets, alone or not.
+    let fixed = run_budgeted(&sweep(3, ""), 4, Some(1));
+    assert_eq!(threads_of(&fixed, "alpha"), vec![1]);
+    assert_eq!(threads_of(&fixed, "beta"), vec![1; 3]);
+    for (jobs, cores) in [
+        (&chain, 3),
+        (&wide, 2),
+        (&three, 4),
+        (&grid, 3),
+        (&fixed, 4),
+    ] {
+        assert!(
+            peak(jobs) <= cores,
+            "{} threads at once on {cores} cores",
+            peak(jobs)
+        );
+        for j in jobs.iter() {
+            assert_eq!(j.pool, j.threads, "the stage ran in a pool of its budget");
+        }
+    }
+    assert_eq!(peak(&wide), 2, "the wide level kept both cores busy");
 }

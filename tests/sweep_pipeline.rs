@@ -1,10 +1,14 @@
 //! Planning the real pipeline (data → base → {probe, control} → meta): which jobs runs share,
 //! and which config changes reach which job hashes.
 
+use std::collections::BTreeMap;
 use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 use tempo::stages::Registry;
+use tempo::sweep::local::{LocalOptions, Report, run_local};
 use tempo::sweep::plan::plan;
-use tempo::sweep::{Plan, SweepSpec};
+use tempo::sweep::{Plan, Store, SweepSpec};
 
 fn planned(text: &str) -> Plan {
     let spec = SweepSpec::parse(Path::new("p.toml"), text.to_string()).unwrap();
@@ -71,35 +75,30 @@ fn downstream_changes_leave_upstream_hashes_alone() {
     }
 }
 
-#[test]
-fn a_tiny_real_pipeline_runs_end_to_end_and_indexes_every_stage() {
-    use std::sync::Arc;
-    use std::sync::atomic::AtomicBool;
-    use tempo::sweep::Store;
-    use tempo::sweep::local::{LocalOptions, Report, run_local};
-    // Every stage at a size that only checks the wiring (seconds, not results).
-    let p = planned(
-        "preset = \"ci\"\nstages = [\"probe\", \"control\", \"meta\"]\n[set]\n\
-         data.episodes_per_task = 8\ndata.star_episodes_per_task = 4\ndata.trace_episodes = 0\n\
-         base.steps = 10\nbase.eval_every = 5\nbase.eval_episodes = 8\nbase.batch = 8\n\
-         probe.steps = 5\ncontrol.steps = 5\ncontrol.eval_episodes = 8\ncontrol.batch = 8\n\
-         meta.steps = 5\nmeta.batch = 8\nmeta.trace_trajectories = 1\n\
-         [grid]\nmeta.base = [\"frozen\", \"cotrain\"]\n",
-    );
+/// Every stage at a size that only checks the wiring (seconds, not results).
+const TINY: &str = "preset = \"ci\"\nstages = [\"probe\", \"control\", \"meta\"]\n[set]\n\
+     data.episodes_per_task = 8\ndata.star_episodes_per_task = 4\ndata.trace_episodes = 0\n\
+     base.steps = 10\nbase.eval_every = 5\nbase.eval_episodes = 8\nbase.batch = 8\n\
+     probe.steps = 5\ncontrol.steps = 5\ncontrol.eval_episodes = 8\ncontrol.batch = 8\n\
+     meta.steps = 5\nmeta.batch = 8\nmeta.trace_trajectories = 1\n\
+     [grid]\nmeta.base = [\"frozen\", \"cotrain\"]\n";
+
+/// Runs the tiny pipeline into `dir` with `jobs` at once on `cores` cores.
+fn run_tiny(dir: &Path, jobs: usize, cores: usize, threads_per_job: Option<usize>) -> Store {
+    let p = planned(TINY);
     assert_eq!(p.jobs.len(), 6);
-    let dir = tempfile::tempdir().unwrap();
-    let store = Store::open(&dir.path().join("store")).unwrap();
+    let store = Store::open(dir).unwrap();
     let opts = LocalOptions {
-        jobs: 2,
-        cores: 2,
+        jobs,
+        cores,
+        threads_per_job,
         retries: 0,
         report: Report::Quiet,
     };
-    let registry = Registry::standard();
     let s = run_local(
         &p,
         &store,
-        &registry,
+        &Registry::standard(),
         &opts,
         &Arc::new(AtomicBool::new(false)),
     )
@@ -107,6 +106,13 @@ fn a_tiny_real_pipeline_runs_end_to_end_and_indexes_every_stage() {
     assert!(s.failed.is_empty(), "{:?}", s.failed);
     assert_eq!(s.ran.len(), 6);
     store.write_index(&p).unwrap();
+    store
+}
+
+#[test]
+fn a_tiny_real_pipeline_runs_end_to_end_and_indexes_every_stage() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = run_tiny(dir.path(), 2, 2, None);
     let index = std::fs::read_to_string(store.root().join("index.csv")).unwrap();
     let header = index.lines().next().unwrap();
     for column in [
@@ -123,4 +129,56 @@ fn a_tiny_real_pipeline_runs_end_to_end_and_indexes_every_stage() {
         );
     }
     assert_eq!(index.lines().filter(|l| l.contains(",done,")).count(), 2);
+}
+
+/// Every artifact of every job (datasets, weights, traces), relative path → bytes, and each job's
+/// recorded thread count.
+fn artifacts(store: &Store) -> (BTreeMap<String, Vec<u8>>, BTreeMap<String, u64>) {
+    let (mut files, mut threads) = (BTreeMap::new(), BTreeMap::new());
+    let jobs = store.root().join("jobs");
+    for job in std::fs::read_dir(&jobs).unwrap() {
+        let job = job.unwrap().path();
+        let desc: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(job.join("job.json")).unwrap()).unwrap();
+        let id = job.file_name().unwrap().to_string_lossy().into_owned();
+        threads.insert(id, desc["threads"].as_u64().unwrap());
+        let mut stack = vec![job];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).unwrap() {
+                let path = e.unwrap().path();
+                let ext = path.extension().and_then(|x| x.to_str()).unwrap_or("");
+                if path.is_dir() {
+                    stack.push(path);
+                } else if ["safetensors", "mcap"].contains(&ext) {
+                    let rel = path.strip_prefix(&jobs).unwrap().display().to_string();
+                    files.insert(rel, std::fs::read(&path).unwrap());
+                }
+            }
+        }
+    }
+    (files, threads)
+}
+
+#[test]
+fn a_fixed_thread_count_per_job_gives_the_same_bits_however_the_jobs_are_scheduled() {
+    // One thread per job, two ways: two jobs at a time with the count fixed (what the old fixed
+    // split gave on two cores), and one job at a time on one core (the budget's lone job).
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (files_a, threads_a) = artifacts(&run_tiny(a.path(), 2, 2, Some(1)));
+    let (files_b, threads_b) = artifacts(&run_tiny(b.path(), 1, 1, None));
+    assert!(
+        threads_a
+            .values()
+            .chain(threads_b.values())
+            .all(|&t| t == 1)
+    );
+    assert_eq!(threads_a, threads_b);
+    assert!(files_a.keys().any(|f| f.ends_with("base.safetensors")));
+    assert_eq!(
+        files_a.keys().collect::<Vec<_>>(),
+        files_b.keys().collect::<Vec<_>>()
+    );
+    for (path, bytes) in &files_a {
+        assert!(&files_b[path] == bytes, "{path} differs");
+    }
 }

@@ -6,7 +6,7 @@ use crate::analysis::report::{Invocation, commit, record_invocation};
 use crate::analysis::table::Spread;
 use crate::stages::Registry;
 use crate::sweep::exec::{Executor, Outcome, job_pool};
-use crate::sweep::local::{LocalOptions, Report, run_local};
+use crate::sweep::local::{LocalOptions, Report, run_local, threads_label};
 use crate::sweep::plan::{Only, Plan, describe, plan};
 use crate::sweep::slurm::{SubmitOptions, submit, wait};
 use crate::sweep::{JobState, Store, SweepSpec, registry_for};
@@ -42,13 +42,18 @@ pub struct PlanArgs {
 pub struct RunArgs {
     #[command(flatten)]
     pub sweep: SweepArgs,
-    /// Jobs at once; each gets cores/jobs compute threads [default: one job per core, measured
-    /// faster than one job on every core for small jobs (benches/sweep.rs)].
-    #[arg(long, short = 'j')]
-    pub jobs: Option<usize>,
-    /// Cores to use (default: all this machine has).
-    #[arg(long)]
-    pub cores: Option<usize>,
+    /// Jobs at once, at most [default: one per core]. A job that starts gets the cores free at
+    /// that moment, shared with the jobs starting beside it: a lone job gets them all, a wide
+    /// level runs one job per core (docs/architecture.md, "Thread budget").
+    #[arg(long, short = 'j', value_parser = clap::value_parser!(u64).range(1..))]
+    pub jobs: Option<u64>,
+    /// Threads of all running jobs together, at most (default: all this machine's cores).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    pub cores: Option<u64>,
+    /// Give every job exactly N threads instead of a share of the free cores. Results depend on a
+    /// job's thread count, so fixing it makes a sweep bit-identical wherever it runs.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    pub threads_per_job: Option<u64>,
     /// Extra attempts for a failing job.
     #[arg(long, default_value_t = 0)]
     pub retries: usize,
@@ -163,9 +168,10 @@ impl RunArgs {
         let store = Store::open(&l.store_path)?;
         store.save_plan(&l.plan, &l.spec.source)?;
         let stop = stop_flag()?;
-        let cores = self
-            .cores
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        let cores = self.cores.map_or_else(
+            || std::thread::available_parallelism().map_or(1, |n| n.get()),
+            |c| c as usize,
+        );
         let report =
             if std::io::stderr().is_terminal() && std::env::var_os("TEMPO_NO_PROGRESS").is_none() {
                 Report::Bars
@@ -173,8 +179,9 @@ impl RunArgs {
                 Report::Lines
             };
         let opts = LocalOptions {
-            jobs: self.jobs.unwrap_or(cores),
+            jobs: self.jobs.map_or(cores, |j| j as usize),
             cores,
+            threads_per_job: self.threads_per_job.map(|t| t as usize),
             retries: self.retries,
             report,
         };
@@ -267,8 +274,17 @@ pub fn status_text(root: &Path) -> Result<String> {
     });
     out += &format!("{:<10}{}\n", "total", totals.join(""));
     for (job, state) in plan.jobs.iter().zip(&states) {
-        if let JobState::Failed(e) = state {
-            out += &format!("failed {}: {}\n", job.id, e.lines().next().unwrap_or(""));
+        match state {
+            JobState::Running => {
+                let who = store.holder(&job.id).map_or("starting".into(), |h| {
+                    format!("{} (pid {} on {})", threads_label(h.threads), h.pid, h.host)
+                });
+                out += &format!("running {}: {who}\n", job.id);
+            }
+            JobState::Failed(e) => {
+                out += &format!("failed {}: {}\n", job.id, e.lines().next().unwrap_or(""));
+            }
+            _ => {}
         }
     }
     Ok(out)

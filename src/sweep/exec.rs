@@ -7,14 +7,14 @@
 //! attempt continues in.
 
 use super::plan::Job;
-use super::store::{JobLock, Store};
+use super::store::{Holder, JobLock, Store};
 use crate::job::JobContext;
 use crate::stages::Registry;
 use anyhow::{Result, anyhow};
 use std::collections::BTreeMap;
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, Mutex};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 /// How an attempt to run a job ended.
@@ -41,6 +41,35 @@ pub fn job_pool(threads: usize) -> Result<rayon::ThreadPool> {
         .build()?)
 }
 
+/// Idle job pools by size, reused across jobs: building a pool costs more than the framework's
+/// whole per-job bookkeeping, and under the thread budget successive jobs want different sizes.
+#[derive(Default)]
+pub struct Pools {
+    idle: Mutex<Vec<rayon::ThreadPool>>,
+}
+
+impl Pools {
+    /// An idle pool of `threads` threads, or a new one.
+    pub fn take(&self, threads: usize) -> Result<rayon::ThreadPool> {
+        let mut idle = self.idle.lock().unwrap_or_else(|e| e.into_inner());
+        match idle
+            .iter()
+            .position(|p| p.current_num_threads() == threads.max(1))
+        {
+            Some(at) => Ok(idle.swap_remove(at)),
+            None => job_pool(threads),
+        }
+    }
+
+    /// Returns a pool for later jobs.
+    pub fn give(&self, pool: rayon::ThreadPool) {
+        self.idle
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(pool);
+    }
+}
+
 /// Everything one execution needs besides the job itself.
 pub struct Executor<'a> {
     /// Where results go.
@@ -55,13 +84,18 @@ pub struct Executor<'a> {
 
 impl Executor<'_> {
     /// Runs `job` inside `pool` (its thread budget) while holding its lock (taken by the
-    /// caller), unless it is already done. Callers reuse one pool for many jobs: building a pool
-    /// costs more than the framework's whole per-job bookkeeping.
+    /// caller), unless it is already done. The lock file names the holder and its threads, which
+    /// `tempo status` shows.
     pub fn run(&self, job: &Job, lock: &JobLock, pool: &rayon::ThreadPool) -> Result<Outcome> {
         let threads = pool.current_num_threads();
         if self.store.is_done(&job.id) {
             return Ok(Outcome::AlreadyDone);
         }
+        lock.announce(&Holder {
+            pid: std::process::id(),
+            host: hostname(),
+            threads,
+        })?;
         let stage = self
             .registry
             .get(&job.stage)

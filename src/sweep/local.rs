@@ -1,13 +1,18 @@
 //! The local scheduler ("schedule" in the data flow): a pool of `--jobs k` workers that runs
 //! ready jobs in dependency order on this machine.
 //!
-//! Each job gets `cores / k` compute threads, so k jobs never use more than the cores. A failing
-//! or panicking job is recorded and its dependents skipped; everything else goes on. A job
+//! Threads follow the DAG (docs/architecture.md, "Thread budget"): a job that starts gets a share of
+//! the cores free at that moment, split evenly among the jobs that can start with it, so a lone
+//! job gets every core, a wide level runs one job per core, and the running jobs never hold more
+//! than `cores` threads in total. A job keeps its threads until it ends (a rayon pool does not
+//! grow), and `threads_per_job` fixes the count instead, for runs that must match bit for bit
+//! across machines. A failing or panicking job is recorded and its dependents skipped;
+//! everything else goes on. A job
 //! another process holds the lock of (a second `tempo run`, a Slurm worker) is waited for, not
 //! run twice. Ctrl-C stops dispatching; running jobs checkpoint and stop (a stage without a
 //! training loop finishes), and the next `tempo run` resumes them.
 
-use super::exec::{Executor, Outcome, job_pool};
+use super::exec::{Executor, Outcome, Pools};
 use super::plan::Plan;
 use super::store::{JobLock, Store};
 use crate::stages::Registry;
@@ -32,10 +37,12 @@ pub enum Report {
 /// Settings of one local run.
 #[derive(Clone, Debug)]
 pub struct LocalOptions {
-    /// Jobs at once (clamped to `cores`).
+    /// Jobs at once, at most (clamped to `cores`).
     pub jobs: usize,
-    /// Cores to share among running jobs.
+    /// Threads of all running jobs together, at most.
     pub cores: usize,
+    /// Every job gets exactly this many threads, whatever is free; `None`: the thread budget.
+    pub threads_per_job: Option<usize>,
     /// Extra attempts for a failed job.
     pub retries: usize,
     /// Progress display.
@@ -83,7 +90,6 @@ pub fn run_local(
 ) -> Result<Summary> {
     let started = Instant::now();
     let k = opts.jobs.clamp(1, opts.cores.max(1));
-    let threads = (opts.cores / k).max(1);
     let (dag, already_done) = Dag::new(plan, store);
     let mut c = Coordinator {
         plan,
@@ -95,6 +101,8 @@ pub fn run_local(
             ..Summary::default()
         },
         running: 0,
+        budget: Budget::new(opts.cores, opts.threads_per_job),
+        threads: vec![0; plan.jobs.len()],
         elsewhere: Vec::new(),
     };
     let exec = Executor {
@@ -103,7 +111,8 @@ pub fn run_local(
         retries: opts.retries,
         stop,
     };
-    let (to_workers, from_coordinator) = mpsc::channel::<(usize, JobLock)>();
+    let pools = Pools::default();
+    let (to_workers, from_coordinator) = mpsc::channel::<(usize, JobLock, usize)>();
     let from_coordinator = Mutex::new(from_coordinator);
     let (to_coordinator, results) = mpsc::channel::<(usize, Result<Outcome>)>();
 
@@ -112,16 +121,19 @@ pub fn run_local(
         let to_workers = to_workers;
         for _ in 0..k {
             let to_coordinator = to_coordinator.clone();
-            let (exec, from_coordinator) = (&exec, &from_coordinator);
-            let pool = job_pool(threads)?;
+            let (exec, from_coordinator, pools) = (&exec, &from_coordinator, &pools);
             scope.spawn(move || {
                 loop {
                     let next = from_coordinator
                         .lock()
                         .unwrap_or_else(|e| e.into_inner())
                         .recv();
-                    let Ok((i, lock)) = next else { break };
-                    let outcome = exec.run(&plan.jobs[i], &lock, &pool);
+                    let Ok((i, lock, threads)) = next else { break };
+                    let outcome = pools.take(threads).and_then(|pool| {
+                        let outcome = exec.run(&plan.jobs[i], &lock, &pool);
+                        pools.give(pool);
+                        outcome
+                    });
                     drop(lock);
                     if to_coordinator.send((i, outcome)).is_err() {
                         break;
@@ -163,14 +175,25 @@ struct Coordinator<'a> {
     dag: Dag,
     summary: Summary,
     running: usize,
+    /// The cores not held by running jobs.
+    budget: Budget,
+    /// Threads each running job holds (0 for the others).
+    threads: Vec<usize>,
     /// Ready jobs whose lock another process holds.
     elsewhere: Vec<usize>,
 }
 
 impl Coordinator<'_> {
-    /// Hands ready jobs to the workers until `k` run; a job locked elsewhere is watched instead.
-    fn dispatch(&mut self, k: usize, to_workers: &mpsc::Sender<(usize, JobLock)>) -> Result<()> {
-        while self.running < k {
+    /// Starts ready jobs while fewer than `k` run and the budget has cores free; the jobs that
+    /// start together share those cores. A job locked elsewhere is watched instead.
+    fn dispatch(
+        &mut self,
+        k: usize,
+        to_workers: &mpsc::Sender<(usize, JobLock, usize)>,
+    ) -> Result<()> {
+        let room = self.budget.startable(k - self.running);
+        let mut starting = Vec::new();
+        while starting.len() < room {
             let Some(i) = self.dag.ready.pop_first() else {
                 break;
             };
@@ -182,19 +205,22 @@ impl Coordinator<'_> {
                 continue;
             }
             match self.store.try_lock(id)? {
-                Some(lock) => {
-                    self.dag.state[i] = State::Running;
-                    self.running += 1;
-                    self.reporter.start(id);
-                    to_workers
-                        .send((i, lock))
-                        .expect("workers live until the channel closes");
-                }
+                Some(lock) => starting.push((i, lock)),
                 None => {
                     self.dag.state[i] = State::Elsewhere;
                     self.elsewhere.push(i);
                 }
             }
+        }
+        let shares = self.budget.take(starting.len());
+        for ((i, lock), threads) in starting.into_iter().zip(shares) {
+            self.dag.state[i] = State::Running;
+            self.running += 1;
+            self.threads[i] = threads;
+            self.reporter.start(&self.plan.jobs[i].id, threads);
+            to_workers
+                .send((i, lock, threads))
+                .expect("workers live until the channel closes");
         }
         Ok(())
     }
@@ -202,6 +228,7 @@ impl Coordinator<'_> {
     /// Records how a job this process ran ended.
     fn record(&mut self, i: usize, outcome: Result<Outcome>) {
         self.running -= 1;
+        self.budget.give(std::mem::take(&mut self.threads[i]));
         let id = self.plan.jobs[i].id.clone();
         let outcome = outcome.unwrap_or_else(|e| Outcome::Failed(format!("job {id}: {e:#}")));
         match outcome {
@@ -262,6 +289,75 @@ impl Coordinator<'_> {
         self.reporter.done();
         self.summary.seconds = started.elapsed().as_secs_f64();
         self.summary
+    }
+}
+
+/// The thread budget: how many of the cores are free, and how the jobs starting together share
+/// them.
+#[derive(Clone, Debug)]
+pub struct Budget {
+    cores: usize,
+    free: usize,
+    fixed: Option<usize>,
+}
+
+impl Budget {
+    /// `cores` to share (at least one); `fixed`: every job gets exactly that many threads.
+    pub fn new(cores: usize, fixed: Option<usize>) -> Budget {
+        let cores = cores.max(1);
+        Budget {
+            cores,
+            free: cores,
+            fixed: fixed.map(|t| t.max(1)),
+        }
+    }
+
+    /// The cores a job of `threads` threads holds: a fixed count above the machine's holds all of
+    /// it (one such job at a time, oversubscribed).
+    fn cost(&self, threads: usize) -> usize {
+        threads.min(self.cores)
+    }
+
+    /// How many jobs may start now, given `slots` idle workers.
+    pub fn startable(&self, slots: usize) -> usize {
+        match self.fixed {
+            Some(t) => slots.min(self.free / self.cost(t)),
+            None => slots.min(self.free),
+        }
+    }
+
+    /// Takes the threads of `n` jobs starting together (n ≤ `startable`): the free cores split as
+    /// evenly as possible, the earlier jobs in plan order getting the remainder.
+    pub fn take(&mut self, n: usize) -> Vec<usize> {
+        if n == 0 {
+            return Vec::new();
+        }
+        let shares: Vec<usize> = match self.fixed {
+            Some(t) => vec![t; n],
+            None => (0..n)
+                .map(|j| self.free / n + usize::from(j < self.free % n))
+                .collect(),
+        };
+        let held: usize = shares.iter().map(|&t| self.cost(t)).sum();
+        assert!(
+            held <= self.free,
+            "budget overdrawn: {held} of {} free",
+            self.free
+        );
+        self.free -= held;
+        shares
+    }
+
+    /// Returns the cores of a job that ended with `threads` threads.
+    pub fn give(&mut self, threads: usize) {
+        if threads > 0 {
+            self.free += self.cost(threads);
+        }
+    }
+
+    /// Cores not held by a running job.
+    pub fn free(&self) -> usize {
+        self.free
     }
 }
 
@@ -361,17 +457,18 @@ impl Reporter {
         }
     }
 
-    fn start(&self, id: &str) {
+    fn start(&self, id: &str, threads: usize) {
         if self.mode != Report::Bars {
             return;
         }
         let bar = self.multi.add(ProgressBar::new_spinner());
         bar.set_style(
-            ProgressStyle::with_template("  {spinner} {prefix} running for {elapsed}")
+            ProgressStyle::with_template("  {spinner} {prefix} running for {elapsed}, {msg}")
                 .expect("a valid template")
                 .progress_chars("=> "),
         );
         bar.set_prefix(id.to_string());
+        bar.set_message(threads_label(threads));
         bar.enable_steady_tick(Duration::from_millis(200));
         self.bars
             .lock()
@@ -406,5 +503,48 @@ impl Reporter {
             crate::progress::host(None);
         }
         self.overall.finish_and_clear();
+    }
+}
+
+/// "1 thread", "2 threads".
+pub fn threads_label(threads: usize) -> String {
+    format!("{threads} thread{}", if threads == 1 { "" } else { "s" })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Budget;
+
+    #[test]
+    fn free_cores_are_shared_among_the_jobs_starting_together() {
+        let mut b = Budget::new(4, None);
+        assert_eq!(b.startable(8), 4);
+        assert_eq!(b.take(1), vec![4], "a lone job gets every core");
+        assert_eq!(b.startable(8), 0);
+        b.give(4);
+        assert_eq!(b.take(3), vec![2, 1, 1], "the remainder goes to the first");
+        b.give(1);
+        assert_eq!(b.startable(8), 1);
+        assert_eq!(b.take(1), vec![1]);
+        b.give(2);
+        b.give(1);
+        b.give(1);
+        assert_eq!(b.free(), 4);
+        let n = b.startable(6);
+        assert_eq!(b.take(n), vec![1; 4], "a wide level runs one job per core");
+    }
+
+    #[test]
+    fn a_fixed_count_starts_only_what_fits_and_oversubscribes_alone() {
+        let mut b = Budget::new(4, Some(2));
+        assert_eq!(b.startable(8), 2);
+        assert_eq!(b.take(2), vec![2, 2]);
+        assert_eq!(b.startable(8), 0);
+        let mut wide = Budget::new(2, Some(8));
+        assert_eq!(wide.startable(4), 1);
+        assert_eq!(wide.take(1), vec![8]);
+        assert_eq!(wide.startable(4), 0);
+        wide.give(8);
+        assert_eq!(wide.free(), 2);
     }
 }

@@ -18,7 +18,7 @@ pub mod store;
 
 pub use plan::{Job, Plan, Run};
 pub use spec::{SpecError, SweepSpec};
-pub use store::{JobState, Store};
+pub use store::{Holder, JobState, Store};
 
 use crate::stages::Registry;
 

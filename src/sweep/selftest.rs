@@ -134,6 +134,8 @@ impl Stage for Synthetic {
         self.log(&format!("end {}", ctx.id))?;
         let mut m = Metrics::new();
         m.insert("threads".into(), ctx.threads.into());
+        // What the stage really runs in, which the thread budget's tests compare with `threads`.
+        m.insert("pool_threads".into(), rayon::current_num_threads().into());
         m.insert("seed".into(), config.data.seed.into());
         Ok(m)
     }

@@ -28,8 +28,10 @@ use super::plan::{Job, Plan};
 use crate::fsio::write_atomic;
 use crate::stages::{Metrics, SUMMARY};
 use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fs::{self, File, TryLockError};
+use std::io::{Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 /// The marker of a work folder that a stopped attempt left to be resumed.
@@ -82,7 +84,30 @@ impl JobState {
 
 /// The exclusive right to run one job; released on drop (or when the process dies).
 pub struct JobLock {
-    _file: File,
+    file: File,
+}
+
+/// Who runs a job: written into its lock file by the holder, read by `tempo status`.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Holder {
+    /// The holder's process id.
+    pub pid: u32,
+    /// The machine it runs on.
+    pub host: String,
+    /// Compute threads the job runs with.
+    pub threads: usize,
+}
+
+impl JobLock {
+    /// Records the holder in the lock file (replacing the previous holder's note; the lock
+    /// itself does not depend on the file's content).
+    pub fn announce(&self, holder: &Holder) -> Result<()> {
+        let mut file = &self.file;
+        file.set_len(0)?;
+        file.seek(SeekFrom::Start(0))?;
+        file.write_all(serde_json::to_string(holder)?.as_bytes())?;
+        Ok(())
+    }
 }
 
 impl Store {
@@ -132,11 +157,21 @@ impl Store {
         serde_json::from_str(&text).ok()
     }
 
+    /// Who runs job `id`, as its holder announced; `None` when nobody holds its lock, or the
+    /// holder has not written its note yet.
+    pub fn holder(&self, id: &str) -> Option<Holder> {
+        let path = self.root.join("tmp/locks").join(format!("{id}.lock"));
+        if !path.is_file() || self.try_lock(id).ok()?.is_some() {
+            return None;
+        }
+        serde_json::from_str(&fs::read_to_string(path).ok()?).ok()
+    }
+
     /// Takes the job's lock without waiting; `None` if another process holds it.
     pub fn try_lock(&self, id: &str) -> Result<Option<JobLock>> {
         let file = self.lock_file(id)?;
         match file.try_lock() {
-            Ok(()) => Ok(Some(JobLock { _file: file })),
+            Ok(()) => Ok(Some(JobLock { file })),
             Err(TryLockError::WouldBlock) => Ok(None),
             Err(TryLockError::Error(e)) => Err(e).context(format!("cannot lock job {id}")),
         }
@@ -147,7 +182,7 @@ impl Store {
         let file = self.lock_file(id)?;
         file.lock()
             .with_context(|| format!("cannot lock job {id}"))?;
-        Ok(JobLock { _file: file })
+        Ok(JobLock { file })
     }
 
     fn lock_file(&self, id: &str) -> Result<File> {
@@ -398,7 +433,7 @@ impl Store {
             .with_context(|| format!("cannot open {}", path.display()))?;
         file.lock()
             .with_context(|| format!("cannot lock {}", path.display()))?;
-        Ok(JobLock { _file: file })
+        Ok(JobLock { file })
     }
 
     /// Writes the descriptive files of a job into its work folder.
