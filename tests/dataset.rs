@@ -1,7 +1,9 @@
 //! Datasets D and D*: generation invariants and exact MCAP round-trips.
 
+use std::path::Path;
 use tempo::Config;
 use tempo::config::Preset;
+use tempo::data::mcap_io::{read_json_trace, write_json_trace};
 use tempo::data::{Kind, read_mcap, write_mcap};
 use tempo::env::ObsEncoding;
 use tempo::env::grid::{Episode, Grid, Layout, WRONG_COLOUR, obs};
@@ -106,6 +108,55 @@ fn damaged_files_give_errors_not_panics() {
             "{what}: error should name the file: {msg}"
         );
     }
+}
+
+/// Flips one bit of every byte of `path` in turn (the bit cycling through the byte) and reads
+/// each damaged copy with `read`: every one must be refused with an error naming the file, never
+/// a panic, never read back.
+fn assert_every_flip_refused<T>(path: &Path, read: impl Fn(&Path) -> anyhow::Result<T>) {
+    let bytes = std::fs::read(path).unwrap();
+    let bad = path.with_file_name("flipped.mcap");
+    let (mut panics, mut accepted) = (Vec::new(), Vec::new());
+    for at in 0..bytes.len() {
+        let mut b = bytes.clone();
+        b[at] ^= 1 << (at % 8);
+        std::fs::write(&bad, &b).unwrap();
+        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read(&bad))) {
+            Err(_) => panics.push(at),
+            Ok(Ok(_)) => accepted.push(at),
+            Ok(Err(e)) => assert!(
+                format!("{e:#}").contains("flipped.mcap"),
+                "byte {at}: {e:#}"
+            ),
+        }
+    }
+    assert!(
+        panics.is_empty() && accepted.is_empty(),
+        "of {} flips, {} panicked (first at bytes {:?}) and {} were accepted (first at {:?})",
+        bytes.len(),
+        panics.len(),
+        &panics[..panics.len().min(5)],
+        accepted.len(),
+        &accepted[..accepted.len().min(5)]
+    );
+}
+
+#[test]
+fn every_single_bit_flip_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut c = Config::preset(Preset::Ci);
+    c.data.episodes_per_task = 1;
+    let d = tempo::stages::data::generate(&c, Kind::D).unwrap();
+    let path = dir.path().join("D.mcap");
+    write_mcap(&path, &d, 1).unwrap();
+    assert_every_flip_refused(&path, read_mcap);
+    // A trained model's JSON trace file (what `tempo inspect` and the report read).
+    let trace = dir.path().join("traces.mcap");
+    let rows: Vec<(u64, serde_json::Value)> = (0..20)
+        .map(|i| (i * 1000, serde_json::json!({ "t": i, "beta": 0.5 })))
+        .collect();
+    write_json_trace(&trace, "/meta", &rows).unwrap();
+    assert_every_flip_refused(&trace, |p| read_json_trace(p, "/meta"));
 }
 
 #[test]

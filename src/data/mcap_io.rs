@@ -134,10 +134,70 @@ fn metadata_of(d: &Dataset) -> BTreeMap<String, String> {
 }
 
 /// Reads a dataset written by [`write_mcap`]. A truncated or corrupt file is an error naming
-/// the file and what is wrong, never a panic.
+/// the file and what is wrong, never a panic: every byte is checked against the file's CRCs
+/// ([`verify_crcs`]) before any of it is parsed.
 pub fn read_mcap(path: &Path) -> Result<Dataset> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    read_bytes(&bytes).with_context(|| format!("{} is not a valid tempo dataset", path.display()))
+    verify_crcs(&bytes)
+        .and_then(|()| read_bytes(&bytes))
+        .with_context(|| format!("{} is not a valid tempo dataset", path.display()))
+}
+
+/// The leading and trailing magic of an MCAP file.
+const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+/// The footer record: opcode, length, summary start, summary offset start, summary CRC.
+const FOOTER_LEN: usize = 1 + 8 + 8 + 8 + 4;
+/// The data-end record: opcode, length, data section CRC.
+const DATA_END_LEN: usize = 1 + 8 + 4;
+
+/// Checks the two CRC-32s that together cover every byte of an MCAP file as tempo writes it
+/// (the mcap crate computes both): the data-end record's, over everything before it (leading
+/// magic, header, chunks, metadata), and the footer's, over the summary section and the footer's
+/// own fields. With the opcodes, lengths and magic checked here too, any single-bit flip is
+/// refused before parsing, so a damaged length can neither be believed nor make the mcap crate
+/// allocate without bound, and a damaged field that carries no CRC of its own (metadata,
+/// message headers) cannot be read back silently.
+fn verify_crcs(bytes: &[u8]) -> Result<()> {
+    let n = bytes.len();
+    ensure!(
+        n >= 2 * MAGIC.len() + DATA_END_LEN + FOOTER_LEN
+            && bytes.starts_with(MAGIC)
+            && bytes.ends_with(MAGIC),
+        "not a complete MCAP file ({n} bytes, magic missing at the start or end: truncated?)"
+    );
+    let u64_at = |at: usize| u64::from_le_bytes(bytes[at..at + 8].try_into().expect("8 bytes"));
+    let u32_at = |at: usize| u32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes"));
+    let footer = n - MAGIC.len() - FOOTER_LEN;
+    ensure!(
+        bytes[footer] == mcap::records::op::FOOTER && u64_at(footer + 1) == 20,
+        "no footer record before the trailing magic (truncated or damaged file)"
+    );
+    let summary_start = u64_at(footer + 9);
+    // The summary section starts right after the data-end record, or is empty (start 0).
+    let after_data_end = match summary_start {
+        0 => footer,
+        s if s >= (MAGIC.len() + DATA_END_LEN) as u64 && s <= footer as u64 => s as usize,
+        s => bail!("the footer's summary start {s} lies outside the file's {n} bytes"),
+    };
+    let data_end = after_data_end - DATA_END_LEN;
+    ensure!(
+        bytes[data_end] == mcap::records::op::DATA_END && u64_at(data_end + 1) == 4,
+        "no data-end record before the summary section (damaged file)"
+    );
+    let (saved, computed) = (u32_at(data_end + 9), crc32fast::hash(&bytes[..data_end]));
+    ensure!(
+        saved == computed,
+        "data section CRC mismatch (stored {saved:08x}, computed {computed:08x}): the file is damaged"
+    );
+    let (saved, computed) = (
+        u32_at(footer + 25),
+        crc32fast::hash(&bytes[after_data_end..footer + 25]),
+    );
+    ensure!(
+        saved == computed,
+        "summary CRC mismatch (stored {saved:08x}, computed {computed:08x}): the file is damaged"
+    );
+    Ok(())
 }
 
 fn read_bytes(bytes: &[u8]) -> Result<Dataset> {
@@ -295,6 +355,7 @@ pub fn write_json_trace(path: &Path, topic: &str, rows: &[(u64, serde_json::Valu
 /// channel of that name (e.g. a dataset file).
 pub fn read_json_trace(path: &Path, topic: &str) -> Result<Option<Vec<serde_json::Value>>> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    verify_crcs(&bytes).with_context(|| format!("{} is not a valid MCAP file", path.display()))?;
     let records = mcap::read::ChunkFlattener::new_with_options(
         &bytes,
         mcap::read::Options::ValidateChunkCrcs.into(),
