@@ -1,14 +1,58 @@
 //! Files written whole or not at all: a crash mid-write leaves the previous file (or none), never
-//! a truncated one.
+//! a truncated one; and the lock that keeps two processes out of one run folder.
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
+use std::fs::{File, TryLockError};
+use std::io::Write;
 use std::path::Path;
 
 /// Writes `bytes` to `path` through a temporary file beside it (named after this process, so two
-/// writers never share one) and a rename.
+/// writers never share one) and a rename. A failed write (a full disk) removes its temporary.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("cannot move {} into place", path.display()))
+    let written = std::fs::write(&tmp, bytes)
+        .with_context(|| format!("cannot write {}", tmp.display()))
+        .and_then(|()| {
+            std::fs::rename(&tmp, path)
+                .with_context(|| format!("cannot move {} into place", path.display()))
+        });
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
+}
+
+/// The exclusive right to write one run folder (`tempo STAGE --out DIR`); released on drop or
+/// when the process dies.
+pub struct FolderLock {
+    _file: File,
+}
+
+/// Takes `dir/.lock` without waiting, or says which process holds it.
+pub fn lock_folder(dir: &Path) -> Result<FolderLock> {
+    let path = dir.join(".lock");
+    let mut file = File::options()
+        .create(true)
+        .truncate(false)
+        .read(true)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(TryLockError::WouldBlock) => {
+            let holder = std::fs::read_to_string(&path).unwrap_or_default();
+            bail!(
+                "{} is in use by another tempo ({}): wait for it, or choose another --out",
+                dir.display(),
+                holder.trim()
+            )
+        }
+        Err(TryLockError::Error(e)) => {
+            return Err(e).with_context(|| format!("cannot lock {}", path.display()));
+        }
+    }
+    file.set_len(0)?;
+    write!(file, "pid {}", std::process::id())?;
+    Ok(FolderLock { _file: file })
 }

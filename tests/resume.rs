@@ -86,6 +86,19 @@ fn an_interrupted_stage_command_resumes_to_the_same_weights() {
         .spawn()
         .unwrap();
     let ckpt = d.join("resumed/checkpoint/state.json");
+    let t0 = Instant::now();
+    while !ckpt.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(120), "no checkpoint");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // A second command writing the same folder meanwhile is refused.
+    let twice = tempo(d)
+        .args(args(&["base", "--data", "d", "--out", "resumed"]))
+        .output()
+        .unwrap();
+    assert!(!twice.status.success());
+    let err = String::from_utf8_lossy(&twice.stderr);
+    assert!(err.contains("in use by another tempo (pid "), "{err}");
     let out = interrupt_after(child, || ckpt.exists().then(|| ckpt.clone()));
     assert!(!out.status.success(), "a stopped run is not a finished one");
     let err = String::from_utf8_lossy(&out.stderr);

@@ -374,3 +374,73 @@ fn status_shows_each_running_jobs_threads() {
     let out = child.wait_with_output().unwrap();
     assert!(out.status.success());
 }
+
+#[test]
+fn only_selects_what_runs_never_what_the_store_remembers() {
+    let dir = tempfile::tempdir().unwrap();
+    write_sweep(dir.path(), 4, 0);
+    run(dir.path(), &["run", "s.toml"]);
+    let index = |dir: &Path| std::fs::read_to_string(dir.join("results/s/index.csv")).unwrap();
+    assert_eq!(index(dir.path()).lines().count(), 5);
+    // Rerunning one seed keeps every run in the index and the plan.
+    let out = run(dir.path(), &["run", "s.toml", "--only", "seed=2"]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("already done 2"));
+    assert_eq!(index(dir.path()).lines().count(), 5);
+    assert!(status_text(dir.path()).contains("sweep s: 4 runs, 5 jobs"));
+    // A fresh store run with --only indexes the other runs as pending.
+    let fresh = tempfile::tempdir().unwrap();
+    write_sweep(fresh.path(), 4, 0);
+    run(fresh.path(), &["run", "s.toml", "--only", "seed=1"]);
+    let text = index(fresh.path());
+    assert_eq!(text.lines().count(), 5, "{text}");
+    assert_eq!(text.matches(",done,").count(), 1, "{text}");
+    assert_eq!(text.matches(",pending,").count(), 3, "{text}");
+    // Matching nothing is an error that lists the values there are, and changes nothing.
+    let out = tempo()
+        .current_dir(dir.path())
+        .args(["run", "s.toml", "--only", "seed=9"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("matches none") && err.contains("seed takes 0, 1, 2, 3"),
+        "{err}"
+    );
+    assert_eq!(index(dir.path()).lines().count(), 5);
+}
+
+#[test]
+fn a_done_job_with_an_unreadable_summary_is_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    write_sweep(dir.path(), 2, 0);
+    run(dir.path(), &["run", "s.toml"]);
+    let store = dir.path().join("results/s");
+    let beta = done_jobs(&store)
+        .into_iter()
+        .find(|j| j.starts_with("beta-"))
+        .unwrap();
+    std::fs::write(
+        store.join("jobs").join(&beta).join("summary.json"),
+        "{ trunc",
+    )
+    .unwrap();
+    let text = status_text(dir.path());
+    assert!(
+        text.contains(&format!("warning {beta}: "))
+            && text.contains("summary.json is not a summary"),
+        "{text}"
+    );
+    let index = std::fs::read_to_string(store.join("index.csv")).unwrap();
+    let header: Vec<&str> = index.lines().next().unwrap().split(',').collect();
+    let column = header
+        .iter()
+        .position(|c| *c == "warning")
+        .expect("a warning column");
+    let flagged = index
+        .lines()
+        .skip(1)
+        .filter(|l| l.split(',').nth(column).is_some_and(|c| c.contains(&beta)))
+        .count();
+    assert_eq!(flagged, 1, "{index}");
+}

@@ -5,7 +5,8 @@
 //! stage's metrics) at the end; a folder holding a summary is a finished run and is refused, so
 //! no result is overwritten. An unfinished run in `DIR` resumes where its checkpoints allow, but
 //! only with the configuration it started with. Each upstream folder (`--data DIR`, `--base DIR`)
-//! must be a finished run of that stage made with this configuration's sections.
+//! must be a finished run of that stage made with this configuration's sections. A second
+//! command writing the same `DIR` at once is refused (`DIR/.lock`).
 
 use super::{ConfigArgs, stop_flag};
 use crate::job::JobContext;
@@ -54,6 +55,8 @@ pub fn run(registry: &Registry, stage: &dyn Stage, m: &ArgMatches) -> Result<()>
             .with_context(|| format!("--{name} {}", dir.display()))?;
         upstream.insert(name.to_string(), dir.clone());
     }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let _lock = crate::fsio::lock_folder(out)?;
     prepare(registry, stage, out, &config)?;
     let job = JobContext::new(
         stage.name(),
@@ -106,7 +109,6 @@ fn prepare(registry: &Registry, stage: &dyn Stage, out: &Path, config: &Config) 
             )
         })?;
     }
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     crate::fsio::write_atomic(&out.join("config.toml"), config.to_toml().as_bytes())
 }
 

@@ -102,19 +102,43 @@ pub struct WorkerArgs {
 struct Loaded {
     spec: SweepSpec,
     registry: Registry,
+    /// The runs `--only` selects: what this command runs.
     plan: Plan,
+    /// Every run of the sweep, when `--only` selected fewer: what the store remembers.
+    full: Option<Plan>,
     store_path: PathBuf,
 }
 
-fn load(args: &SweepArgs) -> Result<Loaded> {
+impl Loaded {
+    /// The plan the store keeps and indexes: `--only` selects what runs, never what the store
+    /// remembers.
+    fn remembered(&self) -> &Plan {
+        self.full.as_ref().unwrap_or(&self.plan)
+    }
+
+    /// Records the whole sweep in the store: its file, its plan and every job's spec.
+    fn save(&self, store: &Store) -> Result<()> {
+        store.save_plan(self.remembered(), &self.spec.source)
+    }
+}
+
+/// Reads and plans the sweep; `remember`: also plan every run when `--only` selects fewer (what
+/// a command that writes the store needs).
+fn load(args: &SweepArgs, remember: bool) -> Result<Loaded> {
     let spec = SweepSpec::load(&args.sweep)?;
     let registry = registry_for(&spec);
     let plan = plan(&spec, &registry, &args.only)?;
+    let full = if args.only.is_empty() || !remember {
+        None
+    } else {
+        Some(crate::sweep::plan::plan(&spec, &registry, &[])?)
+    };
     let store_path = Store::path_for(&args.results, &spec.name);
     Ok(Loaded {
         spec,
         registry,
         plan,
+        full,
         store_path,
     })
 }
@@ -122,7 +146,7 @@ fn load(args: &SweepArgs) -> Result<Loaded> {
 impl PlanArgs {
     /// Prints the runs and per-stage job counts, and how many are done.
     pub fn run(&self) -> Result<()> {
-        let l = load(&self.sweep)?;
+        let l = load(&self.sweep, false)?;
         // Read-only: the store is only looked at, never created.
         let store = Store::at(&l.store_path);
         let done = |id: &str| store.is_done(id);
@@ -164,9 +188,9 @@ impl PlanArgs {
 impl RunArgs {
     /// Runs the sweep locally, then writes the index; fails if any job failed.
     pub fn run(&self) -> Result<()> {
-        let l = load(&self.sweep)?;
+        let l = load(&self.sweep, true)?;
         let store = Store::open(&l.store_path)?;
-        store.save_plan(&l.plan, &l.spec.source)?;
+        l.save(&store)?;
         let stop = stop_flag()?;
         let cores = self.cores.map_or_else(
             || std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -187,7 +211,9 @@ impl RunArgs {
         };
         let (started, commit) = (std::time::SystemTime::now(), commit());
         let s = run_local(&l.plan, &store, &l.registry, &opts, &stop)?;
-        store.write_index(&l.plan)?;
+        for w in store.write_index(l.remembered())? {
+            eprintln!("warning: {w}: the job is done but its index columns are blank");
+        }
         let invocation = Invocation {
             started,
             commit,
@@ -246,7 +272,7 @@ pub fn status_text(root: &Path) -> Result<String> {
     let store = Store::open(root)?;
     let plan = store.load_plan()?;
     let states = store.states(&plan)?;
-    store.write_index(&plan)?;
+    let warnings = store.write_index(&plan)?;
     let labels = ["done", "running", "failed", "skipped", "pending"];
     let mut out = format!(
         "sweep {}: {} runs, {} jobs\n{:<10}{}\n",
@@ -287,15 +313,18 @@ pub fn status_text(root: &Path) -> Result<String> {
             _ => {}
         }
     }
+    for w in warnings {
+        out += &format!("warning {w}: the job is done but its index columns are blank\n");
+    }
     Ok(out)
 }
 
 impl SubmitArgs {
     /// Writes and submits the sbatch arrays; with `--wait`, waits and prints the status.
     pub fn run(&self) -> Result<()> {
-        let l = load(&self.sweep)?;
+        let l = load(&self.sweep, true)?;
         let store = Store::open(&l.store_path)?;
-        store.save_plan(&l.plan, &l.spec.source)?;
+        l.save(&store)?;
         let opts = SubmitOptions {
             retries: self.retries,
             dry_run: self.dry_run,

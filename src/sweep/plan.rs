@@ -10,7 +10,7 @@ use super::spec::{SpecError, SweepSpec, is_label};
 use crate::stages::{Config, Registry};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use toml::Value;
 
 /// Version of the store layout and of the hash recipe; bump to invalidate every stored job.
@@ -164,6 +164,8 @@ pub fn plan(spec: &SweepSpec, registry: &Registry, only: &[Only]) -> Result<Plan
         by_hash: HashMap::new(),
     };
     let mut runs = Vec::new();
+    // The values each `--only` key takes over the sweep's runs, for the error when none match.
+    let mut only_values: Vec<BTreeSet<String>> = vec![BTreeSet::new(); only.len()];
     for (labels, config) in expand(spec)? {
         let run = Run {
             index: runs.len(),
@@ -176,6 +178,11 @@ pub fn plan(spec: &SweepSpec, registry: &Registry, only: &[Only]) -> Result<Plan
                 .all(|e| run_value(&run, &e.key).is_some_and(|v| same(&v, &e.value)))
         }) {
             continue;
+        }
+        for (o, values) in only.iter().zip(&mut only_values) {
+            if let Some(v) = run_value(&run, &o.key) {
+                values.insert(display_value(&v));
+            }
         }
         if !only
             .iter()
@@ -204,11 +211,43 @@ pub fn plan(spec: &SweepSpec, registry: &Registry, only: &[Only]) -> Result<Plan
         }
         runs.push(run);
     }
+    if runs.is_empty() && !only.is_empty() {
+        let takes: Vec<String> = only
+            .iter()
+            .zip(&only_values)
+            .map(|(o, values)| {
+                let v: Vec<&str> = values.iter().map(String::as_str).collect();
+                format!("{} takes {}", o.key, v.join(", "))
+            })
+            .collect();
+        let asked: Vec<String> = only
+            .iter()
+            .map(|o| format!("{}={}", o.key, o.text))
+            .collect();
+        return Err(SpecError {
+            file: spec.path.clone(),
+            line: None,
+            key: None,
+            message: format!(
+                "--only {} matches none of the sweep's runs ({})",
+                asked.join(" --only "),
+                takes.join("; ")
+            ),
+        });
+    }
     Ok(Plan {
         name: spec.name.clone(),
         runs,
         jobs: planner.jobs,
     })
+}
+
+/// A value as `--only` would write it (strings without quotes).
+fn display_value(v: &Value) -> String {
+    match v {
+        Value::String(s) => s.clone(),
+        other => other.to_string(),
+    }
 }
 
 /// Every combination of grid × zip × ablation × seed, resolved and validated, in a stable order.

@@ -150,11 +150,22 @@ impl Store {
     /// The job's metrics, once it is done (stores written before summary.json was the one
     /// metrics file kept them in metrics.json).
     pub fn metrics(&self, id: &str) -> Option<Metrics> {
+        self.read_metrics(id).ok()
+    }
+
+    /// The job's metrics, or what is wrong with them: a done job whose summary cannot be read
+    /// (damaged, edited by hand) is reported, not shown as a row of blanks.
+    pub fn read_metrics(&self, id: &str) -> Result<Metrics> {
         let dir = self.job_dir(id);
-        let text = fs::read_to_string(dir.join(SUMMARY))
-            .or_else(|_| fs::read_to_string(dir.join("metrics.json")))
-            .ok()?;
-        serde_json::from_str(&text).ok()
+        let (path, legacy) = (dir.join(SUMMARY), dir.join("metrics.json"));
+        let path = if !path.exists() && legacy.exists() {
+            legacy
+        } else {
+            path
+        };
+        let text =
+            fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{} is not a summary", path.display()))
     }
 
     /// Who runs job `id`, as its holder announced; `None` when nobody holds its lock, or the
@@ -349,9 +360,11 @@ impl Store {
     /// Rewrites `index.csv` and `index.jsonl`: one row per run with its labels, status, job ids
     /// and every scalar metric of its jobs. Axis columns are config keys (`meta.kl_weight`);
     /// job and metric columns are `STAGE:job` and `STAGE:KEY.SUBKEY` (`meta:metrics.f1`), so
-    /// the two can never collide.
-    pub fn write_index(&self, plan: &Plan) -> Result<()> {
+    /// the two can never collide. A run with a done job whose summary cannot be read gets a
+    /// `warning` column saying so; those warnings are also returned, one per job.
+    pub fn write_index(&self, plan: &Plan) -> Result<Vec<String>> {
         let states = self.states(plan)?;
+        let mut all_warnings: Vec<String> = Vec::new();
         let pos = plan.positions();
         let mut rows: Vec<BTreeMap<String, serde_json::Value>> = Vec::new();
         let mut columns: Vec<String> = vec!["run".into(), "status".into()];
@@ -377,17 +390,37 @@ impl Store {
                 .find(|s| run_states.iter().any(|st| st.label() == *s))
                 .unwrap_or("done");
             row.insert("status".into(), status.into());
+            let mut warnings = Vec::new();
             for (stage, id) in &run.jobs {
                 let c = format!("{stage}:job");
                 add_column(&mut columns, &c);
                 row.insert(c, id.clone().into());
                 let mut scalars = Vec::new();
-                let metrics = serde_json::Value::Object(self.metrics(id).unwrap_or_default());
+                let metrics = match states[pos[id.as_str()]] {
+                    JobState::Done => match self.read_metrics(id) {
+                        Ok(m) => m,
+                        Err(e) => {
+                            warnings.push(format!("{id}: {e:#}"));
+                            Metrics::new()
+                        }
+                    },
+                    _ => Metrics::new(),
+                };
+                let metrics = serde_json::Value::Object(metrics);
                 flatten_scalars(&metrics, "", &mut scalars);
                 for (key, v) in scalars {
                     let c = format!("{stage}:{key}");
                     add_column(&mut columns, &c);
                     row.insert(c, v);
+                }
+            }
+            if !warnings.is_empty() {
+                add_column(&mut columns, "warning");
+                row.insert("warning".into(), warnings.join("; ").into());
+                for w in warnings {
+                    if !all_warnings.contains(&w) {
+                        all_warnings.push(w);
+                    }
                 }
             }
             rows.push(row);
@@ -419,7 +452,8 @@ impl Store {
         }
         let _guard = self.store_lock()?;
         write_atomic(&self.root.join("index.csv"), csv.as_bytes())?;
-        write_atomic(&self.root.join("index.jsonl"), jsonl.as_bytes())
+        write_atomic(&self.root.join("index.jsonl"), jsonl.as_bytes())?;
+        Ok(all_warnings)
     }
 
     /// Serialises writers of the store's shared files (plan, index).
