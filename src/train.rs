@@ -469,10 +469,12 @@ fn resume(store: &mut ParamStore, adam: &mut AdamW, dir: &Path) -> Result<State>
         serde_json::from_str(&std::fs::read_to_string(dir.join("state.json")).with_context(ctx)?)
             .with_context(ctx)?;
     io::load(store, &dir.join("weights.safetensors")).with_context(ctx)?;
+    let moments = dir.join("optimizer.safetensors");
     adam.load_state(
         store,
-        &std::fs::read(dir.join("optimizer.safetensors")).with_context(ctx)?,
+        &std::fs::read(&moments).with_context(|| format!("cannot read {}", moments.display()))?,
     )
+    .with_context(|| format!("loading {}", moments.display()))
     .with_context(ctx)?;
     Ok(state)
 }

@@ -228,6 +228,63 @@ fn a_checkpoint_swap_killed_midway_resumes_from_the_old_checkpoint() {
 }
 
 #[test]
+fn a_damaged_checkpoint_is_refused_naming_the_file_and_tensor() {
+    let cfg = config();
+    let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();
+    let train = |steps: usize, dir: &std::path::Path| {
+        tempo::stages::base::train::train(
+            &small_training(&cfg, steps),
+            &d,
+            &JobContext::detached(dir),
+        )
+    };
+    // A truncated optimizer file: the error names it.
+    let dir = tempfile::tempdir().unwrap();
+    train(4, dir.path()).unwrap();
+    let moments = dir.path().join("checkpoint/optimizer.safetensors");
+    let bytes = std::fs::read(&moments).unwrap();
+    std::fs::write(&moments, &bytes[..bytes.len() / 2]).unwrap();
+    let err = format!("{:#}", train(6, dir.path()).err().expect("refused"));
+    assert!(err.contains("checkpoint/optimizer.safetensors"), "{err}");
+    // Weights holding a NaN: refused at load, naming the tensor, not met later as a divergence.
+    let dir = tempfile::tempdir().unwrap();
+    train(4, dir.path()).unwrap();
+    let weights = dir.path().join("checkpoint/weights.safetensors");
+    let mut model = BaseModel::new(&cfg.env, &cfg.base).unwrap();
+    tempo::tensor::io::load(&mut model.store, &weights).unwrap();
+    let (id, p) = model.store.iter().next().unwrap();
+    let name = p.name.clone();
+    model.store.value_mut(id)[0] = f32::NAN;
+    tempo::tensor::io::save(&model.store, &weights).unwrap();
+    let err = format!("{:#}", train(6, dir.path()).err().expect("refused"));
+    assert!(
+        err.contains(&format!("`{name}` holds a non-finite value")),
+        "{err}"
+    );
+    assert!(err.contains("checkpoint/weights.safetensors"), "{err}");
+}
+
+#[test]
+fn nothing_held_out_reports_no_validation_numbers() {
+    let cfg = config();
+    let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();
+    let mut c = small_training(&cfg, 2);
+    c.base.val_fraction = 0.0;
+    let dir = tempfile::tempdir().unwrap();
+    let (_, s) =
+        tempo::stages::base::train::train(&c, &d, &JobContext::detached(dir.path())).unwrap();
+    assert_eq!((s.val_nll, s.val_acc), (None, None));
+    let held = tempfile::tempdir().unwrap();
+    let (_, s) = tempo::stages::base::train::train(
+        &small_training(&cfg, 2),
+        &d,
+        &JobContext::detached(held.path()),
+    )
+    .unwrap();
+    assert!(s.val_nll.is_some_and(|v| v > 0.0));
+}
+
+#[test]
 fn a_nan_loss_stops_training_naming_the_step() {
     let cfg = config();
     let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();

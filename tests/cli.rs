@@ -63,6 +63,48 @@ fn bad_input_names_the_key() {
 }
 
 #[test]
+fn bad_paths_and_values_name_the_file_or_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("taken");
+    std::fs::write(&file, "a file").unwrap();
+    let o = tempo(&["data", "--preset", "ci", "--out", file.to_str().unwrap()]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(file.to_str().unwrap()), "{err}");
+    // A seed beyond TOML's integers says so (it used to be "got a string").
+    let o = tempo(&["config", "show", "--set", "data.seed=18446744073709551615"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("must be at most"),
+        "{err}"
+    );
+    // A worker pointed at a store that does not exist creates nothing.
+    let missing = dir.path().join("missing");
+    let o = tempo(&[
+        "worker",
+        "--store",
+        missing.to_str().unwrap(),
+        "--job",
+        "base-0",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("not a sweep store"),
+        "{err}"
+    );
+    assert!(!missing.exists());
+    // A store name with a control character is refused.
+    let sweep = dir.path().join("s.toml");
+    std::fs::write(&sweep, "name = \"a\\nb\"\npreset = \"ci\"\n").unwrap();
+    let o = tempo(&["plan", sweep.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("control characters"),
+        "{err}"
+    );
+}
+
+#[test]
 fn env_show_prints_an_episode_to_success() {
     let o = tempo(&[
         "env",

@@ -30,6 +30,11 @@ fn tempo(dir: &Path, args: &[&str]) -> std::process::Output {
 #[test]
 fn submit_runs_the_sweep_on_slurm_with_failure_isolation() {
     if !slurm_available() {
+        // CI starts a Slurm node (.ci/slurm-setup.sh): there, a missing one is a failure.
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI is set but no Slurm node is up: .ci/slurm-setup.sh should have started one"
+        );
         // Written to the stderr handle, not with eprintln!: the test harness captures the macros'
         // output of passing tests, and a skip must be seen in a plain `cargo test`.
         use std::io::Write;

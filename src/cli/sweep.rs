@@ -371,6 +371,12 @@ impl SubmitArgs {
 impl WorkerArgs {
     /// Runs one job of the store's plan; exits non-zero if it failed.
     pub fn run(&self) -> Result<()> {
+        if !Store::at(&self.store).plan_path().is_file() {
+            bail!(
+                "{} is not a sweep store (no tmp/plan.json): `tempo submit` or `tempo run` makes one",
+                self.store.display()
+            );
+        }
         let store = Store::open(&self.store)?;
         let job = &store.load_job(&self.job)?;
         let sweep_file = self.store.join("sweep.toml");

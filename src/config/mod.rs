@@ -254,6 +254,16 @@ fn coerce(key: &str, old: &toml::Value, new: toml::Value) -> Result<toml::Value,
             format!("must not be negative, got {i}"),
         )),
         (old, new) if std::mem::discriminant(old) == std::mem::discriminant(&new) => Ok(new),
+        // Digits too large for TOML's integers (64-bit signed) parse as a bare word.
+        (V::Integer(_), V::String(s)) if !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit()) => {
+            Err(ConfigError::invalid(
+                key,
+                format!(
+                    "must be at most {} (TOML's largest integer), got {s}",
+                    i64::MAX
+                ),
+            ))
+        }
         // A bare word given for a number: report the type clash, not a parse failure.
         (_, new) => Err(wrong(&new)),
     }

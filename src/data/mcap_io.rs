@@ -31,7 +31,7 @@ pub fn write_mcap(path: &Path, dataset: &Dataset, trace_episodes: usize) -> Resu
 }
 
 /// Runs `write` on a `.partial` file beside `path` and renames it into place when it succeeds;
-/// refuses to overwrite an existing `path`.
+/// refuses to overwrite an existing `path`. A failed write (a full disk) removes the partial file.
 fn write_atomically(
     path: &Path,
     write: impl FnOnce(BufWriter<std::fs::File>) -> Result<()>,
@@ -44,10 +44,16 @@ fn write_atomically(
     let partial = path.with_extension("mcap.partial");
     let file = std::fs::File::create(&partial)
         .with_context(|| format!("cannot create {}", partial.display()))?;
-    write(BufWriter::new(file)).with_context(|| format!("writing {}", partial.display()))?;
-    std::fs::rename(&partial, path)
-        .with_context(|| format!("cannot move {} into place", partial.display()))?;
-    Ok(())
+    let written = write(BufWriter::new(file))
+        .with_context(|| format!("writing {}", partial.display()))
+        .and_then(|()| {
+            std::fs::rename(&partial, path)
+                .with_context(|| format!("cannot move {} into place", partial.display()))
+        });
+    if written.is_err() {
+        let _ = std::fs::remove_file(&partial);
+    }
+    written
 }
 
 fn write_to<W: std::io::Write + std::io::Seek>(w: W, d: &Dataset, trace: usize) -> Result<()> {
@@ -378,4 +384,24 @@ pub fn read_json_trace(path: &Path, topic: &str) -> Result<Option<Vec<serde_json
         }
     }
     Ok(channel.map(|_| rows))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::write_atomically;
+    use std::io::Write;
+
+    #[test]
+    fn a_failed_write_leaves_no_partial_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("D.mcap");
+        let err = write_atomically(&path, |mut w| {
+            w.write_all(b"half a file")?;
+            w.flush()?;
+            anyhow::bail!("No space left on device")
+        })
+        .unwrap_err();
+        assert!(format!("{err:#}").contains("D.mcap.partial"), "{err:#}");
+        assert!(std::fs::read_dir(dir.path()).unwrap().next().is_none());
+    }
 }

@@ -391,11 +391,15 @@ impl<'a> Reader<'a> {
                         .error(None, Some("name"), "no name and no file name")
                 })?,
         };
-        if name.is_empty() || name.contains(['/', '\\']) || name.starts_with('.') {
+        if name.is_empty()
+            || name.contains(['/', '\\'])
+            || name.starts_with('.')
+            || name.chars().any(char::is_control)
+        {
             return Err(self.loc.error(
                 self.get("name").map(Spanned::span),
                 Some("name"),
-                format!("`{name}` cannot name a folder under results/"),
+                format!("{name:?} cannot name a folder under results/ (no `/`, `\\`, leading `.` or control characters)"),
             ));
         }
         Ok(name)

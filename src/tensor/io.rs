@@ -62,7 +62,8 @@ pub fn read_all(bytes: &[u8]) -> anyhow::Result<TensorsAndMetadata> {
 }
 
 /// Overwrites every parameter of `store` from safetensors bytes; the names, shapes and dtype must
-/// match exactly (a missing or extra tensor is an error that names it).
+/// match exactly (a missing or extra tensor is an error that names it), and every value must be
+/// finite.
 pub fn from_bytes(store: &mut ParamStore, bytes: &[u8]) -> anyhow::Result<()> {
     let st = SafeTensors::deserialize(bytes)?;
     for name in st.names() {
@@ -92,6 +93,14 @@ pub fn from_bytes(store: &mut ParamStore, bytes: &[u8]) -> anyhow::Result<()> {
         let dst = store.value_mut(id);
         for (d, c) in dst.iter_mut().zip(view.data().chunks_exact(4)) {
             *d = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+        }
+        // Weights are finite by construction (a diverging fit stops before it saves), so a
+        // non-finite one is damage, refused here rather than met later as a "divergence".
+        if let Some(at) = dst.iter().position(|v| !v.is_finite()) {
+            bail!(
+                "`{name}` holds a non-finite value ({} at element {at})",
+                dst[at]
+            );
         }
     }
     Ok(())

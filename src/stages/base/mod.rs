@@ -72,7 +72,8 @@ crate::section! {
         /// Gradient clipping by global norm (0: off).
         #[range = closed(0.0, f64::INFINITY)]
         pub grad_clip: f64,
-        /// Fraction of D held out for validation.
+        /// Fraction of D held out for validation (0: none, so no validation numbers, no early
+        /// stopping, and the last weights are the best).
         #[range = half_open(0.0, 0.9)]
         pub val_fraction: f64,
         /// Steps between validation, metrics and checkpoints.

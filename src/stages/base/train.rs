@@ -20,7 +20,9 @@ use serde::Serialize;
 pub struct TrainSummary {
     pub steps: usize,
     pub best_step: usize,
-    pub val_nll: f32,
+    /// Held-out action NLL and accuracy; absent when nothing is held out (`base.val_fraction`
+    /// = 0), never a 0 computed over nothing.
+    pub val_nll: Option<f32>,
     pub val_acc: Option<f32>,
     pub early_stopped: bool,
     pub seconds: f64,
@@ -142,12 +144,13 @@ pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Res
         &job.dir.join(WEIGHTS),
         &crate::tensor::io::to_bytes(&model.store)?,
     )?;
+    let held_out = !objective.val.is_empty();
     let val = evaluate(model, &objective.val, &plain);
     Ok(TrainSummary {
         steps: done.steps,
         best_step: done.best_step,
-        val_nll: val.action_nll,
-        val_acc: val.action_acc,
+        val_nll: held_out.then_some(val.action_nll),
+        val_acc: val.action_acc.filter(|_| held_out),
         early_stopped: done.early_stopped,
         seconds: done.seconds,
         steps_per_s: done.steps_per_s,
