@@ -30,7 +30,7 @@ for preset in ci cpu; do
   for side in baseline candidate; do
     rm -rf "$work/$side/identity-$preset"
     bin=$([ $side = baseline ] && echo "$work/baseline-$rev/tempo" || echo target/release/tempo)
-    # One job at a time with both cores, for both builds alike: numbers depend on the thread count.
+    # One job at a time with both cores, for both builds alike (numbers should not depend on it).
     TEMPO_NO_PROGRESS=1 "$bin" run "$sweep" --results "$work/$side" --jobs 1 --cores 2 >"$work/$side-$preset.log" 2>&1 \
       || { echo "$side run of $sweep failed; see $work/$side-$preset.log"; exit 2; }
   done

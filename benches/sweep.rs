@@ -170,6 +170,7 @@ fn quiet(jobs: usize, cores: usize) -> LocalOptions {
         jobs,
         cores,
         threads_per_job: None,
+        isolate: None,
         retries: 0,
         report: Report::Quiet,
     }

@@ -466,10 +466,14 @@ fn train_bits(threads: usize) -> Vec<u32> {
     })
 }
 
+/// GEMMs split only their output over threads (faer keeps each dot product's order) and
+/// reductions use fixed chunks, so the thread count does not change a single bit: the sweep's
+/// thread budget, which gives a job whatever cores are free, cannot change its numbers. (Its
+/// MLP products reach `PAR_MIN_FLOPS`, so the parallel paths run.)
 #[test]
-fn same_seed_and_threads_give_identical_bits() {
+fn same_seed_gives_identical_bits_whatever_the_thread_count() {
     assert_eq!(train_bits(2), train_bits(2));
-    assert_eq!(train_bits(1), train_bits(1));
+    assert_eq!(train_bits(1), train_bits(2));
 }
 
 #[test]

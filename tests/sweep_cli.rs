@@ -444,3 +444,53 @@ fn a_done_job_with_an_unreadable_summary_is_reported() {
         .count();
     assert_eq!(flagged, 1, "{index}");
 }
+
+#[test]
+fn a_job_that_aborts_its_process_fails_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("s.toml"),
+        "name = \"s\"\npreset = \"ci\"\nseeds = [0, 1, 2]\n\
+         [selftest]\nabort_when = { stage = \"beta\", \"data.seed\" = 1 }\n",
+    )
+    .unwrap();
+    for attempt in 0..2 {
+        let out = tempo()
+            .current_dir(dir.path())
+            .args(["run", "s.toml"])
+            .output()
+            .unwrap();
+        let (stdout, stderr) = (
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr),
+        );
+        assert!(!out.status.success(), "attempt {attempt}: {stdout}{stderr}");
+        assert!(
+            stderr.contains("1 jobs failed"),
+            "attempt {attempt}: {stderr}"
+        );
+        let ran = if attempt == 0 {
+            "ran 3"
+        } else {
+            "ran 0, already done 3"
+        };
+        assert!(stdout.contains(ran), "attempt {attempt}: {stdout}");
+        let text = status_text(dir.path());
+        assert!(
+            text.contains("beta              2        0        1        0        0"),
+            "attempt {attempt}: {text}"
+        );
+        assert!(text.contains("died: killed by signal 6 (SIGABRT"), "{text}");
+    }
+    let store = dir.path().join("results/s");
+    let failed: Vec<_> = std::fs::read_dir(store.join("tmp/failed"))
+        .unwrap()
+        .collect();
+    assert_eq!(failed.len(), 1);
+    let error =
+        std::fs::read_to_string(failed[0].as_ref().unwrap().path().join("error.txt")).unwrap();
+    assert!(
+        error.contains("told to abort"),
+        "the child's last output is kept: {error}"
+    );
+}

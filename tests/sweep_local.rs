@@ -57,6 +57,7 @@ fn opts(jobs: usize, retries: usize) -> LocalOptions {
         jobs,
         cores: 2,
         threads_per_job: None,
+        isolate: None,
         retries,
         report: Report::Quiet,
     }

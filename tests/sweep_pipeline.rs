@@ -92,6 +92,7 @@ fn run_tiny(dir: &Path, jobs: usize, cores: usize, threads_per_job: Option<usize
         jobs,
         cores,
         threads_per_job,
+        isolate: None,
         retries: 0,
         report: Report::Quiet,
     };

@@ -125,6 +125,7 @@ pub fn stop_flag() -> Result<Arc<AtomicBool>> {
     let flag = stop.clone();
     ctrlc::set_handler(move || {
         if presses.fetch_add(1, Ordering::SeqCst) > 0 {
+            crate::sweep::child::interrupt_children();
             eprintln!("stopped; unfinished work resumes next time");
             std::process::exit(130);
         }

@@ -5,6 +5,7 @@ use super::stop_flag;
 use crate::analysis::report::{Invocation, commit, record_invocation};
 use crate::analysis::table::Spread;
 use crate::stages::Registry;
+use crate::sweep::child;
 use crate::sweep::exec::{Executor, Outcome, job_pool};
 use crate::sweep::local::{LocalOptions, Report, run_local, threads_label};
 use crate::sweep::plan::{Only, Plan, describe, plan};
@@ -50,13 +51,18 @@ pub struct RunArgs {
     /// Threads of all running jobs together, at most (default: all this machine's cores).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub cores: Option<u64>,
-    /// Give every job exactly N threads instead of a share of the free cores. Results depend on a
-    /// job's thread count, so fixing it makes a sweep bit-identical wherever it runs.
+    /// Give every job exactly N threads instead of a share of the free cores (numbers do not
+    /// depend on it; the count a job ran with is recorded in its job.json).
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
     pub threads_per_job: Option<u64>,
     /// Extra attempts for a failing job.
     #[arg(long, default_value_t = 0)]
     pub retries: usize,
+    /// Run jobs inside this process instead of one child process each: slightly less overhead
+    /// per job, but an abort or a kill of one job (a failed allocation, the OOM killer) ends the
+    /// whole run.
+    #[arg(long)]
+    pub in_process: bool,
 }
 
 /// `tempo status`: where every job of a store stands (and a refreshed index).
@@ -97,6 +103,10 @@ pub struct WorkerArgs {
     /// Extra attempts for a failing job.
     #[arg(long, default_value_t = 0)]
     pub retries: usize,
+    /// Run as `tempo run`'s child: take the lock without waiting and report the outcome as the
+    /// exit status (sweep::child::exit).
+    #[arg(long, hide = true)]
+    pub child: bool,
 }
 
 struct Loaded {
@@ -206,6 +216,11 @@ impl RunArgs {
             jobs: self.jobs.map_or(cores, |j| j as usize),
             cores,
             threads_per_job: self.threads_per_job.map(|t| t as usize),
+            isolate: if self.in_process {
+                None
+            } else {
+                Some(std::env::current_exe().context("cannot locate the tempo binary")?)
+            },
             retries: self.retries,
             report,
         };
@@ -389,17 +404,39 @@ impl WorkerArgs {
             retries: self.retries,
             stop: &stop,
         };
-        let lock = store.lock(&job.id)?;
+        let lock = if self.child {
+            match store.try_lock(&job.id)? {
+                Some(lock) => lock,
+                None => std::process::exit(child::exit::ELSEWHERE),
+            }
+        } else {
+            store.lock(&job.id)?
+        };
         let outcome = exec.run(job, &lock, &job_pool(self.threads)?)?;
         // No index update here: a thousand tasks each rebuilding it would serialise on the
         // store lock; `submit` queues one `tempo status` after the last array instead.
         drop(lock);
+        if self.child {
+            let code = match &outcome {
+                Outcome::Done { .. } => child::exit::DONE,
+                Outcome::AlreadyDone => child::exit::ALREADY_DONE,
+                Outcome::Skipped(why) => {
+                    eprintln!("{why}");
+                    child::exit::SKIPPED
+                }
+                Outcome::Stopped => child::exit::STOPPED,
+                Outcome::Elsewhere => child::exit::ELSEWHERE,
+                Outcome::Failed(_) => child::exit::FAILED,
+            };
+            std::process::exit(code);
+        }
         match outcome {
             Outcome::Done { seconds } => println!("{}: done in {seconds:.2}s", job.id),
             Outcome::AlreadyDone => println!("{}: already done", job.id),
             Outcome::Skipped(why) => println!("{}: skipped: {why}", job.id),
             Outcome::Stopped => bail!("{}: stopped on request; run it again to resume", job.id),
             Outcome::Failed(e) => bail!("{e}"),
+            Outcome::Elsewhere => unreachable!("a worker that waits for the lock runs the job"),
         }
         Ok(())
     }

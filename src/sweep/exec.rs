@@ -31,6 +31,8 @@ pub enum Outcome {
     /// Stopped by a stop request (Ctrl-C, SIGTERM) after checkpointing: its work folder is
     /// kept, and the next attempt resumes from it.
     Stopped,
+    /// Not run: another process holds its lock (a child process told not to wait).
+    Elsewhere,
 }
 
 /// A rayon pool of `threads` compute threads for running jobs in.

@@ -1,17 +1,18 @@
 //! The local scheduler ("schedule" in the data flow): a pool of `--jobs k` workers that runs
 //! ready jobs in dependency order on this machine.
 //!
-//! Threads follow the DAG (docs/architecture.md, "Thread budget"): a job that starts gets a share of
-//! the cores free at that moment, split evenly among the jobs that can start with it, so a lone
+//! Threads follow the DAG (docs/architecture.md, "Thread budget"): a job that starts gets a share
+//! of the cores free at that moment, split evenly among the jobs that can start with it, so a lone
 //! job gets every core, a wide level runs one job per core, and the running jobs never hold more
 //! than `cores` threads in total. A job keeps its threads until it ends (a rayon pool does not
-//! grow), and `threads_per_job` fixes the count instead, for runs that must match bit for bit
-//! across machines. A failing or panicking job is recorded and its dependents skipped;
-//! everything else goes on. A job
-//! another process holds the lock of (a second `tempo run`, a Slurm worker) is waited for, not
-//! run twice. Ctrl-C stops dispatching; running jobs checkpoint and stop (a stage without a
+//! grow); `threads_per_job` fixes the count instead (numbers do not depend on it). A failing or
+//! panicking job is recorded and its dependents skipped; everything else goes on; with
+//! `isolate`, each job runs in a child process ([`super::child`]), so even an abort or a kill is
+//! just that job's failure. A job another process holds the lock of (a second `tempo run`, a
+//! Slurm worker) is waited for, not run twice. Ctrl-C stops dispatching; running jobs checkpoint and stop (a stage without a
 //! training loop finishes), and the next `tempo run` resumes them.
 
+use super::child::ChildRun;
 use super::exec::{Executor, Outcome, Pools};
 use super::plan::Plan;
 use super::store::{JobLock, Store};
@@ -19,6 +20,7 @@ use crate::stages::Registry;
 use anyhow::Result;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::collections::{BTreeSet, HashMap};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
@@ -43,6 +45,9 @@ pub struct LocalOptions {
     pub cores: usize,
     /// Every job gets exactly this many threads, whatever is free; `None`: the thread budget.
     pub threads_per_job: Option<usize>,
+    /// Run each job as `tempo worker --child` of this binary, so a crash is that job's failure
+    /// (`tempo run`'s default); `None`: in this process (tests, benchmarks, `--in-process`).
+    pub isolate: Option<PathBuf>,
     /// Extra attempts for a failed job.
     pub retries: usize,
     /// Progress display.
@@ -91,10 +96,11 @@ pub fn run_local(
     let started = Instant::now();
     let k = opts.jobs.clamp(1, opts.cores.max(1));
     let (dag, already_done) = Dag::new(plan, store);
+    let reporter = Reporter::new(opts.report, (plan.jobs.len() - already_done) as u64);
     let mut c = Coordinator {
         plan,
         store,
-        reporter: Reporter::new(opts.report, (plan.jobs.len() - already_done) as u64),
+        reporter: &reporter,
         dag,
         summary: Summary {
             already_done,
@@ -112,6 +118,13 @@ pub fn run_local(
         stop,
     };
     let pools = Pools::default();
+    let child = opts.isolate.as_deref().map(|exe| ChildRun {
+        exe,
+        store,
+        retries: opts.retries,
+        stop,
+        progress: opts.report == Report::Bars,
+    });
     let (to_workers, from_coordinator) = mpsc::channel::<(usize, JobLock, usize)>();
     let from_coordinator = Mutex::new(from_coordinator);
     let (to_coordinator, results) = mpsc::channel::<(usize, Result<Outcome>)>();
@@ -122,6 +135,7 @@ pub fn run_local(
         for _ in 0..k {
             let to_coordinator = to_coordinator.clone();
             let (exec, from_coordinator, pools) = (&exec, &from_coordinator, &pools);
+            let (child, reporter) = (&child, &reporter);
             scope.spawn(move || {
                 loop {
                     let next = from_coordinator
@@ -129,12 +143,23 @@ pub fn run_local(
                         .unwrap_or_else(|e| e.into_inner())
                         .recv();
                     let Ok((i, lock, threads)) = next else { break };
-                    let outcome = pools.take(threads).and_then(|pool| {
-                        let outcome = exec.run(&plan.jobs[i], &lock, &pool);
-                        pools.give(pool);
-                        outcome
-                    });
-                    drop(lock);
+                    let job = &plan.jobs[i];
+                    let outcome = match child {
+                        Some(child) => {
+                            // The child takes the lock itself.
+                            drop(lock);
+                            child.run(job, threads, &|line| reporter.progress(&job.id, line))
+                        }
+                        None => {
+                            let outcome = pools.take(threads).and_then(|pool| {
+                                let outcome = exec.run(job, &lock, &pool);
+                                pools.give(pool);
+                                outcome
+                            });
+                            drop(lock);
+                            outcome
+                        }
+                    };
                     if to_coordinator.send((i, outcome)).is_err() {
                         break;
                     }
@@ -171,7 +196,7 @@ pub fn run_local(
 struct Coordinator<'a> {
     plan: &'a Plan,
     store: &'a Store,
-    reporter: Reporter,
+    reporter: &'a Reporter,
     dag: Dag,
     summary: Summary,
     running: usize,
@@ -247,6 +272,11 @@ impl Coordinator<'_> {
                 self.reporter
                     .finished(&id, "stopped (the next run resumes it)");
                 self.dag.state[i] = State::Ready;
+            }
+            Outcome::Elsewhere => {
+                self.reporter.unstart(&id);
+                self.dag.state[i] = State::Elsewhere;
+                self.elsewhere.push(i);
             }
             Outcome::Failed(e) | Outcome::Skipped(e) => {
                 self.reporter.finished(&id, &format!("FAILED: {e}"));
@@ -463,12 +493,11 @@ impl Reporter {
         }
         let bar = self.multi.add(ProgressBar::new_spinner());
         bar.set_style(
-            ProgressStyle::with_template("  {spinner} {prefix} running for {elapsed}, {msg}")
+            ProgressStyle::with_template("  {spinner} {prefix} running for {elapsed}  {msg}")
                 .expect("a valid template")
                 .progress_chars("=> "),
         );
-        bar.set_prefix(id.to_string());
-        bar.set_message(threads_label(threads));
+        bar.set_prefix(format!("{id} ({})", threads_label(threads)));
         bar.enable_steady_tick(Duration::from_millis(200));
         self.bars
             .lock()
@@ -476,8 +505,15 @@ impl Reporter {
             .insert(id.to_string(), bar);
     }
 
-    fn finished(&self, id: &str, what: &str) {
-        self.overall.inc(1);
+    /// A child job's latest progress line, shown on its bar.
+    fn progress(&self, id: &str, line: &str) {
+        if let Some(bar) = self.bars.lock().unwrap_or_else(|e| e.into_inner()).get(id) {
+            bar.set_message(line.to_string());
+        }
+    }
+
+    /// Removes a job's bar: it ended, or did not start after all (another process holds it).
+    fn unstart(&self, id: &str) {
         if let Some(bar) = self
             .bars
             .lock()
@@ -487,6 +523,11 @@ impl Reporter {
             bar.finish_and_clear();
             self.multi.remove(&bar);
         }
+    }
+
+    fn finished(&self, id: &str, what: &str) {
+        self.overall.inc(1);
+        self.unstart(id);
         match self.mode {
             Report::Bars => self.multi.println(format!("{id}: {what}")).unwrap_or(()),
             Report::Lines => eprintln!(

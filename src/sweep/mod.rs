@@ -3,11 +3,12 @@
 //! Data flow (docs/architecture.md): `sweeps/NAME.toml` is parsed into a [`SweepSpec`] ([`spec`]),
 //! expanded into runs and planned into a DAG of stage jobs deduplicated by content hash
 //! ([`plan`]), scheduled on a local thread pool ([`local`]) or as Slurm arrays ([`slurm`]),
-//! executed one job at a time ([`exec`]) and kept in `results/NAME/` ([`store`]), whose run index
+//! executed one job at a time ([`exec`], in a child process of its own locally: [`child`]) and kept in `results/NAME/` ([`store`]), whose run index
 //! is what the analysis reads. The stages themselves come from the registry in
 //! [`crate::stages`] (a sweep file's `[selftest]` table swaps in the synthetic ones of
 //! [`selftest`]).
 
+pub mod child;
 pub mod exec;
 pub mod local;
 pub mod plan;

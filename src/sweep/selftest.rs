@@ -2,7 +2,7 @@
 //! in a sweep file (they replace the pipeline's stages for that sweep).
 //!
 //! `alpha` depends on the `env` section, `beta` on the `data` section and on `alpha`'s output.
-//! Both sleep for `sleep_ms`, may be told to fail or panic for chosen runs, and append
+//! Both sleep for `sleep_ms`, may be told to fail, panic or abort their process for chosen runs, and append
 //! `start ID` / `end ID` lines to an optional log, so tests can count executions per job across
 //! processes (resume after SIGKILL, concurrent `tempo run`, Slurm workers) without real models.
 
@@ -29,6 +29,9 @@ pub struct SelfTest {
     /// A job returns an error when all keys match (same form as `panic_when`).
     #[serde(default)]
     pub fail_when: toml::Table,
+    /// A job aborts its process when all keys match (same form): what a failed allocation does.
+    #[serde(default)]
+    pub abort_when: toml::Table,
 }
 
 impl SelfTest {
@@ -117,6 +120,10 @@ impl Stage for Synthetic {
             bar.inc(1);
         }
         bar.finish_and_clear();
+        if self.matches(&self.test.abort_when, config) {
+            eprintln!("selftest: {} told to abort", ctx.id);
+            std::process::abort();
+        }
         if self.matches(&self.test.panic_when, config) {
             panic!("selftest: {} told to panic", ctx.id);
         }

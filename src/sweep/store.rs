@@ -277,6 +277,26 @@ impl Store {
         self.root.join("tmp/failed").join(id)
     }
 
+    /// Records that the process running job `id` (`pid`) died without recording anything itself
+    /// (an abort, a kill, a segfault): `error` goes where a failure's does, with the job's log;
+    /// its work folder stays, so a checkpoint in it is resumed by the next attempt.
+    pub fn record_death(&self, id: &str, pid: u32, error: &str) -> Result<()> {
+        let Some(_lock) = self.try_lock(id)? else {
+            return Ok(()); // another process took the job over meanwhile
+        };
+        let dest = self.failed_dir(id);
+        fs::remove_dir_all(&dest).ok();
+        fs::create_dir_all(&dest).with_context(|| format!("cannot create {}", dest.display()))?;
+        let log = self
+            .root
+            .join("tmp/work")
+            .join(format!("{id}.{pid}/log.txt"));
+        if log.is_file() {
+            fs::copy(&log, dest.join("log.txt")).ok();
+        }
+        write_atomic(&dest.join("error.txt"), error.as_bytes())
+    }
+
     /// The error of the job's last failed attempt, if it has not succeeded since.
     pub fn failure(&self, id: &str) -> Option<String> {
         fs::read_to_string(self.failed_dir(id).join("error.txt")).ok()
