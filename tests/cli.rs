@@ -93,6 +93,34 @@ fn bad_paths_and_values_name_the_file_or_key() {
         "{err}"
     );
     assert!(!missing.exists());
+    // An absurd batch is refused before anything is allocated or created.
+    let data = dir.path().join("d");
+    let data_s = data.to_str().unwrap();
+    let small = ["--preset", "ci", "--set", "data.episodes_per_task=2"];
+    let o = tempo(&[&["data"][..], &small, &["--out", data_s]].concat());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let big = dir.path().join("big");
+    let o = tempo(
+        &[
+            &["base"][..],
+            &small,
+            &[
+                "--set",
+                "base.batch=1000000000000",
+                "--data",
+                data_s,
+                "--out",
+                big.to_str().unwrap(),
+            ],
+        ]
+        .concat(),
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("needs at least an estimated"),
+        "{err}"
+    );
+    assert!(!big.exists());
     // A store name with a control character is refused.
     let sweep = dir.path().join("s.toml");
     std::fs::write(&sweep, "name = \"a\\nb\"\npreset = \"ci\"\n").unwrap();

@@ -44,6 +44,21 @@ fn run(dir: &Path, args: &[&str]) -> Output {
     out
 }
 
+/// `tempo run s.toml` in `dir`, which must fail (a job of it fails).
+fn run_failing(dir: &Path) -> Output {
+    let out = tempo()
+        .current_dir(dir)
+        .args(["run", "s.toml"])
+        .output()
+        .unwrap();
+    assert!(
+        !out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    out
+}
+
 fn counts(dir: &Path, what: &str) -> HashMap<String, usize> {
     let mut n = HashMap::new();
     let text = std::fs::read_to_string(dir.join("exec.log")).unwrap_or_default();
@@ -192,12 +207,7 @@ fn failing_sweep_exits_nonzero_and_status_shows_the_error() {
         "name = \"s\"\npreset = \"ci\"\nseeds = [0, 1]\n[selftest]\npanic_when = { stage = \"beta\", \"data.seed\" = 1 }\n",
     )
     .unwrap();
-    let out = tempo()
-        .current_dir(dir.path())
-        .args(["run", "s.toml"])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
+    let out = run_failing(dir.path());
     assert!(String::from_utf8_lossy(&out.stderr).contains("1 jobs failed"));
     let text = status_text(dir.path());
     assert!(text.contains("told to panic"), "{text}");
@@ -455,16 +465,11 @@ fn a_job_that_aborts_its_process_fails_alone() {
     )
     .unwrap();
     for attempt in 0..2 {
-        let out = tempo()
-            .current_dir(dir.path())
-            .args(["run", "s.toml"])
-            .output()
-            .unwrap();
+        let out = run_failing(dir.path());
         let (stdout, stderr) = (
             String::from_utf8_lossy(&out.stdout),
             String::from_utf8_lossy(&out.stderr),
         );
-        assert!(!out.status.success(), "attempt {attempt}: {stdout}{stderr}");
         assert!(
             stderr.contains("1 jobs failed"),
             "attempt {attempt}: {stderr}"
@@ -493,4 +498,30 @@ fn a_job_that_aborts_its_process_fails_alone() {
         error.contains("told to abort"),
         "the child's last output is kept: {error}"
     );
+}
+
+#[test]
+fn an_absurd_size_is_refused_before_it_allocates_and_fails_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("s.toml"),
+        "name = \"s\"\npreset = \"ci\"\nstages = [\"base\"]\n[set]\n\
+         data.episodes_per_task = 4\ndata.star_episodes_per_task = 2\ndata.trace_episodes = 0\n\
+         base.steps = 2\nbase.eval_every = 2\nbase.eval_episodes = 4\n\
+         [grid]\nbase.batch = [8, 100000000]\n",
+    )
+    .unwrap();
+    let out = run_failing(dir.path());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("ran 2, already done 0, failed 1"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("needs at least an estimated")
+            && stdout.contains("base.batch 100000000 ×")
+            && stdout.contains("more than this machine's"),
+        "{stdout}"
+    );
+    assert!(status_text(dir.path()).contains("base              1        0        1"));
 }

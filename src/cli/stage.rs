@@ -55,6 +55,9 @@ pub fn run(registry: &Registry, stage: &dyn Stage, m: &ArgMatches) -> Result<()>
             .with_context(|| format!("--{name} {}", dir.display()))?;
         upstream.insert(name.to_string(), dir.clone());
     }
+    if let Some(why) = crate::sweep::exec::too_big(stage, &config) {
+        bail!("`tempo {}` {why}", stage.name());
+    }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let _lock = crate::fsio::lock_folder(out)?;
     prepare(registry, stage, out, &config)?;

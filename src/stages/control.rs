@@ -139,6 +139,14 @@ impl Stage for ControlStage {
         }
     }
 
+    fn memory(&self, config: &Config) -> Option<crate::stages::Memory> {
+        Some(crate::stages::Memory::transformer(
+            "control.batch",
+            config.control.batch,
+            config,
+        ))
+    }
+
     fn run(&self, config: &Config, job: &JobContext) -> Result<Metrics> {
         let (model, data) = base::load_with_dstar(config, job)?;
         metrics(&run(config, &model, &data, job)?)

@@ -74,6 +74,12 @@ pub trait Stage: Send + Sync {
         Ok(())
     }
 
+    /// A lower estimate of the job's peak memory, for refusing an absurd size (a batch of 10⁸)
+    /// before it allocates ([`Memory`]); `None`: the stage gives none.
+    fn memory(&self, _config: &Config) -> Option<Memory> {
+        None
+    }
+
     /// Produces the job's artifacts under [`JobContext::dir`] and returns its metrics (the caller
     /// writes them as `summary.json`). In a sweep, errors and panics are caught and recorded;
     /// they never stop the sweep.
@@ -275,5 +281,43 @@ pub fn metrics(report: &impl Serialize) -> Result<Metrics> {
     match serde_json::from_str(&serde_json::to_string(report)?)? {
         serde_json::Value::Object(m) => Ok(m),
         other => anyhow::bail!("stage report is not a JSON object: {other}"),
+    }
+}
+
+/// A job's estimated peak memory and what it is made of (for the error that refuses it).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Memory {
+    /// Bytes, a lower estimate.
+    pub bytes: f64,
+    /// How it was computed, naming the keys (`base.batch 64 × 101 steps × …`).
+    pub what: String,
+}
+
+impl Memory {
+    /// What training a transformer on `batch` trajectories keeps for the
+    /// backward pass: per token and block the residual, the normalised input, q, k, v, the
+    /// attention output and projection, the MLP's two hidden activations (8·width + 2·mlp
+    /// floats) and one row of attention probabilities per head (heads·steps), plus the
+    /// parameters with their gradients and AdamW moments. It leaves out every temporary, so the
+    /// real peak is higher.
+    /// Episodes are at most `env.max_steps` + 1 steps long; the model is `config.base`'s.
+    pub fn transformer(batch_key: &str, batch: usize, config: &Config) -> Memory {
+        let (base, steps) = (&config.base, config.env.max_steps + 1);
+        let (l, d, m, h) = (
+            base.layers as f64,
+            base.width as f64,
+            base.mlp as f64,
+            base.heads as f64,
+        );
+        let tokens = batch as f64 * steps as f64;
+        let activations = 4.0 * tokens * l * (8.0 * d + 2.0 * m + h * steps as f64);
+        let parameters = 16.0 * l * (4.0 * d * d + 2.0 * d * m);
+        Memory {
+            bytes: activations + parameters,
+            what: format!(
+                "{batch_key} {batch} × {steps} steps × {} blocks of width {} (mlp {}, {} heads)",
+                base.layers, base.width, base.mlp, base.heads
+            ),
+        }
     }
 }

@@ -158,7 +158,12 @@ impl ChildRun<'_> {
                 job.id,
                 tail.join("\n")
             );
-            self.store.record_death(&job.id, pid, &error)?;
+            // The child is gone, so its lock is free; another process may have taken it since.
+            if let Some(lock) = self.store.try_lock(&job.id)? {
+                let work = self.store.work_dir_of(&job.id, pid);
+                self.store
+                    .record_error(&job.id, Some(&work), &error, &lock)?;
+            }
             Ok(Outcome::Failed(error))
         };
         match (status.code(), status.signal()) {

@@ -9,7 +9,7 @@
 use super::plan::Job;
 use super::store::{Holder, JobLock, Store};
 use crate::job::JobContext;
-use crate::stages::Registry;
+use crate::stages::{Config, Registry, Stage};
 use anyhow::{Result, anyhow};
 use std::collections::BTreeMap;
 use std::panic::{AssertUnwindSafe, catch_unwind};
@@ -109,6 +109,11 @@ impl Executor<'_> {
             }
             upstream.insert(s.clone(), self.store.job_dir(id));
         }
+        if let Some(why) = too_big(stage, &job.config) {
+            let error = format!("job {}: {why}", job.id);
+            self.store.record_error(&job.id, None, &error, lock)?;
+            return Ok(Outcome::Failed(error));
+        }
         let mut last_error = String::new();
         for attempt in 0..=self.retries {
             let work = self.store.work_dir(&job.id, lock)?;
@@ -175,6 +180,50 @@ fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
     } else {
         "(no message)".into()
     }
+}
+
+/// Why a job of `stage` with `config` cannot fit in this machine's memory, if it cannot: its
+/// lower estimate ([`Stage::memory`]) already exceeds what there is.
+pub fn too_big(stage: &dyn Stage, config: &Config) -> Option<String> {
+    let need = stage.memory(config)?;
+    let have = machine_memory();
+    (need.bytes > have).then(|| {
+        format!(
+            "needs at least an estimated {} ({}), more than this machine's {}; lower it",
+            bytes(need.bytes),
+            need.what,
+            bytes(have)
+        )
+    })
+}
+
+/// The memory this process may use: the machine's, or its cgroup's limit where lower.
+pub fn machine_memory() -> f64 {
+    let total = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|m| {
+            let line = m.lines().find(|l| l.starts_with("MemTotal:"))?;
+            let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+            Some(kib * 1024.0)
+        })
+        .unwrap_or(f64::INFINITY);
+    let cgroup = std::fs::read_to_string("/sys/fs/cgroup/memory.max")
+        .ok()
+        .and_then(|s| s.trim().parse::<f64>().ok())
+        .unwrap_or(f64::INFINITY);
+    total.min(cgroup)
+}
+
+/// Bytes in binary units ("17.9 TiB").
+fn bytes(n: f64) -> String {
+    let units = ["B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB"];
+    let mut v = n;
+    let mut u = 0;
+    while v >= 1024.0 && u + 1 < units.len() {
+        v /= 1024.0;
+        u += 1;
+    }
+    format!("{v:.1} {}", units[u])
 }
 
 fn hostname() -> String {

@@ -212,7 +212,7 @@ impl Store {
     /// stale folder is removed. The caller holds the job's lock, so no live process owns them.
     pub fn work_dir(&self, id: &str, _lock: &JobLock) -> Result<PathBuf> {
         let work = self.root.join("tmp/work");
-        let dir = work.join(format!("{id}.{}", std::process::id()));
+        let dir = self.work_dir_of(id, std::process::id());
         let stale: Vec<PathBuf> = fs::read_dir(&work)?
             .flatten()
             .filter(|e| {
@@ -277,24 +277,29 @@ impl Store {
         self.root.join("tmp/failed").join(id)
     }
 
-    /// Records that the process running job `id` (`pid`) died without recording anything itself
-    /// (an abort, a kill, a segfault): `error` goes where a failure's does, with the job's log;
-    /// its work folder stays, so a checkpoint in it is resumed by the next attempt.
-    pub fn record_death(&self, id: &str, pid: u32, error: &str) -> Result<()> {
-        let Some(_lock) = self.try_lock(id)? else {
-            return Ok(()); // another process took the job over meanwhile
-        };
+    /// Records `error` as job `id`'s failure where no attempt's folder was moved there: a job
+    /// refused before it ran, or whose process died without recording anything itself (an abort,
+    /// a kill). `work` is that process's folder: its log is copied, and the folder stays, so a
+    /// checkpoint in it is resumed by the next attempt.
+    pub fn record_error(
+        &self,
+        id: &str,
+        work: Option<&Path>,
+        error: &str,
+        _lock: &JobLock,
+    ) -> Result<()> {
         let dest = self.failed_dir(id);
         fs::remove_dir_all(&dest).ok();
         fs::create_dir_all(&dest).with_context(|| format!("cannot create {}", dest.display()))?;
-        let log = self
-            .root
-            .join("tmp/work")
-            .join(format!("{id}.{pid}/log.txt"));
-        if log.is_file() {
+        if let Some(log) = work.map(|w| w.join("log.txt")).filter(|l| l.is_file()) {
             fs::copy(&log, dest.join("log.txt")).ok();
         }
         write_atomic(&dest.join("error.txt"), error.as_bytes())
+    }
+
+    /// The work folder process `pid` writes job `id` into.
+    pub fn work_dir_of(&self, id: &str, pid: u32) -> PathBuf {
+        self.root.join("tmp/work").join(format!("{id}.{pid}"))
     }
 
     /// The error of the job's last failed attempt, if it has not succeeded since.

@@ -210,6 +210,14 @@ impl Stage for BaseStage {
         STREAMS
     }
 
+    fn memory(&self, config: &Config) -> Option<crate::stages::Memory> {
+        Some(crate::stages::Memory::transformer(
+            "base.batch",
+            config.base.batch,
+            config,
+        ))
+    }
+
     fn run(&self, config: &Config, job: &JobContext) -> Result<Metrics> {
         metrics(&run(config, job.upstream_dir("data")?, job)?)
     }

@@ -269,6 +269,14 @@ impl Stage for MetaStage {
         Ok(())
     }
 
+    fn memory(&self, config: &Config) -> Option<crate::stages::Memory> {
+        Some(crate::stages::Memory::transformer(
+            "meta.batch",
+            config.meta.batch,
+            config,
+        ))
+    }
+
     fn run(&self, config: &Config, job: &JobContext) -> Result<Metrics> {
         super::metrics(&run(config, job)?)
     }
