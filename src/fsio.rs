@@ -10,14 +10,19 @@ use std::path::Path;
 /// writers never share one) and a rename. A failed write (a full disk) removes its temporary.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    let written = std::fs::write(&tmp, bytes)
-        .with_context(|| format!("cannot write {}", tmp.display()))
-        .and_then(|()| {
-            std::fs::rename(&tmp, path)
-                .with_context(|| format!("cannot move {} into place", path.display()))
-        });
+    write_via(path, &tmp, |tmp| {
+        std::fs::write(tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))
+    })
+}
+
+/// Runs `write` on `tmp`, then renames `tmp` to `path`; on any failure `tmp` is removed.
+pub fn write_via(path: &Path, tmp: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let written = write(tmp).and_then(|()| {
+        std::fs::rename(tmp, path)
+            .with_context(|| format!("cannot move {} into place", tmp.display()))
+    });
     if written.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+        let _ = std::fs::remove_file(tmp);
     }
     written
 }

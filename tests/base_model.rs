@@ -196,19 +196,26 @@ fn training_resumes_from_its_checkpoint_exactly() {
     assert_eq!(lines.lines().count(), 3, "validations at steps 2, 4, 6");
 }
 
+/// Trains the small base model `steps` steps on `d` in `dir` (resuming a checkpoint there).
+fn train_in(
+    cfg: &Config,
+    d: &tempo::data::Dataset,
+    steps: usize,
+    dir: &std::path::Path,
+) -> anyhow::Result<BaseModel> {
+    let (model, _) = tempo::stages::base::train::train(
+        &small_training(cfg, steps),
+        d,
+        &JobContext::detached(dir),
+    )?;
+    Ok(model)
+}
+
 #[test]
 fn a_checkpoint_swap_killed_midway_resumes_from_the_old_checkpoint() {
     let cfg = config();
     let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();
-    let train = |steps: usize, dir: &std::path::Path| {
-        tempo::stages::base::train::train(
-            &small_training(&cfg, steps),
-            &d,
-            &JobContext::detached(dir),
-        )
-        .unwrap()
-        .0
-    };
+    let train = |steps: usize, dir: &std::path::Path| train_in(&cfg, &d, steps, dir).unwrap();
     let (straight, resumed) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let a = train(6, straight.path());
     train(4, resumed.path());
@@ -231,13 +238,7 @@ fn a_checkpoint_swap_killed_midway_resumes_from_the_old_checkpoint() {
 fn a_damaged_checkpoint_is_refused_naming_the_file_and_tensor() {
     let cfg = config();
     let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();
-    let train = |steps: usize, dir: &std::path::Path| {
-        tempo::stages::base::train::train(
-            &small_training(&cfg, steps),
-            &d,
-            &JobContext::detached(dir),
-        )
-    };
+    let train = |steps: usize, dir: &std::path::Path| train_in(&cfg, &d, steps, dir);
     // A truncated optimizer file: the error names it.
     let dir = tempfile::tempdir().unwrap();
     train(4, dir.path()).unwrap();

@@ -42,18 +42,11 @@ fn write_atomically(
         path.display()
     );
     let partial = path.with_extension("mcap.partial");
-    let file = std::fs::File::create(&partial)
-        .with_context(|| format!("cannot create {}", partial.display()))?;
-    let written = write(BufWriter::new(file))
-        .with_context(|| format!("writing {}", partial.display()))
-        .and_then(|()| {
-            std::fs::rename(&partial, path)
-                .with_context(|| format!("cannot move {} into place", partial.display()))
-        });
-    if written.is_err() {
-        let _ = std::fs::remove_file(&partial);
-    }
-    written
+    crate::fsio::write_via(path, &partial, |partial| {
+        let file = std::fs::File::create(partial)
+            .with_context(|| format!("cannot create {}", partial.display()))?;
+        write(BufWriter::new(file)).with_context(|| format!("writing {}", partial.display()))
+    })
 }
 
 fn write_to<W: std::io::Write + std::io::Seek>(w: W, d: &Dataset, trace: usize) -> Result<()> {
