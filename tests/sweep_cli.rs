@@ -525,3 +525,39 @@ fn an_absurd_size_is_refused_before_it_allocates_and_fails_alone() {
     );
     assert!(status_text(dir.path()).contains("base              1        0        1"));
 }
+
+#[test]
+fn a_double_ctrl_c_still_refreshes_the_index() {
+    let dir = tempfile::tempdir().unwrap();
+    write_sweep(dir.path(), 3, 1500);
+    let child = tempo()
+        .current_dir(dir.path())
+        .args(["run", "s.toml"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while counts(dir.path(), "end ").is_empty() || counts(dir.path(), "start ").len() < 2 {
+        assert!(t0.elapsed() < Duration::from_secs(30), "no progress");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    for _ in 0..2 {
+        let kill = Command::new("kill")
+            .args(["-INT", &child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(kill.success());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let index = std::fs::read_to_string(dir.path().join("results/s/index.csv")).unwrap();
+    assert_eq!(index.lines().count(), 4, "{index}");
+    assert!(index.contains("alpha-"), "{index}");
+}

@@ -120,12 +120,18 @@ enum BenchCmd {
 
 /// Ctrl-C once: running work checkpoints and stops (the next run resumes it); twice: exit at once.
 pub fn stop_flag() -> Result<Arc<AtomicBool>> {
+    stop_flag_then(|| {})
+}
+
+/// [`stop_flag`], running `last` before the second Ctrl-C exits (a sweep refreshes its index).
+pub fn stop_flag_then(last: impl Fn() + Send + 'static) -> Result<Arc<AtomicBool>> {
     let stop = Arc::new(AtomicBool::new(false));
     let presses = AtomicUsize::new(0);
     let flag = stop.clone();
     ctrlc::set_handler(move || {
         if presses.fetch_add(1, Ordering::SeqCst) > 0 {
             crate::sweep::child::interrupt_children();
+            last();
             eprintln!("stopped; unfinished work resumes next time");
             std::process::exit(130);
         }

@@ -1,7 +1,7 @@
 //! The sweep subcommands (`plan`, `run`, `status`, `submit`, `worker`): their arguments and the
 //! glue from them to [`crate::sweep`].
 
-use super::stop_flag;
+use super::{stop_flag, stop_flag_then};
 use crate::analysis::report::{Invocation, commit, record_invocation};
 use crate::analysis::table::Spread;
 use crate::stages::Registry;
@@ -201,7 +201,12 @@ impl RunArgs {
         let l = load(&self.sweep, true)?;
         let store = Store::open(&l.store_path)?;
         l.save(&store)?;
-        let stop = stop_flag()?;
+        let indexed = store.clone();
+        let stop = stop_flag_then(move || {
+            if let Ok(plan) = indexed.load_plan() {
+                let _ = indexed.write_index(&plan);
+            }
+        })?;
         let cores = self.cores.map_or_else(
             || std::thread::available_parallelism().map_or(1, |n| n.get()),
             |c| c as usize,
