@@ -23,7 +23,8 @@ pub struct SweepArgs {
     /// Folder holding one store per sweep (the store is RESULTS/NAME).
     #[arg(long, default_value = "results")]
     pub results: PathBuf,
-    /// Keep only runs where a config key or label (`ablation`, `seed`) has this value (repeatable).
+    /// Select the runs where a config key or label (`ablation`, `seed`) has this value
+    /// (repeatable); the store still plans and indexes every run.
     #[arg(long, value_name = "KEY=VALUE")]
     pub only: Vec<Only>,
 }
