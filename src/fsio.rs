@@ -33,16 +33,21 @@ pub struct FolderLock {
     _file: File,
 }
 
-/// Takes `dir/.lock` without waiting, or says which process holds it.
-pub fn lock_folder(dir: &Path) -> Result<FolderLock> {
-    let path = dir.join(".lock");
-    let mut file = File::options()
+/// Opens (creating) a lock file without touching its content; what every lock of tempo holds.
+pub fn open_lock_file(path: &Path) -> Result<File> {
+    File::options()
         .create(true)
         .truncate(false)
         .read(true)
         .write(true)
-        .open(&path)
-        .with_context(|| format!("cannot open {}", path.display()))?;
+        .open(path)
+        .with_context(|| format!("cannot open {}", path.display()))
+}
+
+/// Takes `dir/.lock` without waiting, or says which process holds it.
+pub fn lock_folder(dir: &Path) -> Result<FolderLock> {
+    let path = dir.join(".lock");
+    let mut file = open_lock_file(&path)?;
     match file.try_lock() {
         Ok(()) => {}
         Err(TryLockError::WouldBlock) => {

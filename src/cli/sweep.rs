@@ -423,18 +423,10 @@ impl WorkerArgs {
         // store lock; `submit` queues one `tempo status` after the last array instead.
         drop(lock);
         if self.child {
-            let code = match &outcome {
-                Outcome::Done { .. } => child::exit::DONE,
-                Outcome::AlreadyDone => child::exit::ALREADY_DONE,
-                Outcome::Skipped(why) => {
-                    eprintln!("{why}");
-                    child::exit::SKIPPED
-                }
-                Outcome::Stopped => child::exit::STOPPED,
-                Outcome::Elsewhere => child::exit::ELSEWHERE,
-                Outcome::Failed(_) => child::exit::FAILED,
-            };
-            std::process::exit(code);
+            if let Outcome::Skipped(why) = &outcome {
+                eprintln!("{why}");
+            }
+            std::process::exit(child::exit::of(&outcome));
         }
         match outcome {
             Outcome::Done { seconds } => println!("{}: done in {seconds:.2}s", job.id),

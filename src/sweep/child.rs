@@ -37,6 +37,19 @@ pub mod exit {
     pub const ELSEWHERE: i32 = 5;
     /// Already in the store.
     pub const ALREADY_DONE: i32 = 6;
+
+    /// The status that reports `outcome` (what [`super::ChildRun::run`] reads back).
+    pub fn of(outcome: &super::Outcome) -> i32 {
+        use super::Outcome;
+        match outcome {
+            Outcome::Done { .. } => DONE,
+            Outcome::AlreadyDone => ALREADY_DONE,
+            Outcome::Skipped(_) => SKIPPED,
+            Outcome::Stopped => STOPPED,
+            Outcome::Elsewhere => ELSEWHERE,
+            Outcome::Failed(_) => FAILED,
+        }
+    }
 }
 
 /// The running children, for the second Ctrl-C.

@@ -384,11 +384,6 @@ impl Budget {
             self.free += self.cost(threads);
         }
     }
-
-    /// Cores not held by a running job.
-    pub fn free(&self) -> usize {
-        self.free
-    }
 }
 
 /// The scheduler's view of the DAG: each job's state, who waits on whom, and what can start.
@@ -570,7 +565,7 @@ mod tests {
         b.give(2);
         b.give(1);
         b.give(1);
-        assert_eq!(b.free(), 4);
+        assert_eq!(b.free, 4);
         let n = b.startable(6);
         assert_eq!(b.take(n), vec![1; 4], "a wide level runs one job per core");
     }
@@ -586,6 +581,6 @@ mod tests {
         assert_eq!(wide.take(1), vec![8]);
         assert_eq!(wide.startable(4), 0);
         wide.give(8);
-        assert_eq!(wide.free(), 2);
+        assert_eq!(wide.free, 2);
     }
 }

@@ -171,7 +171,7 @@ impl Store {
     /// Who runs job `id`, as its holder announced; `None` when nobody holds its lock, or the
     /// holder has not written its note yet.
     pub fn holder(&self, id: &str) -> Option<Holder> {
-        let path = self.root.join("tmp/locks").join(format!("{id}.lock"));
+        let path = self.lock_path(id);
         if !path.is_file() || self.try_lock(id).ok()?.is_some() {
             return None;
         }
@@ -196,14 +196,12 @@ impl Store {
         Ok(JobLock { file })
     }
 
+    fn lock_path(&self, id: &str) -> PathBuf {
+        self.root.join("tmp/locks").join(format!("{id}.lock"))
+    }
+
     fn lock_file(&self, id: &str) -> Result<File> {
-        let path = self.root.join("tmp/locks").join(format!("{id}.lock"));
-        File::options()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&path)
-            .with_context(|| format!("cannot open {}", path.display()))
+        crate::fsio::open_lock_file(&self.lock_path(id))
     }
 
     /// The folder to write job `id` into. An earlier attempt's folder that can be continued — it
@@ -484,12 +482,7 @@ impl Store {
     /// Serialises writers of the store's shared files (plan, index).
     fn store_lock(&self) -> Result<JobLock> {
         let path = self.root.join(".lock");
-        let file = File::options()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&path)
-            .with_context(|| format!("cannot open {}", path.display()))?;
+        let file = crate::fsio::open_lock_file(&path)?;
         file.lock()
             .with_context(|| format!("cannot lock {}", path.display()))?;
         Ok(JobLock { file })
