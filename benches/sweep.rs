@@ -9,8 +9,13 @@
 //!    budget against `--jobs 1` (one job at a time on every core) and against the fixed split
 //!    (`cores / jobs` threads per job, what tempo did before the budget), interleaved.
 //!
-//! `cargo bench --bench sweep -- [planning] [speedup] [budget] [--reps N]` runs the named parts
-//! (default: all, `--reps 1`; the budget part takes ≈ 12 minutes per rep on 2 cores).
+//! 5. Planning at scale: 10⁴, 10⁵ and 10⁶ runs of the whole pipeline at the ci preset (every run
+//!    its own metacontroller and RL job: 2 × 10⁶ + 4 jobs at the top), each planned and saved
+//!    into a store, with the peak memory of each (goal: 10⁶ runs in ≤ 10 s and ≤ 1 GB).
+//!
+//! `cargo bench --bench sweep -- [planning] [speedup] [budget] [scale] [--reps N]` runs the named
+//! parts (default: all, `--reps 1`; the budget part takes ≈ 12 minutes per rep on 2 cores, the
+//! scale part ≈ 20 s).
 
 use std::path::Path;
 use std::sync::Arc;
@@ -39,6 +44,9 @@ impl Stage for Noop {
     fn section(&self, config: &Config) -> toml::Value {
         config.get("data").expect("every config has data")
     }
+    fn reads(&self, _: &Config) -> Vec<&'static str> {
+        vec!["data"]
+    }
     fn run(&self, _: &Config, _: &JobContext) -> anyhow::Result<Metrics> {
         Ok(Metrics::new())
     }
@@ -59,7 +67,7 @@ fn main() -> anyhow::Result<()> {
         .position(|a| a == "--reps")
         .and_then(|i| argv.get(i + 1))
         .map_or(1, |v| v.parse().expect("--reps N"));
-    let parts = ["planning", "speedup", "budget"];
+    let parts = ["planning", "speedup", "budget", "scale"];
     let named: Vec<&str> = parts
         .into_iter()
         .filter(|p| argv.iter().any(|a| a == p))
@@ -75,6 +83,9 @@ fn main() -> anyhow::Result<()> {
     }
     if wanted("budget") {
         budget(cores, reps)?;
+    }
+    if wanted("scale") {
+        scale()?;
     }
     println!("load average at end: {}", load_average());
     Ok(())
@@ -140,6 +151,73 @@ fn planning(cores: usize) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Planning and saving sweeps of 10⁴ to 10⁶ runs; the largest against the goal.
+fn scale() -> anyhow::Result<()> {
+    let (goal_s, goal_mb) = (10.0, 1024.0);
+    let registry = Registry::standard();
+    for n in [10_000usize, 100_000, 1_000_000] {
+        let values = |k: usize, step: f64| {
+            (1..=k)
+                .map(|i| format!("{}", i as f64 * step))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let text = format!(
+            "preset = \"ci\"\nseeds = [{}]\nseed_keys = [\"meta.seed\", \"rl.seed\"]\n\
+             [grid]\nmeta.kl_weight = [{}]\nmeta.lr = [{}]\n",
+            seeds(100),
+            values(n / 10_000, 0.001),
+            values(100, 0.0001)
+        );
+        let spec = sweep(text.clone());
+        reset_peak_memory();
+        let t = Instant::now();
+        let p = plan(&spec, &registry, &[])?;
+        let planning = t.elapsed().as_secs_f64();
+        assert_eq!((p.runs.len(), p.jobs.len()), (n, 2 * n + 4));
+        let dir = tempfile::tempdir()?;
+        let store = Store::open(&dir.path().join("store"))?;
+        let t = Instant::now();
+        store.save_plan(&p, &text)?;
+        let saving = t.elapsed().as_secs_f64();
+        let peak_mb = peak_memory_kb() as f64 / 1024.0;
+        let bytes = std::fs::metadata(store.plan_path())?.len();
+        println!(
+            "scale {n} runs, {} jobs: plan {planning:.2} s ({:.1} µs/run), save {saving:.2} s \
+             (plan.json {:.1} MB, no spec files), peak memory {peak_mb:.0} MB",
+            p.jobs.len(),
+            planning / n as f64 * 1e6,
+            bytes as f64 / 1e6,
+        );
+        if n == 1_000_000 {
+            println!(
+                "scale goal (10⁶ runs in ≤ {goal_s} s and ≤ {goal_mb} MB): plan + save {:.2}× the \
+                 time, {:.2}× the memory",
+                (planning + saving) / goal_s,
+                peak_mb / goal_mb
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Restarts the count of this process's peak resident memory (Linux's clear_refs).
+fn reset_peak_memory() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+/// This process's peak resident memory since the last reset, in kB (VmHWM).
+fn peak_memory_kb() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        })
+        .unwrap_or(0)
 }
 
 /// `--jobs 2` against `--jobs 1` on small real jobs.

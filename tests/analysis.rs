@@ -10,7 +10,7 @@ use tempo::analysis::report::write;
 use tempo::analysis::runs::{Family, RlKind, Sweep};
 use tempo::analysis::table::{Column, Spread, Stat, aggregate, quantile};
 use tempo::stages::Config;
-use tempo::sweep::plan::{Job, plan};
+use tempo::sweep::plan::{JobSpec as Job, plan};
 use tempo::sweep::{Store, SweepSpec, registry_for};
 
 /// The claims sweep's shape at the ci preset: probes, controllers at 0, 2, 4, three α on the
@@ -55,12 +55,14 @@ ablation = "cotrain"
 /// (None: the job is not finished).
 fn store(dir: &Path, text: &str, summary: impl Fn(&Job) -> Option<Value>) -> Sweep {
     let spec = SweepSpec::parse(Path::new("doctored.toml"), text.to_string()).unwrap();
-    let plan = plan(&spec, &registry_for(&spec), &[]).unwrap();
+    let registry = registry_for(&spec);
+    let plan = plan(&spec, &registry, &[]).unwrap();
     let root = dir.join(&plan.name);
     let store = Store::open(&root).unwrap();
     store.save_plan(&plan, text).unwrap();
-    for job in &plan.jobs {
-        if let Some(s) = summary(job) {
+    for i in 0..plan.jobs.len() {
+        let job = plan.spec(i, &registry).unwrap();
+        if let Some(s) = summary(&job) {
             let d = root.join("jobs").join(&job.id);
             std::fs::create_dir_all(&d).unwrap();
             std::fs::write(d.join("summary.json"), s.to_string()).unwrap();

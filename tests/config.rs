@@ -206,3 +206,43 @@ fn a_stored_config_from_before_a_stage_existed_is_read_with_the_current_section(
         "the missing one comes from the current configuration"
     );
 }
+
+/// Keys are read and set in place (a sweep of a million runs sets a few per run); that must mean
+/// exactly what the TOML tree of the whole configuration says.
+#[test]
+fn leaf_keys_read_and_write_in_place_as_through_the_toml_tree() {
+    for preset in [Preset::Paper, Preset::Cpu, Preset::Ci] {
+        let config = Config::preset(preset);
+        let tree = toml::Value::try_from(&config).unwrap();
+        for (name, _) in Config::sections() {
+            assert_eq!(config.get(name).unwrap(), tree[name], "{name}");
+        }
+        for key in config.keys() {
+            let (section, leaf) = key.split_once('.').unwrap();
+            let value = config.get(&key).unwrap();
+            assert_eq!(value, tree[section][leaf], "{key}");
+            let mut again = config.clone();
+            again.set_value(&key, value.clone()).unwrap();
+            assert_eq!(
+                again, config,
+                "setting {key} to its own value changes nothing"
+            );
+        }
+    }
+    let mut c = Config::preset(Preset::Ci);
+    c.set_value("meta.kl_weight", toml::Value::Integer(2))
+        .unwrap();
+    assert_eq!(c.meta.kl_weight, 2.0, "an integer stands for a number");
+    let e = c
+        .set_value("meta.kl_weight", toml::Value::String("x".into()))
+        .unwrap_err();
+    assert!(matches!(e, ConfigError::WrongType { .. }), "{e}");
+    let e = c
+        .set_value("meta.base", toml::Value::String("thawed".into()))
+        .unwrap_err();
+    assert_eq!(e.key(), Some("meta.base"), "{e}");
+    let e = c
+        .set_value("meta.no_such_key", toml::Value::Integer(1))
+        .unwrap_err();
+    assert!(matches!(e, ConfigError::UnknownKey { .. }), "{e}");
+}

@@ -101,6 +101,27 @@ fn plan_prints_runs_and_jobs_without_running_anything() {
 }
 
 #[test]
+fn a_sweep_of_more_runs_than_the_stated_count_plans_with_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let n = tempo::sweep::plan::MANY_RUNS + 1;
+    write_sweep(dir.path(), n, 0);
+    let big = run(dir.path(), &["plan", "s.toml"]);
+    let (out, err) = (
+        String::from_utf8_lossy(&big.stdout),
+        String::from_utf8_lossy(&big.stderr),
+    );
+    assert!(out.contains(&format!("{n} runs")), "{out}");
+    assert!(out.contains(&format!("{} jobs", n + 1)), "{out}");
+    assert!(
+        err.contains(&format!("warning: {n} runs (more than")),
+        "{err}"
+    );
+    write_sweep(dir.path(), 3, 0);
+    let small = run(dir.path(), &["plan", "s.toml"]);
+    assert!(!String::from_utf8_lossy(&small.stderr).contains("warning"));
+}
+
+#[test]
 fn resume_after_sigkill_reruns_only_unfinished_jobs_and_loses_none() {
     let dir = tempfile::tempdir().unwrap();
     write_sweep(dir.path(), 6, 300);

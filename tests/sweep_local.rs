@@ -25,7 +25,7 @@ fn planned(text: &str) -> (SweepSpec, Registry, Plan) {
 fn id_of(stage: &str, set: &str) -> String {
     let (_, _, p) = planned(&format!("preset = \"ci\"\n[selftest]\n[set]\n{set}\n"));
     assert_eq!(p.runs.len(), 1);
-    p.runs[0].jobs[stage].clone()
+    p.job_of(&p.runs[0], stage).unwrap().id.clone()
 }
 
 #[test]
@@ -83,10 +83,10 @@ fn shared_upstream_job_is_planned_and_run_once() {
         log
     ));
     assert_eq!(p.runs.len(), 4);
-    let alphas: Vec<_> = p.jobs.iter().filter(|j| j.stage == "alpha").collect();
+    let alphas: Vec<_> = p.jobs.iter().filter(|j| j.stage() == "alpha").collect();
     assert_eq!(alphas.len(), 1, "the four runs share one alpha job");
-    assert_eq!(alphas[0].runs, vec![0, 1, 2, 3]);
-    assert_eq!(p.jobs.iter().filter(|j| j.stage == "beta").count(), 4);
+    assert_eq!(p.runs_of(0), vec![0, 1, 2, 3]);
+    assert_eq!(p.jobs.iter().filter(|j| j.stage() == "beta").count(), 4);
 
     let store = Store::open(&dir.path().join("store")).unwrap();
     let s = run_local(
@@ -102,7 +102,7 @@ fn shared_upstream_job_is_planned_and_run_once() {
     assert_eq!(n[&alphas[0].id], 1);
     assert!(n.values().all(|&c| c == 1), "{n:?}");
     // Beta read its upstream's artifact.
-    for j in p.jobs.iter().filter(|j| j.stage == "beta") {
+    for j in p.jobs.iter().filter(|j| j.stage() == "beta") {
         let out = std::fs::read_to_string(store.job_dir(&j.id).join("out.txt")).unwrap();
         assert!(out.contains(&alphas[0].id), "{out}");
     }
@@ -161,8 +161,9 @@ fn panicking_job_is_recorded_its_dependents_skipped_and_the_rest_runs() {
     );
     for (job, state) in p.jobs.iter().zip(&states) {
         if let JobState::Skipped(why) = state {
-            let up = &job.upstream["alpha"];
-            assert!(why.contains(up.as_str()), "{why}");
+            let up = &p.jobs[job.upstream[0] as usize];
+            assert_eq!(up.stage(), "alpha");
+            assert!(why.contains(&up.id), "{why}");
             assert!(!store.is_done(&job.id));
         }
     }
@@ -198,12 +199,12 @@ fn retries_rerun_a_failing_job_and_keep_its_last_error() {
         &Arc::new(AtomicBool::new(false)),
     )
     .unwrap();
-    let beta = &p.runs[0].jobs["beta"];
+    let beta = &p.job_of(&p.runs[0], "beta").unwrap().id;
     assert_eq!(starts(&log)[beta], 3, "one attempt and two retries");
     assert_eq!(s.failed.len(), 1);
     assert!(s.failed[0].1.contains("attempt 3"), "{}", s.failed[0].1);
     assert!(store.failure(beta).unwrap().contains("told to fail"));
-    assert!(store.is_done(&p.runs[0].jobs["alpha"]));
+    assert!(store.is_done(&p.job_of(&p.runs[0], "alpha").unwrap().id));
 }
 
 #[test]
@@ -269,7 +270,7 @@ fn run_budgeted(text: &str, cores: usize, fixed: Option<usize>) -> Vec<Ran> {
             let summary = store.metrics(&j.id).unwrap();
             let from = desc["started_unix"].as_f64().unwrap();
             Ran {
-                stage: j.stage.clone(),
+                stage: j.stage().to_string(),
                 threads: desc["threads"].as_u64().unwrap() as usize,
                 pool: summary["pool_threads"].as_u64().unwrap() as usize,
                 from,

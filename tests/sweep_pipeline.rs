@@ -16,7 +16,7 @@ fn planned(text: &str) -> Plan {
 }
 
 fn count(p: &Plan, stage: &str) -> usize {
-    p.jobs.iter().filter(|j| j.stage == stage).count()
+    p.jobs.iter().filter(|j| j.stage() == stage).count()
 }
 
 #[test]
@@ -34,15 +34,15 @@ fn a_kl_sweep_trains_one_base_and_one_metacontroller_per_value() {
     );
     assert_eq!(count(&p, "probe"), 1, "the probe does not read meta.*");
     assert_eq!(count(&p, "meta"), 14);
-    let base = &p.jobs.iter().find(|j| j.stage == "base").unwrap().id;
+    let base = &p.jobs.iter().find(|j| j.stage() == "base").unwrap().id;
     for run in &p.runs {
-        let meta = p.jobs.iter().find(|j| j.id == run.jobs["meta"]).unwrap();
-        let frozen = run.config.meta.base == tempo::stages::meta::BaseMode::Frozen;
+        let meta = p.job_of(run, "meta").unwrap();
+        let frozen = p.config(run).meta.base == tempo::stages::meta::BaseMode::Frozen;
         assert_eq!(
-            meta.upstream.get("base") == Some(base),
+            p.upstream(meta).any(|u| &u.id == base),
             frozen,
             "{:?}",
-            run.labels
+            p.labels(run)
         );
         assert_eq!(meta.level, if frozen { 2 } else { 1 });
     }
@@ -54,7 +54,9 @@ fn downstream_changes_leave_upstream_hashes_alone() {
         let p = planned(&format!(
             "preset = \"ci\"\nstages = [\"meta\", \"control\"]\n[set]\n{set}\n"
         ));
-        p.runs[0].jobs.clone()
+        p.run_jobs(&p.runs[0])
+            .map(|j| (j.stage().to_string(), j.id.clone()))
+            .collect::<std::collections::BTreeMap<_, _>>()
     };
     let a = ids("meta.kl_weight = 0.1");
     let b = ids("meta.kl_weight = 0.3");

@@ -56,30 +56,31 @@ fn expansion_is_grid_times_zip_times_ablations_times_seeds_minus_excludes() {
     assert_eq!(plan(&spec, &registry, &only).unwrap().runs.len(), 10);
 
     // Values land in the configs; the fixed override applies to every run.
-    let first = &p.runs[0];
-    assert_eq!(first.config.env.grid, 6);
-    assert_eq!(first.config.env.max_steps, 50);
-    assert_eq!(first.config.data.epsilon, 0.0);
-    assert_eq!(first.config.data.trace_episodes, 1);
+    let first = &p.config(&p.runs[0]);
+    assert_eq!(first.env.grid, 6);
+    assert_eq!(first.env.max_steps, 50);
+    assert_eq!(first.data.epsilon, 0.0);
+    assert_eq!(first.data.trace_episodes, 1);
     assert_eq!(
-        first.config.data.episodes_per_task, 20,
+        first.data.episodes_per_task, 20,
         "ablation a is excluded for grid 6"
     );
     assert!(
         p.runs
             .iter()
-            .all(|r| r.config.data.star_episodes_per_task == 10)
+            .all(|r| p.config(r).data.star_episodes_per_task == 10)
     );
     // Zip axes move together: epsilon 0.1 always comes with 2 trace episodes.
     assert!(
         p.runs
             .iter()
-            .all(|r| (r.config.data.epsilon == 0.1) == (r.config.data.trace_episodes == 2))
+            .map(|r| p.config(r))
+            .all(|c| (c.data.epsilon == 0.1) == (c.data.trace_episodes == 2))
     );
     // Seeds go to every `seed` key, and label the run.
-    let seeds: Vec<u64> = p.runs.iter().map(|r| r.config.data.seed).collect();
+    let seeds: Vec<u64> = p.runs.iter().map(|r| p.config(r).data.seed).collect();
     assert_eq!(seeds.iter().filter(|&&s| s == 1).count(), 30);
-    assert_eq!(first.labels.last().unwrap().0, "seed");
+    assert_eq!(p.labels(&p.runs[0]).last().unwrap().0, "seed");
     // Every run is distinct, so every data job is distinct.
     assert_eq!(p.jobs.len(), 60);
 }
@@ -91,7 +92,7 @@ fn empty_sweep_is_one_run_of_the_preset() {
     let p = plan(&spec, &Registry::standard(), &[]).unwrap();
     assert_eq!(p.runs.len(), 1);
     assert_eq!(
-        p.runs[0].config,
+        p.config(&p.runs[0]),
         tempo::Config::preset(tempo::config::Preset::Ci)
     );
 }
@@ -259,11 +260,11 @@ meta.kl_weight = 0.17
         p.runs
             .iter()
             .filter(|r| {
-                r.labels
+                p.labels(r)
                     .iter()
                     .any(|(k, v)| k == "ablation" && v.as_str() == Some(group))
             })
-            .map(|r| r.jobs.keys().cloned().collect())
+            .map(|r| p.run_jobs(r).map(|j| j.stage().to_string()).collect())
             .collect()
     };
     assert!(
@@ -277,8 +278,8 @@ meta.kl_weight = 0.17
             .all(|s| s.contains(&"rl".to_string()))
     );
     // The rl group's metacontrollers are the frozen group's at α = 0.17: shared, not retrained.
-    assert_eq!(p.jobs.iter().filter(|j| j.stage == "meta").count(), 6);
-    assert_eq!(p.jobs.iter().filter(|j| j.stage == "rl").count(), 2);
+    assert_eq!(p.jobs.iter().filter(|j| j.stage() == "meta").count(), 6);
+    assert_eq!(p.jobs.iter().filter(|j| j.stage() == "rl").count(), 2);
 }
 
 #[test]
@@ -297,4 +298,36 @@ fn an_ablation_stage_list_is_checked() {
     )
     .unwrap_err();
     assert!(e.to_string().contains("is set in both"), "{e}");
+}
+
+/// The planner hashes a stage's section only for value combinations it has not seen
+/// (`Stage::reads`); every run's jobs must still be exactly the hash of that run's own
+/// configuration and upstream, as if each were planned alone.
+#[test]
+fn every_run_s_jobs_are_the_hash_of_its_own_configuration() {
+    for file in ["sweeps/ci.toml", "sweeps/paper-grid.toml", "sweeps/rl.toml"] {
+        let spec = SweepSpec::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join(file)).unwrap();
+        let registry = registry_for(&spec);
+        let p = plan(&spec, &registry, &[]).unwrap();
+        for run in &p.runs {
+            let config = p.config(run);
+            for job in p.run_jobs(run) {
+                let stage = registry.get(job.stage()).unwrap();
+                let upstream: std::collections::BTreeMap<String, String> = p
+                    .upstream(job)
+                    .map(|u| (u.stage().to_string(), u.id.clone()))
+                    .collect();
+                let mut wanted: Vec<&str> = stage.upstream(&config);
+                wanted.sort();
+                assert_eq!(upstream.keys().collect::<Vec<_>>(), wanted, "{file}");
+                let hash = tempo::sweep::plan::job_hash(
+                    job.stage(),
+                    stage.version(),
+                    &stage.section(&config),
+                    &upstream,
+                );
+                assert_eq!(job.id, format!("{}-{}", job.stage(), &hash[..16]), "{file}");
+            }
+        }
+    }
 }

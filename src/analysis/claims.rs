@@ -7,10 +7,9 @@
 //! by part, so a partial reproduction shows which part holds.
 
 use super::frontier::{self, Frontier};
-use super::runs::{Family, RlKind, Sweep, number};
+use super::runs::{Family, JobView, RlKind, Sweep, number};
 use super::table::{Spread, Stat, fmt};
 use crate::env::tasks::transitions;
-use crate::sweep::plan::Job;
 use std::collections::BTreeMap;
 
 /// Every threshold of the claim checks, in one place.
@@ -166,8 +165,8 @@ fn stat_of(values: &[f64]) -> Stat {
 
 /// Per-layer statistics over the jobs of a per-layer stage: layer → values over jobs.
 fn by_layer(
-    jobs: &[(&Job, &serde_json::Value)],
-    value: impl Fn(&Job, &serde_json::Value) -> Option<f64>,
+    jobs: &[(JobView, &serde_json::Value)],
+    value: impl Fn(&JobView, &serde_json::Value) -> Option<f64>,
 ) -> BTreeMap<usize, Vec<f64>> {
     let mut out: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
     for (job, s) in jobs {
@@ -474,8 +473,10 @@ fn operating_alpha(sweep: &Sweep, frozen: &[(f64, Vec<&MetaRun>)]) -> Option<(f6
         .plan
         .jobs
         .iter()
-        .filter(|j| j.stage == "rl" && RlKind::of(&j.config) == RlKind::Internal(Family::Frozen))
-        .map(|j| j.config.meta.kl_weight)
+        .filter(|j| j.stage() == "rl")
+        .map(|j| sweep.plan.job_config(j))
+        .filter(|c| RlKind::of(c) == RlKind::Internal(Family::Frozen))
+        .map(|c| c.meta.kl_weight)
         .find(|a| frozen.iter().any(|(x, _)| x == a));
     if let Some(a) = rl_alpha {
         return Some((a, "the α internal RL uses"));

@@ -14,6 +14,20 @@ use anyhow::{Context, Result, bail};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+/// A job of the plan with its configuration (what the analysis reads of it).
+pub struct JobView<'a> {
+    job: &'a Job,
+    /// The job's configuration.
+    pub config: crate::Config,
+}
+
+impl std::ops::Deref for JobView<'_> {
+    type Target = Job;
+    fn deref(&self) -> &Job {
+        self.job
+    }
+}
+
 /// A sweep store opened for analysis.
 pub struct Sweep {
     /// The store folder, `results/NAME`.
@@ -132,18 +146,13 @@ impl Sweep {
             .runs
             .iter()
             .map(|run| {
-                let rest: Vec<_> = run
-                    .labels
-                    .iter()
-                    .filter(|(k, _)| k != "seed")
-                    .cloned()
-                    .collect();
-                let seed = run
-                    .labels
+                let labels = self.plan.labels(run);
+                let seed = labels
                     .iter()
                     .find(|(k, _)| k == "seed")
                     .and_then(|(_, v)| v.as_integer())
                     .map(|s| s as u64);
+                let rest: Vec<_> = labels.into_iter().filter(|(k, _)| k != "seed").collect();
                 RunView {
                     run,
                     condition: if rest.is_empty() {
@@ -158,18 +167,26 @@ impl Sweep {
     }
 
     /// The finished jobs of `stage` with their summaries, in plan order.
-    pub fn finished(&self, stage: &str) -> Vec<(&Job, &serde_json::Value)> {
+    pub fn finished(&self, stage: &str) -> Vec<(JobView<'_>, &serde_json::Value)> {
         self.plan
             .jobs
             .iter()
-            .filter(|j| j.stage == stage)
-            .filter_map(|j| self.summaries.get(&j.id).map(|s| (j, s)))
+            .filter(|j| j.stage() == stage)
+            .filter_map(|j| self.summaries.get(&j.id).map(|s| (self.view(j), s)))
             .collect()
+    }
+
+    /// A job with its configuration.
+    pub fn view<'a>(&'a self, job: &'a Job) -> JobView<'a> {
+        JobView {
+            job,
+            config: self.plan.job_config(job),
+        }
     }
 
     /// Whether the plan has any job of `stage` (finished or not).
     pub fn plans(&self, stage: &str) -> bool {
-        self.plan.jobs.iter().any(|j| j.stage == stage)
+        self.plan.jobs.iter().any(|j| j.stage() == stage)
     }
 
     /// The folder of job `id`.
@@ -182,12 +199,12 @@ impl Sweep {
         let mut out: Vec<(String, usize, usize)> = Vec::new();
         for job in &self.plan.jobs {
             let done = self.summaries.contains_key(&job.id) as usize;
-            match out.iter_mut().find(|(s, _, _)| *s == job.stage) {
+            match out.iter_mut().find(|(s, _, _)| *s == job.stage()) {
                 Some(e) => {
                     e.1 += done;
                     e.2 += 1;
                 }
-                None => out.push((job.stage.clone(), done, 1)),
+                None => out.push((job.stage().to_string(), done, 1)),
             }
         }
         out

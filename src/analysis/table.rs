@@ -146,9 +146,9 @@ impl Column {
             let mut scalars = Vec::new();
             crate::sweep::store::flatten_scalars(s, "", &mut scalars);
             for (path, v) in scalars {
-                if v.is_number() && !out.iter().any(|c| c.stage == job.stage && c.path == path) {
-                    let header = format!("{}:{path}", job.stage);
-                    out.push(Column::new(&header, &job.stage, &path));
+                if v.is_number() && !out.iter().any(|c| c.stage == job.stage() && c.path == path) {
+                    let header = format!("{}:{path}", job.stage());
+                    out.push(Column::new(&header, job.stage(), &path));
                 }
             }
         }
@@ -179,7 +179,7 @@ pub fn aggregate(sweep: &Sweep, columns: &[Column]) -> Vec<Row> {
         });
         let mut any = false;
         for (c, col) in columns.iter().enumerate() {
-            let Some(id) = view.run.jobs.get(&col.stage) else {
+            let Some(id) = sweep.plan.job_of(view.run, &col.stage).map(|j| &j.id) else {
                 continue;
             };
             let value = sweep.summaries.get(id).and_then(|s| number(s, &col.path));

@@ -8,7 +8,7 @@ use crate::stages::Registry;
 use crate::sweep::child;
 use crate::sweep::exec::{Executor, Outcome, job_pool};
 use crate::sweep::local::{LocalOptions, Report, run_local, threads_label};
-use crate::sweep::plan::{Only, Plan, describe, plan};
+use crate::sweep::plan::{MANY_RUNS, Only, Plan, describe, plan, select};
 use crate::sweep::slurm::{SubmitOptions, submit, wait};
 use crate::sweep::{JobState, Store, SweepSpec, registry_for};
 use anyhow::{Context, Result, bail};
@@ -138,11 +138,19 @@ impl Loaded {
 fn load(args: &SweepArgs, remember: bool) -> Result<Loaded> {
     let spec = SweepSpec::load(&args.sweep)?;
     let registry = registry_for(&spec);
-    let plan = plan(&spec, &registry, &args.only)?;
-    let full = if args.only.is_empty() || !remember {
-        None
+    let all = plan(&spec, &registry, &[])?;
+    if all.runs.len() > MANY_RUNS {
+        eprintln!(
+            "warning: {} runs (more than {MANY_RUNS}): planning is quick, but the store's index, \
+             `tempo status` and the report read every run",
+            all.runs.len()
+        );
+    }
+    let (plan, full) = if args.only.is_empty() {
+        (all, None)
     } else {
-        Some(crate::sweep::plan::plan(&spec, &registry, &[])?)
+        let selected = select(&spec, &all, &args.only)?;
+        (selected, remember.then_some(all))
     };
     let store_path = Store::path_for(&args.results, &spec.name);
     Ok(Loaded {
@@ -159,8 +167,8 @@ impl PlanArgs {
     pub fn run(&self) -> Result<()> {
         let l = load(&self.sweep, false)?;
         // Read-only: the store is only looked at, never created.
-        let store = Store::at(&l.store_path);
-        let done = |id: &str| store.is_done(id);
+        let finished = Store::at(&l.store_path).done_ids();
+        let done = |id: &str| finished.contains(id);
         println!(
             "sweep {} (preset {}): {} runs, store {}",
             l.spec.name,
@@ -170,22 +178,24 @@ impl PlanArgs {
         );
         let shown = if self.all { usize::MAX } else { 50 };
         for run in l.plan.runs.iter().take(shown) {
-            println!("  run {:>4}: {}", run.index, describe(&run.labels));
+            println!("  run {:>4}: {}", run.index, describe(&l.plan.labels(run)));
         }
         if l.plan.runs.len() > shown {
             println!("  … {} more (--all lists them)", l.plan.runs.len() - shown);
         }
         println!("{:<10} {:>7} {:>7}", "stage", "jobs", "done");
-        for (stage, n) in l.plan.stage_counts() {
-            let d = l
-                .plan
-                .jobs
-                .iter()
-                .filter(|j| j.stage == stage && done(&j.id))
-                .count();
+        let mut counts: Vec<(&str, usize, usize)> = Vec::new();
+        for j in &l.plan.jobs {
+            let d = done(&j.id) as usize;
+            match counts.iter_mut().find(|(s, _, _)| *s == j.stage()) {
+                Some((_, n, done)) => (*n, *done) = (*n + 1, *done + d),
+                None => counts.push((j.stage(), 1, d)),
+            }
+        }
+        for (stage, n, d) in &counts {
             println!("{stage:<10} {n:>7} {d:>7}");
         }
-        let total_done = l.plan.jobs.iter().filter(|j| done(&j.id)).count();
+        let total_done: usize = counts.iter().map(|c| c.2).sum();
         println!(
             "{} jobs, {} done, {} to run",
             l.plan.jobs.len(),
@@ -309,7 +319,7 @@ pub fn status_text(root: &Path) -> Result<String> {
                 .jobs
                 .iter()
                 .zip(&states)
-                .filter(|(j, s)| j.stage == stage && s.label() == l)
+                .filter(|(j, s)| j.stage() == stage && s.label() == l)
                 .count();
             format!("{n:>9}")
         });
@@ -353,7 +363,7 @@ impl SubmitArgs {
         };
         let (started, commit) = (std::time::SystemTime::now(), commit());
         let clock = std::time::Instant::now();
-        let submission = submit(&l.plan, &store, &l.spec.slurm, &opts)?;
+        let submission = submit(&l.plan, &store, &l.registry, &l.spec.slurm, &opts)?;
         if submission.arrays.is_empty() {
             println!("nothing to submit: all {} jobs are done", l.plan.jobs.len());
         }
@@ -399,10 +409,25 @@ impl WorkerArgs {
             );
         }
         let store = Store::open(&self.store)?;
-        let job = &store.load_job(&self.job)?;
         let sweep_file = self.store.join("sweep.toml");
         let spec = SweepSpec::parse(&sweep_file, store.sweep_source()?)?;
         let registry = registry_for(&spec);
+        // A job handed to a worker has its spec saved; one run by hand is found in the plan.
+        let job = &match store.load_job(&self.job)? {
+            Some(job) => job,
+            None => {
+                let plan = store.load_plan()?;
+                let pos = plan.jobs.iter().position(|j| j.id == self.job);
+                let pos = pos.with_context(|| {
+                    format!(
+                        "job {} was never planned in {}",
+                        self.job,
+                        self.store.display()
+                    )
+                })?;
+                plan.spec(pos, &registry)?
+            }
+        };
         let stop = stop_flag()?;
         let exec = Executor {
             store: &store,

@@ -192,6 +192,31 @@ macro_rules! section {
                 }
             ),*];
         }
+
+        impl $crate::config::Fields for $name {
+            fn to_value(&self) -> toml::Value {
+                toml::Value::try_from(self).expect("a section always serialises")
+            }
+
+            fn field(&self, name: &str) -> Option<toml::Value> {
+                match name {
+                    $( stringify!($field) => toml::Value::try_from(&self.$field).ok(), )*
+                    _ => None,
+                }
+            }
+
+            fn set_field(&mut self, name: &str, value: toml::Value) -> Result<(), String> {
+                match name {
+                    $( stringify!($field) => {
+                        self.$field = value
+                            .try_into()
+                            .map_err(|e: toml::de::Error| e.message().to_string())?;
+                        Ok(())
+                    } )*
+                    _ => Err(format!("no key `{name}`")),
+                }
+            }
+        }
     };
     (@range) => { None };
     (@range $range:expr) => {{

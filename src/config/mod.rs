@@ -59,9 +59,21 @@ pub trait Keys {
     const KEYS: &'static [Key];
 }
 
+/// One section's keys read and written one at a time (implemented by
+/// [`section!`](crate::section)): a sweep of a million runs sets a few keys per run, which must
+/// not cost a round trip of the whole configuration through TOML.
+pub trait Fields {
+    /// The whole section as TOML.
+    fn to_value(&self) -> toml::Value;
+    /// One key's value as TOML (`None`: no such key, or no value to show).
+    fn field(&self, name: &str) -> Option<toml::Value>;
+    /// Sets one key from a TOML value already of its type (see [`set_value`]).
+    fn set_field(&mut self, name: &str, value: toml::Value) -> Result<(), String>;
+}
+
 /// One section of the configuration (`[env]`, `[base]`, …), declared with
 /// [`section!`](crate::section).
-pub trait Section: Keys + Serialize + DeserializeOwned + Clone {
+pub trait Section: Keys + Fields + Serialize + DeserializeOwned + Clone {
     /// The section's values in a preset (the `paper` values cite the paper's tables).
     fn preset(preset: Preset) -> Self;
     /// Constraints among this section's keys that no single range states (e.g. the heads divide
@@ -130,10 +142,9 @@ fn hint(known: &[String]) -> String {
 
 /// Checks a section's ranges and its own constraints; errors name `name.key`.
 pub fn check_section<S: Section>(name: &str, section: &S) -> Result<(), ConfigError> {
-    let table = toml::Value::try_from(section).expect("a section always serialises");
     for key in S::KEYS {
-        if let (Some(range), Some(value)) = (key.range, table.get(key.name)) {
-            range.check(&format!("{name}.{}", key.name), value)?;
+        if let (Some(range), Some(value)) = (key.range, section.field(key.name)) {
+            range.check(&format!("{name}.{}", key.name), &value)?;
         }
     }
     section.check().map_err(|e| e.in_section(name))
@@ -232,7 +243,11 @@ fn type_name(v: &toml::Value) -> &'static str {
 
 /// Accepts `new` for the slot currently holding `old` if the types agree (an integer may stand
 /// for a number; a whole number may stand for an integer).
-fn coerce(key: &str, old: &toml::Value, new: toml::Value) -> Result<toml::Value, ConfigError> {
+pub(crate) fn coerce(
+    key: &str,
+    old: &toml::Value,
+    new: toml::Value,
+) -> Result<toml::Value, ConfigError> {
     use toml::Value as V;
     let wrong = |new: &V| ConfigError::WrongType {
         key: key.to_string(),

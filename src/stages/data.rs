@@ -95,6 +95,10 @@ impl Stage for DataStage {
         sections(config, &["env", "data"])
     }
 
+    fn reads(&self, _config: &Config) -> Vec<&'static str> {
+        vec!["env", "data"]
+    }
+
     fn outputs(&self) -> &'static [&'static str] {
         &["D.mcap", "Dstar.mcap"]
     }

@@ -51,6 +51,15 @@ pub trait Stage: Send + Sync {
         sections(config, &[self.name()])
     }
 
+    /// The config sections [`Stage::section`], [`Stage::upstream`] and [`Stage::check`] read
+    /// (besides what upstream jobs read): a sweep's planner hashes a job only for a combination
+    /// of these sections' values it has not seen, so a section missing here would merge jobs
+    /// that differ (the planner refuses a stage whose section names one it leaves out). By
+    /// default, the stage's own section.
+    fn reads(&self, _config: &Config) -> Vec<&'static str> {
+        vec![self.name()]
+    }
+
     /// Version of what the stage writes; bump it when outputs change meaning so stored jobs
     /// made by older code are not reused.
     fn version(&self) -> u32 {
@@ -114,9 +123,48 @@ macro_rules! pipeline {
 
             /// Checks every range and constraint; the error names the offending key.
             pub fn validate(&self) -> Result<(), ConfigError> {
-                $( config::check_section(stringify!($name), &self.$name)?; )*
-                $( $( Stage::check(&$stage, self)?; )? )*
+                self.check_sections(|_| true)?;
+                self.check_stages(|_| true)
+            }
+
+            /// Checks the ranges and own constraints of the sections `which` names.
+            pub fn check_sections(&self, which: impl Fn(&str) -> bool) -> Result<(), ConfigError> {
+                $( if which(stringify!($name)) {
+                    config::check_section(stringify!($name), &self.$name)?;
+                } )*
                 Ok(())
+            }
+
+            /// Checks the own constraints ([`config::Section::check`], not the ranges) of the
+            /// sections `which` names.
+            pub fn check_rules(&self, which: impl Fn(&str) -> bool) -> Result<(), ConfigError> {
+                $( if which(stringify!($name)) {
+                    config::Section::check(&self.$name).map_err(|e| e.in_section(stringify!($name)))?;
+                } )*
+                Ok(())
+            }
+
+            /// Checks the constraints between sections of the pipeline stages `which` names
+            /// ([`Stage::check`]).
+            pub fn check_stages(&self, which: impl Fn(&str) -> bool) -> Result<(), ConfigError> {
+                $( $( if which(stringify!($name)) { Stage::check(&$stage, self)?; } )? )*
+                Ok(())
+            }
+
+            /// One section, to read a key.
+            fn section_ref(&self, name: &str) -> Option<&dyn config::Fields> {
+                match name {
+                    $( stringify!($name) => Some(&self.$name), )*
+                    _ => None,
+                }
+            }
+
+            /// One section, to set a key.
+            fn section_mut(&mut self, name: &str) -> Option<&mut dyn config::Fields> {
+                match name {
+                    $( stringify!($name) => Some(&mut self.$name), )*
+                    _ => None,
+                }
             }
         }
 
@@ -169,12 +217,31 @@ impl Config {
     /// Sets one dotted key to a TOML value, checking that the key exists and the type fits.
     /// Ranges are checked by [`Config::validate`], once all overrides are in.
     pub fn set_value(&mut self, key: &str, value: toml::Value) -> Result<(), ConfigError> {
+        // A `section.key` leaf is set in place; anything else (a misspelt key, a whole section)
+        // goes through the TOML tree, whose errors list the keys there are.
+        if let Some((name, leaf)) = key.split_once('.')
+            && let Some(section) = self.section_mut(name)
+            && let Some(old) = section.field(leaf)
+            && !old.is_table()
+        {
+            let new = config::coerce(key, &old, value)?;
+            return section
+                .set_field(leaf, new)
+                .map_err(|m| ConfigError::invalid(key, m));
+        }
         config::set_value(self, key, value)
     }
 
     /// The value at a dotted key (a section or a leaf), as TOML.
     pub fn get(&self, key: &str) -> Result<toml::Value, ConfigError> {
-        config::get(self, key)
+        let found = match key.split_once('.') {
+            None => self.section_ref(key).map(|s| s.to_value()),
+            Some((name, leaf)) => self.section_ref(name).and_then(|s| s.field(leaf)),
+        };
+        match found {
+            Some(v) => Ok(v),
+            None => config::get(self, key),
+        }
     }
 
     /// Every leaf key of the configuration, dotted, in declaration order.

@@ -11,7 +11,7 @@
 //! of a child that died.
 
 use super::exec::Outcome;
-use super::plan::Job;
+use super::plan::JobSpec;
 use super::store::Store;
 use anyhow::{Context, Result};
 use std::collections::VecDeque;
@@ -87,15 +87,16 @@ pub struct ChildRun<'a> {
 }
 
 impl ChildRun<'_> {
-    /// Runs `job` with `threads` threads in a child process; `on_progress` gets each progress
-    /// line the child draws.
+    /// Runs `job` with `threads` threads in a child process (which reads the job's spec, saved
+    /// here); `on_progress` gets each progress line the child draws.
     pub fn run(
         &self,
-        job: &Job,
+        job: &JobSpec,
         threads: usize,
         on_progress: &(dyn Fn(&str) + Sync),
     ) -> Result<Outcome> {
         let started = Instant::now();
+        self.store.save_spec(job)?;
         let mut cmd = Command::new(self.exe);
         cmd.arg("worker")
             .arg("--store")

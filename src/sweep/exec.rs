@@ -6,7 +6,7 @@
 //! stopped on request (its training loop checkpoints first) keeps its work folder, which the next
 //! attempt continues in.
 
-use super::plan::Job;
+use super::plan::JobSpec;
 use super::store::{Holder, JobLock, Store};
 use crate::job::JobContext;
 use crate::stages::{Config, Registry, Stage};
@@ -88,7 +88,7 @@ impl Executor<'_> {
     /// Runs `job` inside `pool` (its thread budget) while holding its lock (taken by the
     /// caller), unless it is already done. The lock file names the holder and its threads, which
     /// `tempo status` shows.
-    pub fn run(&self, job: &Job, lock: &JobLock, pool: &rayon::ThreadPool) -> Result<Outcome> {
+    pub fn run(&self, job: &JobSpec, lock: &JobLock, pool: &rayon::ThreadPool) -> Result<Outcome> {
         let threads = pool.current_num_threads();
         if self.store.is_done(&job.id) {
             return Ok(Outcome::AlreadyDone);

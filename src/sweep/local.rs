@@ -143,23 +143,22 @@ pub fn run_local(
                         .unwrap_or_else(|e| e.into_inner())
                         .recv();
                     let Ok((i, lock, threads)) = next else { break };
-                    let job = &plan.jobs[i];
-                    let outcome = match child {
+                    let outcome = plan.spec(i, registry).and_then(|job| match child {
                         Some(child) => {
                             // The child takes the lock itself.
                             drop(lock);
-                            child.run(job, threads, &|line| reporter.progress(&job.id, line))
+                            child.run(&job, threads, &|line| reporter.progress(&job.id, line))
                         }
                         None => {
                             let outcome = pools.take(threads).and_then(|pool| {
-                                let outcome = exec.run(job, &lock, &pool);
+                                let outcome = exec.run(&job, &lock, &pool);
                                 pools.give(pool);
                                 outcome
                             });
                             drop(lock);
                             outcome
                         }
-                    };
+                    });
                     if to_coordinator.send((i, outcome)).is_err() {
                         break;
                     }
@@ -400,7 +399,6 @@ impl Dag {
     /// The DAG of `plan` with the jobs the store holds marked done; also returns their number.
     fn new(plan: &Plan, store: &Store) -> (Dag, usize) {
         let n = plan.jobs.len();
-        let pos = plan.positions();
         let mut dag = Dag {
             state: vec![State::Waiting; n],
             dependents: vec![Vec::new(); n],
@@ -409,8 +407,8 @@ impl Dag {
         };
         let mut done = 0;
         for (i, job) in plan.jobs.iter().enumerate() {
-            for u in job.upstream.values() {
-                dag.dependents[pos[u.as_str()]].push(i);
+            for &u in job.upstream.iter() {
+                dag.dependents[u as usize].push(i);
             }
             if store.is_done(&job.id) {
                 dag.state[i] = State::Done;
@@ -420,8 +418,8 @@ impl Dag {
         for (i, job) in plan.jobs.iter().enumerate() {
             dag.missing[i] = job
                 .upstream
-                .values()
-                .filter(|u| dag.state[pos[u.as_str()]] != State::Done)
+                .iter()
+                .filter(|&&u| dag.state[u as usize] != State::Done)
                 .count();
             if dag.state[i] == State::Waiting && dag.missing[i] == 0 {
                 dag.state[i] = State::Ready;

@@ -112,6 +112,10 @@ impl Stage for Synthetic {
         toml::Value::Table(t)
     }
 
+    fn reads(&self, _config: &Config) -> Vec<&'static str> {
+        vec![self.reads]
+    }
+
     fn run(&self, config: &Config, ctx: &JobContext) -> Result<Metrics> {
         self.log(&format!("start {}", ctx.id))?;
         let bar = crate::progress::bar(10, self.name);

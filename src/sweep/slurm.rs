@@ -12,6 +12,7 @@
 use super::plan::Plan;
 use super::spec::{Resources, SlurmSpec};
 use super::store::Store;
+use crate::stages::Registry;
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -48,6 +49,7 @@ pub struct SubmitOptions {
 pub fn submit(
     plan: &Plan,
     store: &Store,
+    registry: &Registry,
     slurm: &SlurmSpec,
     opts: &SubmitOptions,
 ) -> Result<Submission> {
@@ -56,15 +58,19 @@ pub fn submit(
     let dir = root.join("tmp/slurm");
     std::fs::create_dir_all(dir.join("logs"))?;
     let mut arrays: Vec<Array> = Vec::new();
-    for job in plan.jobs.iter().filter(|j| !store.is_done(&j.id)) {
+    for (i, job) in plan.jobs.iter().enumerate() {
+        if store.is_done(&job.id) {
+            continue;
+        }
+        store.save_spec(&plan.spec(i, registry)?)?;
         match arrays
             .iter_mut()
-            .find(|a| a.level == job.level && a.stage == job.stage)
+            .find(|a| a.level == job.level && a.stage == job.stage())
         {
             Some(a) => a.jobs.push(job.id.clone()),
             None => arrays.push(Array {
                 level: job.level,
-                stage: job.stage.clone(),
+                stage: job.stage().to_string(),
                 jobs: vec![job.id.clone()],
                 script: PathBuf::new(),
                 slurm_id: None,

@@ -3,7 +3,8 @@
 //! ```text
 //! results/NAME/sweep.toml        the sweep file as last planned
 //! results/NAME/index.csv|.jsonl  one row per run: axis values, status, headline metrics
-//! results/NAME/tmp/plan.json     runs and jobs of that plan (what `tempo status` reports on)
+//! results/NAME/tmp/plan.json     runs and jobs of that plan, compactly (what `tempo status`
+//!                                reports on)
 //! results/NAME/jobs/ID/          finished jobs: job.json, config.toml, summary.json, log.txt,
 //!                                artifacts
 //! results/NAME/tmp/work/         jobs being written (renamed into jobs/ when complete; the next
@@ -11,7 +12,8 @@
 //!                                stopped on request, marked `.stopped`)
 //! results/NAME/tmp/locks/ID.lock held while a process runs job ID
 //! results/NAME/tmp/failed/ID/    the last failed attempt of job ID: error.txt, log.txt
-//! results/NAME/tmp/spec/ID.json  what job ID is (stage, config, upstream): what workers run
+//! results/NAME/tmp/spec/ID.json  what job ID is (stage, config, upstream): what a worker runs,
+//!                                written when the job is handed to one
 //! results/NAME/tmp/slurm/        sbatch scripts, their job lists and task logs
 //! ```
 //!
@@ -24,7 +26,7 @@
 //! Everything but the sweep file and the index lives in `jobs/` and `tmp/`, which git ignores:
 //! a plan of 10,000 runs is megabytes, not something to commit beside a report.
 
-use super::plan::{Job, Plan};
+use super::plan::{JobSpec, Plan};
 use crate::fsio::write_atomic;
 use crate::stages::{Metrics, SUMMARY};
 use anyhow::{Context, Result};
@@ -145,6 +147,17 @@ impl Store {
     /// Whether the job has finished.
     pub fn is_done(&self, id: &str) -> bool {
         self.job_dir(id).is_dir()
+    }
+
+    /// The ids of every finished job, read in one pass over `jobs/` (for looking up many).
+    pub fn done_ids(&self) -> std::collections::HashSet<String> {
+        fs::read_dir(self.root.join("jobs"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| e.path().is_dir())
+            .filter_map(|e| e.file_name().into_string().ok())
+            .collect()
     }
 
     /// The job's metrics, once it is done (stores written before summary.json was the one
@@ -307,19 +320,19 @@ impl Store {
 
     /// Every job's state, in plan order.
     pub fn states(&self, plan: &Plan) -> Result<Vec<JobState>> {
-        let pos = plan.positions();
         let mut states: Vec<JobState> = Vec::with_capacity(plan.jobs.len());
         for job in &plan.jobs {
             let state = if self.is_done(&job.id) {
                 JobState::Done
             } else if self.try_lock(&job.id)?.is_none() {
                 JobState::Running
-            } else if let Some(blocker) = job.upstream.values().find(|u| {
+            } else if let Some(&blocker) = job.upstream.iter().find(|&&u| {
                 matches!(
-                    states[pos[u.as_str()]],
+                    states[u as usize],
                     JobState::Failed(_) | JobState::Skipped(_)
                 )
             }) {
+                let blocker = &plan.jobs[blocker as usize].id;
                 JobState::Skipped(format!("upstream {blocker} did not finish"))
             } else if let Some(e) = self.failure(&job.id) {
                 JobState::Failed(e)
@@ -331,22 +344,33 @@ impl Store {
         Ok(states)
     }
 
-    /// Saves the sweep file and the plan, so `status` can read them back, and each job's
-    /// description as `tmp/spec/ID.json`, which is what `tempo worker` executes: a later plan
-    /// of the same store (another `--only`) replaces the plan but never a queued job's spec.
+    /// Saves the sweep file and the plan, so `status` can read them back.
     pub fn save_plan(&self, plan: &Plan, sweep_source: &str) -> Result<()> {
-        let specs = self.root.join("tmp/spec");
-        fs::create_dir_all(&specs)?;
-        for job in &plan.jobs {
-            let path = specs.join(format!("{}.json", job.id));
-            // Content-addressed: an existing spec of this id is this spec.
-            if !path.exists() {
-                write_atomic(&path, serde_json::to_string(job)?.as_bytes())?;
-            }
-        }
         let _guard = self.store_lock()?;
         write_atomic(&self.root.join("sweep.toml"), sweep_source.as_bytes())?;
-        write_atomic(&self.plan_path(), serde_json::to_string(plan)?.as_bytes())
+        let path = self.plan_path();
+        crate::fsio::write_via(&path, &path.with_extension("json.partial"), |tmp| {
+            let file =
+                File::create(tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+            let mut out = std::io::BufWriter::new(file);
+            plan.write(&mut out)?;
+            out.flush()
+                .with_context(|| format!("cannot write {}", tmp.display()))?;
+            Ok(())
+        })
+    }
+
+    /// Saves the description of a job about to be handed to a worker as `tmp/spec/ID.json`,
+    /// which is what `tempo worker` executes. Content-addressed: an existing spec of this id is
+    /// this spec, so a later plan of the same store never changes a queued job's.
+    pub fn save_spec(&self, spec: &JobSpec) -> Result<()> {
+        let specs = self.root.join("tmp/spec");
+        fs::create_dir_all(&specs)?;
+        let path = specs.join(format!("{}.json", spec.id));
+        if !path.exists() {
+            write_atomic(&path, serde_json::to_string(spec)?.as_bytes())?;
+        }
+        Ok(())
     }
 
     /// Where the last saved plan is.
@@ -354,15 +378,21 @@ impl Store {
         self.root.join("tmp/plan.json")
     }
 
-    /// The description of one job saved by [`Store::save_plan`].
-    pub fn load_job(&self, id: &str) -> Result<Job> {
+    /// The description of one job saved by [`Store::save_spec`]; `None` when none was saved.
+    pub fn load_job(&self, id: &str) -> Result<Option<JobSpec>> {
         let path = self.root.join("tmp/spec").join(format!("{id}.json"));
-        let text = fs::read_to_string(&path)
-            .with_context(|| format!("job {id} was never planned in {}", self.root.display()))?;
-        serde_json::from_str(&text).with_context(|| format!("{} is not a job", path.display()))
+        if !path.exists() {
+            return Ok(None);
+        }
+        let text =
+            fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        serde_json::from_str(&text)
+            .map(Some)
+            .with_context(|| format!("{} is not a job", path.display()))
     }
 
-    /// The plan saved by the last `plan`/`run`/`submit` on this store.
+    /// The plan saved by the last `plan`/`run`/`submit` on this store. A plan of an older
+    /// layout is planned again from the saved sweep file (job ids do not depend on the layout).
     pub fn load_plan(&self) -> Result<Plan> {
         let path = self.plan_path();
         let text = fs::read_to_string(&path).with_context(|| {
@@ -371,7 +401,14 @@ impl Store {
                 path.display()
             )
         })?;
-        serde_json::from_str(&text).with_context(|| format!("{} is not a plan", path.display()))
+        match Plan::read(&text).with_context(|| format!("{} is not a plan", path.display()))? {
+            Some(plan) => Ok(plan),
+            None => {
+                let sweep_file = self.root.join("sweep.toml");
+                let spec = super::SweepSpec::parse(&sweep_file, self.sweep_source()?)?;
+                Ok(super::plan::plan(&spec, &super::registry_for(&spec), &[])?)
+            }
+        }
     }
 
     /// The sweep file saved with the plan.
@@ -399,14 +436,13 @@ impl Store {
         for run in &plan.runs {
             let mut row = BTreeMap::new();
             row.insert("run".to_string(), run.index.into());
-            for (k, v) in &run.labels {
-                add_column(&mut columns, k);
-                row.insert(k.clone(), serde_json::to_value(v)?);
+            for (k, v) in plan.labels(run) {
+                add_column(&mut columns, &k);
+                row.insert(k, serde_json::to_value(v)?);
             }
-            let run_states: Vec<&JobState> = run
-                .jobs
-                .values()
-                .map(|id| &states[pos[id.as_str()]])
+            let run_states: Vec<&JobState> = plan
+                .run_jobs(run)
+                .map(|j| &states[pos[j.id.as_str()]])
                 .collect();
             let status = ["failed", "skipped", "running", "pending"]
                 .into_iter()
@@ -414,7 +450,8 @@ impl Store {
                 .unwrap_or("done");
             row.insert("status".into(), status.into());
             let mut warnings = Vec::new();
-            for (stage, id) in &run.jobs {
+            for job in plan.run_jobs(run) {
+                let (stage, id) = (job.stage(), &job.id);
                 let c = format!("{stage}:job");
                 add_column(&mut columns, &c);
                 row.insert(c, id.clone().into());
@@ -489,7 +526,7 @@ impl Store {
     }
 
     /// Writes the descriptive files of a job into its work folder.
-    pub fn describe_job(&self, job: &Job, work: &Path, extra: serde_json::Value) -> Result<()> {
+    pub fn describe_job(&self, job: &JobSpec, work: &Path, extra: serde_json::Value) -> Result<()> {
         let mut desc = serde_json::json!({
             "id": job.id,
             "stage": job.stage,

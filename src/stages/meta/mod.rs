@@ -235,9 +235,13 @@ impl Stage for MetaStage {
     }
 
     fn section(&self, config: &Config) -> toml::Value {
+        sections(config, &self.reads(config))
+    }
+
+    fn reads(&self, config: &Config) -> Vec<&'static str> {
         match config.meta.base {
-            BaseMode::Frozen => sections(config, &["meta"]),
-            BaseMode::Cotrain => sections(config, &["meta", "base"]),
+            BaseMode::Frozen => vec!["meta"],
+            BaseMode::Cotrain => vec!["meta", "base"],
         }
     }
 
