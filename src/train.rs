@@ -174,7 +174,7 @@ impl From<f32> for Bits {
 }
 
 /// Fits `model` to `objective` under `schedule`; with a `dir`, logs, checkpoints and resumes there.
-pub fn fit<M: Trainable, O: Objective<M>>(
+pub fn fit<M: Trainable + Send, O: Objective<M> + Send>(
     model: &mut M,
     objective: &mut O,
     schedule: &Schedule,
@@ -225,32 +225,36 @@ pub fn fit<M: Trainable, O: Objective<M>>(
             }
             .into());
         }
-        let batch = objective.batch(model, state.step)?;
-        let (mut grads, parts) = {
-            let mut t = Tape::new(model.store());
-            let (loss, parts) = objective.loss(model, &mut t, &batch, state.step);
-            let value = t.value(loss)[0];
-            if !value.is_finite() {
+        // The step runs in a pool of the job's current thread grant (which may have grown).
+        let (parts, norm) = job.in_pool(|| -> Result<_> {
+            let batch = objective.batch(model, state.step)?;
+            let (mut grads, parts) = {
+                let mut t = Tape::new(model.store());
+                let (loss, parts) = objective.loss(model, &mut t, &batch, state.step);
+                let value = t.value(loss)[0];
+                if !value.is_finite() {
+                    bail!(
+                        "{} training diverged: the loss is {value} at step {}; {}",
+                        s.label,
+                        state.step,
+                        s.diverged_hint
+                    );
+                }
+                (t.backward(loss)?, parts)
+            };
+            // At an infinite bound clipping only measures the norm.
+            let norm = clip_grad_norm(&mut grads, max_norm);
+            if !norm.is_finite() {
                 bail!(
-                    "{} training diverged: the loss is {value} at step {}; {}",
+                    "{} training diverged: the gradient norm is {norm} at step {}; {}",
                     s.label,
                     state.step,
                     s.diverged_hint
                 );
             }
-            (t.backward(loss)?, parts)
-        };
-        // At an infinite bound clipping only measures the norm.
-        let norm = clip_grad_norm(&mut grads, max_norm);
-        if !norm.is_finite() {
-            bail!(
-                "{} training diverged: the gradient norm is {norm} at step {}; {}",
-                s.label,
-                state.step,
-                s.diverged_hint
-            );
-        }
-        adam.step(model.store_mut(), &grads);
+            adam.step(model.store_mut(), &grads);
+            Ok((parts, norm))
+        })?;
         state.step += 1;
         accumulate(&mut state, &parts, norm);
         pb.inc(1);

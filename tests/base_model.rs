@@ -378,3 +378,41 @@ fn probes_find_linearly_encoded_labels_and_not_random_ones() {
         "labels unrelated to the features stay near chance: {acc} on {te}"
     );
 }
+
+/// The sweep's scheduler may raise a running job's thread grant; the training loop's next step
+/// then runs on more threads, and the model ends bit-identical to one trained on its first grant.
+#[test]
+fn a_grant_raised_mid_training_changes_no_bit() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let cfg = config();
+    let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let w = |m: &BaseModel| tempo::tensor::io::to_bytes(&m.store).unwrap();
+    let steady = tempfile::tempdir().unwrap();
+    let a = one.install(|| train_in(&cfg, &d, 30, steady.path()).unwrap());
+    let grown = tempfile::tempdir().unwrap();
+    let grant = Arc::new(AtomicUsize::new(1));
+    let job = JobContext::detached(grown.path()).granted(grant.clone());
+    let log = grown.path().join("metrics.jsonl");
+    let (b, changes) = std::thread::scope(|scope| {
+        // Raised once the loop has logged its first validation (step 2 of 30).
+        scope.spawn(|| {
+            while !log.exists() {
+                std::thread::sleep(std::time::Duration::from_millis(1));
+            }
+            grant.store(2, Ordering::Relaxed);
+        });
+        one.install(|| {
+            let (m, _) = tempo::stages::base::train::train(&small_training(&cfg, 30), &d, &job)
+                .unwrap();
+            (m, job.grant_changes())
+        })
+    });
+    assert_eq!(changes.len(), 1, "{changes:?}");
+    assert_eq!(changes[0].1, 2);
+    assert_eq!(w(&a), w(&b));
+}

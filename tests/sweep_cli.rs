@@ -407,6 +407,39 @@ fn status_shows_each_running_jobs_threads() {
 }
 
 #[test]
+fn a_child_job_grows_onto_cores_its_ended_sibling_leaves_idle() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("s.toml"),
+        "name = \"s\"\npreset = \"ci\"\nseeds = [0, 1]\n[selftest]\nsleep_ms = 400\n\
+         slow_when = { \"data.seed\" = 1 }\n",
+    )
+    .unwrap();
+    run(dir.path(), &["run", "s.toml", "--cores", "2"]);
+    let store = dir.path().join("results/s/jobs");
+    let read = |id: &str, file: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(store.join(id).join(file)).unwrap()).unwrap()
+    };
+    let mut most = Vec::new();
+    for id in done_jobs(&dir.path().join("results/s")) {
+        let (desc, summary) = (read(&id, "job.json"), read(&id, "summary.json"));
+        if id.starts_with("beta-") {
+            assert_eq!(desc["threads"], 1, "{id}");
+            most.push((
+                summary["seed"].as_u64(),
+                summary["pool_threads_max"].as_u64(),
+            ));
+        }
+    }
+    most.sort();
+    assert_eq!(
+        most,
+        [(Some(0), Some(1)), (Some(1), Some(2))],
+        "the slow beta's child took the second core through its stdin"
+    );
+}
+
+#[test]
 fn only_selects_what_runs_never_what_the_store_remembers() {
     let dir = tempfile::tempdir().unwrap();
     write_sweep(dir.path(), 4, 0);

@@ -232,14 +232,31 @@ fn a_stop_request_starts_nothing_and_loses_nothing() {
     assert_eq!(s.ran.len(), 3);
 }
 
-/// One finished job as the thread budget's tests see it: its threads (job.json), the pool the
-/// stage really ran in (its summary), and when it ran.
+/// One finished job as the thread budget's tests see it: its threads at start (job.json), the
+/// pool the stage started in and the largest it ran a step in (its summary), when it ran, and
+/// each raise of its grant that a step ran under (job.json's `grants`).
 struct Ran {
     stage: String,
     threads: usize,
     pool: usize,
+    pool_max: usize,
     from: f64,
     to: f64,
+    grants: Vec<(f64, usize)>,
+}
+
+impl Ran {
+    /// The threads the job ran with at time `t` (0 outside its run).
+    fn threads_at(&self, t: f64) -> usize {
+        if t < self.from || t >= self.to - 0.002 {
+            return 0;
+        }
+        self.grants
+            .iter()
+            .rev()
+            .find(|(at, _)| *at <= t)
+            .map_or(self.threads, |&(_, n)| n)
+    }
 }
 
 /// Runs a selftest sweep on `cores` cores (`fixed`: `--threads-per-job`); every job, plan order.
@@ -273,23 +290,28 @@ fn run_budgeted(text: &str, cores: usize, fixed: Option<usize>) -> Vec<Ran> {
                 stage: j.stage().to_string(),
                 threads: desc["threads"].as_u64().unwrap() as usize,
                 pool: summary["pool_threads"].as_u64().unwrap() as usize,
+                pool_max: summary["pool_threads_max"].as_u64().unwrap() as usize,
                 from,
                 to: from + desc["seconds"].as_f64().unwrap(),
+                grants: desc["grants"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|g| (g[0].as_f64().unwrap(), g[1].as_u64().unwrap() as usize))
+                    .collect(),
             }
         })
         .collect()
 }
 
-/// The most threads held at once, over every job's start (a job holds its threads from its start
-/// to its end; 2 ms of slack for the two clocks a job's times come from).
+/// The most threads run with at once, over every moment a job started or grew (2 ms of slack
+/// at a job's end for the two clocks its times come from).
 fn peak(jobs: &[Ran]) -> usize {
-    jobs.iter()
-        .map(|a| {
-            jobs.iter()
-                .filter(|b| b.from <= a.from && a.from < b.to - 0.002)
-                .map(|b| b.threads)
-                .sum()
-        })
+    let moments = jobs
+        .iter()
+        .flat_map(|a| std::iter::once(a.from).chain(a.grants.iter().map(|g| g.0)));
+    moments
+        .map(|t| jobs.iter().map(|b| b.threads_at(t)).sum())
         .max()
         .unwrap_or(0)
 }
@@ -349,4 +371,33 @@ fn the_thread_budget_gives_free_cores_to_the_jobs_that_can_start() {
         }
     }
     assert_eq!(peak(&wide), 2, "the wide level kept both cores busy");
+}
+
+#[test]
+fn a_running_job_grows_onto_the_cores_its_ended_siblings_leave_idle() {
+    // Alpha alone on both cores, then two betas on one each; the seed-1 beta runs five times as
+    // long and takes the other core once its sibling has ended.
+    let text = "preset = \"ci\"\nseed_keys = [\"data.seed\"]\nseeds = [0, 1]\n[selftest]\n\
+                sleep_ms = 300\nslow_when = { \"data.seed\" = 1 }\n";
+    let jobs = run_budgeted(text, 2, None);
+    let (fast, slow) = (&jobs[1], &jobs[2]);
+    assert_eq!((fast.threads, slow.threads), (1, 1));
+    assert_eq!(
+        (fast.pool_max, slow.pool_max),
+        (1, 2),
+        "only the slow beta grew"
+    );
+    assert_eq!(slow.grants.len(), 1, "{:?}", slow.grants);
+    assert!(
+        slow.grants[0].0 >= fast.to - 0.002,
+        "it grew after its sibling ended"
+    );
+    assert!(
+        peak(&jobs) <= 2,
+        "{} threads at once on 2 cores",
+        peak(&jobs)
+    );
+    // A fixed count never grows.
+    let fixed = run_budgeted(text, 2, Some(1));
+    assert!(fixed.iter().all(|j| j.pool_max == 1 && j.grants.is_empty()));
 }

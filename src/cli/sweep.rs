@@ -14,6 +14,8 @@ use crate::sweep::{JobState, Store, SweepSpec, registry_for};
 use anyhow::{Context, Result, bail};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicUsize;
 
 /// Which sweep, and where its results go.
 #[derive(clap::Args, Clone, Debug)]
@@ -46,7 +48,8 @@ pub struct RunArgs {
     pub sweep: SweepArgs,
     /// Jobs at once, at most [default: one per core]. A job that starts gets the cores free at
     /// that moment, shared with the jobs starting beside it: a lone job gets them all, a wide
-    /// level runs one job per core (docs/architecture.md, "Thread budget").
+    /// level runs one job per core; cores no ready job can use go to the running jobs
+    /// (docs/architecture.md, "Thread budget").
     #[arg(long, short = 'j', value_parser = clap::value_parser!(u64).range(1..))]
     pub jobs: Option<u64>,
     /// Threads of all running jobs together, at most (default: all this machine's cores).
@@ -443,7 +446,11 @@ impl WorkerArgs {
         } else {
             store.lock(&job.id)?
         };
-        let outcome = exec.run(job, &lock, &job_pool(self.threads)?)?;
+        let grant = Arc::new(AtomicUsize::new(self.threads));
+        if self.child {
+            child::follow_grants(&grant);
+        }
+        let outcome = exec.run(job, &lock, &job_pool(self.threads)?, &grant)?;
         // No index update here: a thousand tasks each rebuilding it would serialise on the
         // store lock; `submit` queues one `tempo status` after the last array instead.
         drop(lock);

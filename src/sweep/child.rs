@@ -8,19 +8,21 @@
 //! and, on a second Ctrl-C, another (the child exits at once); a scheduler killed outright
 //! (SIGKILL) takes its children with it. Its progress bars arrive as
 //! marked lines on its stderr (crate::progress), the rest of which is kept for the error message
-//! of a child that died.
+//! of a child that died. A raised thread grant goes the other way, as a `threads N` line on its
+//! stdin ([`follow_grants`]).
 
 use super::exec::Outcome;
 use super::plan::JobSpec;
 use super::store::Store;
 use anyhow::{Context, Result};
 use std::collections::VecDeque;
+use std::io::Write;
 use std::io::{BufRead, BufReader};
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::Path;
 use std::process::{Command, Stdio};
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// The exit statuses of `tempo worker --child`.
@@ -50,6 +52,22 @@ pub mod exit {
             Outcome::Failed(_) => FAILED,
         }
     }
+}
+
+/// In the child: raises `grant` to each `threads N` line the scheduler writes on stdin, until
+/// stdin closes.
+pub fn follow_grants(grant: &Arc<AtomicUsize>) {
+    let grant = grant.clone();
+    std::thread::spawn(move || {
+        for line in std::io::stdin().lock().lines().map_while(Result::ok) {
+            if let Some(n) = line
+                .strip_prefix("threads ")
+                .and_then(|n| n.trim().parse().ok())
+            {
+                grant.store(n, Ordering::Relaxed);
+            }
+        }
+    });
 }
 
 /// The running children, for the second Ctrl-C.
@@ -87,14 +105,16 @@ pub struct ChildRun<'a> {
 }
 
 impl ChildRun<'_> {
-    /// Runs `job` with `threads` threads in a child process (which reads the job's spec, saved
-    /// here); `on_progress` gets each progress line the child draws.
+    /// Runs `job` in a child process (which reads the job's spec, saved here) with the threads
+    /// `grant` holds, passing on each raise of it; `on_progress` gets each progress line the
+    /// child draws.
     pub fn run(
         &self,
         job: &JobSpec,
-        threads: usize,
+        grant: &AtomicUsize,
         on_progress: &(dyn Fn(&str) + Sync),
     ) -> Result<Outcome> {
+        let threads = grant.load(Ordering::Relaxed);
         let started = Instant::now();
         self.store.save_spec(job)?;
         let mut cmd = Command::new(self.exe);
@@ -103,7 +123,7 @@ impl ChildRun<'_> {
             .arg(self.store.root())
             .args(["--job", &job.id, "--threads", &threads.to_string()])
             .args(["--retries", &self.retries.to_string(), "--child"])
-            .stdin(Stdio::null())
+            .stdin(Stdio::piped())
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .process_group(0);
@@ -131,6 +151,8 @@ impl ChildRun<'_> {
         let pid = child.id();
         CHILDREN.lock().unwrap_or_else(|e| e.into_inner()).push(pid);
         let stderr = child.stderr.take().expect("stderr is piped");
+        let mut stdin = child.stdin.take().expect("stdin is piped");
+        let mut told = threads;
         let tail = Mutex::new(VecDeque::new());
         let status = std::thread::scope(|scope| {
             scope.spawn(|| {
@@ -155,6 +177,12 @@ impl ChildRun<'_> {
                 if !forwarded && self.stop.load(Ordering::Relaxed) {
                     interrupt(pid);
                     forwarded = true;
+                }
+                let now = grant.load(Ordering::Relaxed);
+                if now != told {
+                    // A child that has just exited cannot read it; its status comes next.
+                    let _ = writeln!(stdin, "threads {now}");
+                    told = now;
                 }
                 std::thread::sleep(Duration::from_millis(20));
             }

@@ -13,7 +13,7 @@ use crate::stages::{Config, Registry, Stage};
 use anyhow::{Result, anyhow};
 use std::collections::BTreeMap;
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, AtomicUsize};
 use std::sync::{Arc, Mutex};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
@@ -87,8 +87,16 @@ pub struct Executor<'a> {
 impl Executor<'_> {
     /// Runs `job` inside `pool` (its thread budget) while holding its lock (taken by the
     /// caller), unless it is already done. The lock file names the holder and its threads, which
-    /// `tempo status` shows.
-    pub fn run(&self, job: &JobSpec, lock: &JobLock, pool: &rayon::ThreadPool) -> Result<Outcome> {
+    /// `tempo status` shows. `grant` is the job's thread grant, which the scheduler may raise
+    /// while it runs (a training loop's next step then runs on more threads; job.json records
+    /// each change as `grants`).
+    pub fn run(
+        &self,
+        job: &JobSpec,
+        lock: &JobLock,
+        pool: &rayon::ThreadPool,
+        grant: &Arc<AtomicUsize>,
+    ) -> Result<Outcome> {
         let threads = pool.current_num_threads();
         if self.store.is_done(&job.id) {
             return Ok(Outcome::AlreadyDone);
@@ -123,7 +131,8 @@ impl Executor<'_> {
                 upstream.clone(),
                 threads,
                 self.stop.clone(),
-            )?;
+            )?
+            .granted(grant.clone());
             ctx.log(format!(
                 "job {} attempt {} of {}, {threads} threads",
                 job.id,
@@ -143,6 +152,7 @@ impl Executor<'_> {
                         &work,
                         serde_json::json!({
                             "threads": threads,
+                            "grants": ctx.grant_changes(),
                             "attempt": attempt + 1,
                             "started_unix": started_unix,
                             "seconds": seconds,

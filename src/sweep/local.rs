@@ -4,8 +4,9 @@
 //! Threads follow the DAG (docs/architecture.md, "Thread budget"): a job that starts gets a share
 //! of the cores free at that moment, split evenly among the jobs that can start with it, so a lone
 //! job gets every core, a wide level runs one job per core, and the running jobs never hold more
-//! than `cores` threads in total. A job keeps its threads until it ends (a rayon pool does not
-//! grow); `threads_per_job` fixes the count instead (numbers do not depend on it). A failing or
+//! than `cores` threads in total; cores that nothing ready can use go to the running jobs, whose
+//! training loops run their next step on them (`JobContext::in_pool`). `threads_per_job` fixes
+//! the count instead (numbers do not depend on it). A failing or
 //! panicking job is recorded and its dependents skipped; everything else goes on; with
 //! `isolate`, each job runs in a child process ([`super::child`]), so even an abort or a kill is
 //! just that job's failure. A job another process holds the lock of (a second `tempo run`, a
@@ -21,7 +22,7 @@ use anyhow::Result;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::collections::{BTreeSet, HashMap};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 
@@ -109,6 +110,7 @@ pub fn run_local(
         running: 0,
         budget: Budget::new(opts.cores, opts.threads_per_job),
         threads: vec![0; plan.jobs.len()],
+        grants: vec![None; plan.jobs.len()],
         elsewhere: Vec::new(),
     };
     let exec = Executor {
@@ -125,7 +127,7 @@ pub fn run_local(
         stop,
         progress: opts.report == Report::Bars,
     });
-    let (to_workers, from_coordinator) = mpsc::channel::<(usize, JobLock, usize)>();
+    let (to_workers, from_coordinator) = mpsc::channel::<(usize, JobLock, Arc<AtomicUsize>)>();
     let from_coordinator = Mutex::new(from_coordinator);
     let (to_coordinator, results) = mpsc::channel::<(usize, Result<Outcome>)>();
 
@@ -142,16 +144,17 @@ pub fn run_local(
                         .lock()
                         .unwrap_or_else(|e| e.into_inner())
                         .recv();
-                    let Ok((i, lock, threads)) = next else { break };
+                    let Ok((i, lock, grant)) = next else { break };
                     let outcome = plan.spec(i, registry).and_then(|job| match child {
                         Some(child) => {
                             // The child takes the lock itself.
                             drop(lock);
-                            child.run(&job, threads, &|line| reporter.progress(&job.id, line))
+                            child.run(&job, &grant, &|line| reporter.progress(&job.id, line))
                         }
                         None => {
+                            let threads = grant.load(Ordering::Relaxed);
                             let outcome = pools.take(threads).and_then(|pool| {
-                                let outcome = exec.run(&job, &lock, &pool);
+                                let outcome = exec.run(&job, &lock, &pool, &grant);
                                 pools.give(pool);
                                 outcome
                             });
@@ -171,6 +174,7 @@ pub fn run_local(
             let stopping = stop.load(Ordering::Relaxed);
             if !stopping {
                 c.dispatch(k, &to_workers)?;
+                c.grow();
             }
             if c.running == 0 && (stopping || (c.dag.ready.is_empty() && c.elsewhere.is_empty())) {
                 break;
@@ -203,6 +207,8 @@ struct Coordinator<'a> {
     budget: Budget,
     /// Threads each running job holds (0 for the others).
     threads: Vec<usize>,
+    /// The grant of each running job, which its worker passes on (None for the others).
+    grants: Vec<Option<Arc<AtomicUsize>>>,
     /// Ready jobs whose lock another process holds.
     elsewhere: Vec<usize>,
 }
@@ -213,7 +219,7 @@ impl Coordinator<'_> {
     fn dispatch(
         &mut self,
         k: usize,
-        to_workers: &mpsc::Sender<(usize, JobLock, usize)>,
+        to_workers: &mpsc::Sender<(usize, JobLock, Arc<AtomicUsize>)>,
     ) -> Result<()> {
         let room = self.budget.startable(k - self.running);
         let mut starting = Vec::new();
@@ -241,18 +247,42 @@ impl Coordinator<'_> {
             self.dag.state[i] = State::Running;
             self.running += 1;
             self.threads[i] = threads;
+            let grant = Arc::new(AtomicUsize::new(threads));
+            self.grants[i] = Some(grant.clone());
             self.reporter.start(&self.plan.jobs[i].id, threads);
             to_workers
-                .send((i, lock, threads))
+                .send((i, lock, grant))
                 .expect("workers live until the channel closes");
         }
         Ok(())
+    }
+
+    /// Gives the cores that nothing ready can use to the running jobs, split evenly (the earlier
+    /// in plan order taking the remainder): a training loop's next step runs on them.
+    fn grow(&mut self) {
+        if !self.dag.ready.is_empty() {
+            return;
+        }
+        let running: Vec<usize> = (0..self.threads.len())
+            .filter(|&i| self.threads[i] > 0)
+            .collect();
+        let extra = self.budget.spare(running.len());
+        for (&i, more) in running.iter().zip(extra) {
+            if more > 0 {
+                self.threads[i] += more;
+                if let Some(g) = &self.grants[i] {
+                    g.store(self.threads[i], Ordering::Relaxed);
+                }
+                self.reporter.grow(&self.plan.jobs[i].id, self.threads[i]);
+            }
+        }
     }
 
     /// Records how a job this process ran ended.
     fn record(&mut self, i: usize, outcome: Result<Outcome>) {
         self.running -= 1;
         self.budget.give(std::mem::take(&mut self.threads[i]));
+        self.grants[i] = None;
         let id = self.plan.jobs[i].id.clone();
         let outcome = outcome.unwrap_or_else(|e| Outcome::Failed(format!("job {id}: {e:#}")));
         match outcome {
@@ -377,6 +407,19 @@ impl Budget {
         shares
     }
 
+    /// Takes every free core for `n` running jobs to grow by, split as evenly as possible with the
+    /// earlier jobs getting the remainder (nothing under a fixed count: it never changes).
+    pub fn spare(&mut self, n: usize) -> Vec<usize> {
+        if self.fixed.is_some() || n == 0 {
+            return vec![0; n];
+        }
+        let shares = (0..n)
+            .map(|j| self.free / n + usize::from(j < self.free % n))
+            .collect();
+        self.free = 0;
+        shares
+    }
+
     /// Returns the cores of a job that ended with `threads` threads.
     pub fn give(&mut self, threads: usize) {
         if threads > 0 {
@@ -496,6 +539,13 @@ impl Reporter {
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .insert(id.to_string(), bar);
+    }
+
+    /// A running job's grant was raised.
+    fn grow(&self, id: &str, threads: usize) {
+        if let Some(bar) = self.bars.lock().unwrap_or_else(|e| e.into_inner()).get(id) {
+            bar.set_prefix(format!("{id} ({})", threads_label(threads)));
+        }
     }
 
     /// A child job's latest progress line, shown on its bar.

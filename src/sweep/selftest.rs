@@ -2,7 +2,8 @@
 //! in a sweep file (they replace the pipeline's stages for that sweep).
 //!
 //! `alpha` depends on the `env` section, `beta` on the `data` section and on `alpha`'s output.
-//! Both sleep for `sleep_ms`, may be told to fail, panic or abort their process for chosen runs, and append
+//! Both sleep for `sleep_ms` in ten steps (each in the job's current thread grant), may be told to
+//! be slow, fail, panic or abort their process for chosen runs, and append
 //! `start ID` / `end ID` lines to an optional log, so tests can count executions per job across
 //! processes (resume after SIGKILL, concurrent `tempo run`, Slurm workers) without real models.
 
@@ -32,6 +33,9 @@ pub struct SelfTest {
     /// A job aborts its process when all keys match (same form): what a failed allocation does.
     #[serde(default)]
     pub abort_when: toml::Table,
+    /// A job sleeps five times as long when all keys match (same form).
+    #[serde(default)]
+    pub slow_when: toml::Table,
 }
 
 impl SelfTest {
@@ -119,8 +123,18 @@ impl Stage for Synthetic {
     fn run(&self, config: &Config, ctx: &JobContext) -> Result<Metrics> {
         self.log(&format!("start {}", ctx.id))?;
         let bar = crate::progress::bar(10, self.name);
+        let slow = if self.matches(&self.test.slow_when, config) {
+            5
+        } else {
+            1
+        };
+        // Ten "steps", each in the job's current grant, as a training loop runs them.
+        let mut most = 0;
         for _ in 0..10 {
-            std::thread::sleep(Duration::from_millis(self.test.sleep_ms / 10));
+            most = most.max(ctx.in_pool(|| {
+                std::thread::sleep(Duration::from_millis(slow * self.test.sleep_ms / 10));
+                rayon::current_num_threads()
+            }));
             bar.inc(1);
         }
         bar.finish_and_clear();
@@ -147,6 +161,7 @@ impl Stage for Synthetic {
         m.insert("threads".into(), ctx.threads.into());
         // What the stage really runs in, which the thread budget's tests compare with `threads`.
         m.insert("pool_threads".into(), rayon::current_num_threads().into());
+        m.insert("pool_threads_max".into(), most.into());
         m.insert("seed".into(), config.data.seed.into());
         Ok(m)
     }
