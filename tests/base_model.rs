@@ -407,8 +407,8 @@ fn a_grant_raised_mid_training_changes_no_bit() {
             grant.store(2, Ordering::Relaxed);
         });
         one.install(|| {
-            let (m, _) = tempo::stages::base::train::train(&small_training(&cfg, 30), &d, &job)
-                .unwrap();
+            let (m, _) =
+                tempo::stages::base::train::train(&small_training(&cfg, 30), &d, &job).unwrap();
             (m, job.grant_changes())
         })
     });

@@ -401,3 +401,52 @@ fn a_running_job_grows_onto_the_cores_its_ended_siblings_leave_idle() {
     let fixed = run_budgeted(text, 2, Some(1));
     assert!(fixed.iter().all(|j| j.pool_max == 1 && j.grants.is_empty()));
 }
+
+/// A full disk, played by /dev/full: the temporary a write goes through is a link to it.
+fn full_disk_at(path: &Path) {
+    std::os::unix::fs::symlink("/dev/full", path).unwrap();
+}
+
+#[test]
+fn a_job_whose_results_meet_a_full_disk_is_recorded_as_failed_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, registry, p) = planned("preset = \"ci\"\n[selftest]\n");
+    let store = Store::open(&dir.path().join("store")).unwrap();
+    let alpha = p.jobs[0].id.clone();
+    // The work folder this process will use, kept (as a stopped attempt's is) with its
+    // summary's temporary on the full disk.
+    let work = store.work_dir_of(&alpha, std::process::id());
+    std::fs::create_dir_all(&work).unwrap();
+    std::fs::write(work.join(".stopped"), "").unwrap();
+    full_disk_at(&work.join(format!("summary.tmp{}", std::process::id())));
+    let s = run_local(
+        &p,
+        &store,
+        &registry,
+        &opts(1, 0),
+        &Arc::new(AtomicBool::new(false)),
+    )
+    .unwrap();
+    assert_eq!(s.failed.len(), 1, "{:?}", s.failed);
+    assert_eq!(s.skipped.len(), 1, "beta needs alpha");
+    let error = store.failure(&alpha).unwrap();
+    assert!(error.contains("No space left on device"), "{error}");
+    assert!(error.contains("summary.tmp"), "{error}");
+    assert!(matches!(store.states(&p).unwrap()[0], JobState::Failed(_)));
+    assert!(!store.is_done(&alpha));
+
+    // The index's temporary on the full disk: an error naming it, and nothing left behind.
+    let root = store.root();
+    full_disk_at(&root.join(format!("index.tmp{}", std::process::id())));
+    let e = format!("{:#}", store.write_index(&p).unwrap_err());
+    assert!(
+        e.contains("index.tmp") && e.contains("No space left on device"),
+        "{e}"
+    );
+    let left: Vec<_> = std::fs::read_dir(root)
+        .unwrap()
+        .flatten()
+        .filter(|f| f.file_name().to_string_lossy().contains(".tmp"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}

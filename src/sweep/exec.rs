@@ -146,22 +146,30 @@ impl Executor<'_> {
             let seconds = started.elapsed().as_secs_f64();
             let error = match result {
                 Ok(Ok(metrics)) => {
-                    crate::stages::write_summary(&work, &metrics)?;
-                    self.store.describe_job(
-                        job,
-                        &work,
-                        serde_json::json!({
-                            "threads": threads,
-                            "grants": ctx.grant_changes(),
-                            "attempt": attempt + 1,
-                            "started_unix": started_unix,
-                            "seconds": seconds,
-                            "host": hostname(),
-                        }),
-                    )?;
-                    drop(ctx);
-                    self.store.commit(&job.id, &work, lock)?;
-                    return Ok(Outcome::Done { seconds });
+                    // Storing the result can fail too (a full disk): that is the attempt's
+                    // failure, recorded like the stage's own.
+                    let stored = crate::stages::write_summary(&work, &metrics).and_then(|()| {
+                        self.store.describe_job(
+                            job,
+                            &work,
+                            serde_json::json!({
+                                "threads": threads,
+                                "grants": ctx.grant_changes(),
+                                "attempt": attempt + 1,
+                                "started_unix": started_unix,
+                                "seconds": seconds,
+                                "host": hostname(),
+                            }),
+                        )
+                    });
+                    match stored {
+                        Ok(()) => {
+                            drop(ctx);
+                            self.store.commit(&job.id, &work, lock)?;
+                            return Ok(Outcome::Done { seconds });
+                        }
+                        Err(e) => format!("its results could not be stored: {e:#}"),
+                    }
                 }
                 Ok(Err(e)) if crate::train::is_stopped(&e) => {
                     ctx.log(format!("{e:#}; the next attempt continues in this folder"));

@@ -276,12 +276,16 @@ impl Store {
         error: &str,
         _lock: &JobLock,
     ) -> Result<()> {
-        fs::write(work.join("error.txt"), error)?;
+        let path = work.join("error.txt");
+        let written =
+            fs::write(&path, error).with_context(|| format!("cannot write {}", path.display()));
+        // Moved even when the error could not be written (a full disk): the job still counts as
+        // failed (`Store::failure`).
         let dest = self.failed_dir(id);
         fs::remove_dir_all(&dest).ok();
         fs::rename(work, &dest)
             .with_context(|| format!("cannot move {} to {}", work.display(), dest.display()))?;
-        Ok(())
+        written
     }
 
     fn failed_dir(&self, id: &str) -> PathBuf {
@@ -315,7 +319,15 @@ impl Store {
 
     /// The error of the job's last failed attempt, if it has not succeeded since.
     pub fn failure(&self, id: &str) -> Option<String> {
-        fs::read_to_string(self.failed_dir(id).join("error.txt")).ok()
+        let dir = self.failed_dir(id);
+        match fs::read_to_string(dir.join("error.txt")) {
+            Ok(error) => Some(error),
+            Err(e) if dir.is_dir() => Some(format!(
+                "failed, and its error could not be recorded ({}: {e})",
+                dir.join("error.txt").display()
+            )),
+            Err(_) => None,
+        }
     }
 
     /// Every job's state, in plan order.
@@ -539,8 +551,12 @@ impl Store {
         if let (Some(d), serde_json::Value::Object(e)) = (desc.as_object_mut(), extra) {
             d.extend(e);
         }
-        fs::write(work.join("job.json"), serde_json::to_string_pretty(&desc)?)?;
-        fs::write(work.join("config.toml"), job.config.to_toml())?;
+        let write = |name: &str, text: String| {
+            let path = work.join(name);
+            fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))
+        };
+        write("job.json", serde_json::to_string_pretty(&desc)?)?;
+        write("config.toml", job.config.to_toml())?;
         Ok(())
     }
 }
