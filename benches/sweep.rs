@@ -75,6 +75,10 @@ fn main() -> anyhow::Result<()> {
     let wanted = |part: &str| named.is_empty() || named.contains(&part);
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     println!("load average at start: {}", load_average());
+    // First, while this process's memory is still small: the part measures its peak.
+    if wanted("scale") {
+        scale()?;
+    }
     if wanted("planning") {
         planning(cores)?;
     }
@@ -83,9 +87,6 @@ fn main() -> anyhow::Result<()> {
     }
     if wanted("budget") {
         budget(cores, reps)?;
-    }
-    if wanted("scale") {
-        scale()?;
     }
     println!("load average at end: {}", load_average());
     Ok(())

@@ -450,3 +450,36 @@ fn a_job_whose_results_meet_a_full_disk_is_recorded_as_failed_naming_the_file() 
         .collect();
     assert!(left.is_empty(), "{left:?}");
 }
+
+#[test]
+fn a_job_heading_a_longer_chain_starts_before_a_leaf_beside_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("exec.log");
+    // Group b's alpha comes first in plan order but nothing waits on it; group a's alpha has a
+    // beta after it.
+    let (_, registry, p) = planned(&format!(
+        "preset = \"ci\"\n[selftest]\nlog = {log:?}\n[ablations.b]\nstages = [\"alpha\"]\n\
+         env.max_steps = 60\n[ablations.a]\n"
+    ));
+    let ids: Vec<&str> = p.jobs.iter().map(|j| j.id.as_str()).collect();
+    assert_eq!(ids.len(), 3);
+    let store = Store::open(&dir.path().join("store")).unwrap();
+    let one = LocalOptions {
+        cores: 1,
+        ..opts(1, 0)
+    };
+    run_local(
+        &p,
+        &store,
+        &registry,
+        &one,
+        &Arc::new(AtomicBool::new(false)),
+    )
+    .unwrap();
+    let started: Vec<String> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .filter_map(|l| l.strip_prefix("start ").map(str::to_string))
+        .collect();
+    assert_eq!(started, [ids[1], ids[0], ids[2]], "plan order: {ids:?}");
+}

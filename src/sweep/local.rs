@@ -1,5 +1,6 @@
 //! The local scheduler ("schedule" in the data flow): a pool of `--jobs k` workers that runs
-//! ready jobs in dependency order on this machine.
+//! ready jobs in dependency order on this machine, those heading the longest chain of jobs still
+//! to come first.
 //!
 //! Threads follow the DAG (docs/architecture.md, "Thread budget"): a job that starts gets a share
 //! of the cores free at that moment, split evenly among the jobs that can start with it, so a lone
@@ -20,6 +21,7 @@ use super::store::{JobLock, Store};
 use crate::stages::Registry;
 use anyhow::Result;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use std::cmp::Reverse;
 use std::collections::{BTreeSet, HashMap};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -224,7 +226,7 @@ impl Coordinator<'_> {
         let room = self.budget.startable(k - self.running);
         let mut starting = Vec::new();
         while starting.len() < room {
-            let Some(i) = self.dag.ready.pop_first() else {
+            let Some(i) = self.dag.next_ready() else {
                 break;
             };
             let id = &self.plan.jobs[i].id;
@@ -326,8 +328,7 @@ impl Coordinator<'_> {
                 self.dag.finish(i, State::Done);
             } else if self.store.try_lock(id)?.is_some() {
                 // Its holder let go without finishing it (failed or died): try it here.
-                self.dag.state[i] = State::Ready;
-                self.dag.ready.insert(i);
+                self.dag.make_ready(i);
             } else {
                 still.push(i);
             }
@@ -386,7 +387,7 @@ impl Budget {
     }
 
     /// Takes the threads of `n` jobs starting together (n ≤ `startable`): the free cores split as
-    /// evenly as possible, the earlier jobs in plan order getting the remainder.
+    /// evenly as possible, the jobs started first getting the remainder.
     pub fn take(&mut self, n: usize) -> Vec<usize> {
         if n == 0 {
             return Vec::new();
@@ -434,8 +435,12 @@ struct Dag {
     dependents: Vec<Vec<usize>>,
     /// Upstream jobs of each job that are not done yet.
     missing: Vec<usize>,
-    /// Jobs whose upstream is done, lowest plan position first (upstream-first, deterministic).
-    ready: BTreeSet<usize>,
+    /// Jobs whose upstream is done: the one heading the longest chain of jobs after it first (on
+    /// the critical path: a metacontroller before the probe beside it, since internal RL waits
+    /// for it), then by plan position (deterministic).
+    ready: BTreeSet<(Reverse<usize>, usize)>,
+    /// The longest chain of dependents after each job (0 for one nothing depends on).
+    height: Vec<usize>,
 }
 
 impl Dag {
@@ -447,6 +452,7 @@ impl Dag {
             dependents: vec![Vec::new(); n],
             missing: vec![0; n],
             ready: BTreeSet::new(),
+            height: vec![0; n],
         };
         let mut done = 0;
         for (i, job) in plan.jobs.iter().enumerate() {
@@ -458,6 +464,14 @@ impl Dag {
                 done += 1;
             }
         }
+        // Dependents come later in plan order (upstream first), so one backward pass suffices.
+        for i in (0..n).rev() {
+            dag.height[i] = dag.dependents[i]
+                .iter()
+                .map(|&d| dag.height[d] + 1)
+                .max()
+                .unwrap_or(0);
+        }
         for (i, job) in plan.jobs.iter().enumerate() {
             dag.missing[i] = job
                 .upstream
@@ -465,11 +479,20 @@ impl Dag {
                 .filter(|&&u| dag.state[u as usize] != State::Done)
                 .count();
             if dag.state[i] == State::Waiting && dag.missing[i] == 0 {
-                dag.state[i] = State::Ready;
-                dag.ready.insert(i);
+                dag.make_ready(i);
             }
         }
         (dag, done)
+    }
+
+    fn make_ready(&mut self, i: usize) {
+        self.state[i] = State::Ready;
+        self.ready.insert((Reverse(self.height[i]), i));
+    }
+
+    /// The ready job to start next.
+    fn next_ready(&mut self) -> Option<usize> {
+        self.ready.pop_first().map(|(_, i)| i)
     }
 
     /// Records a finished job: a done job may make dependents ready; a failed one skips them all.
@@ -479,8 +502,7 @@ impl Dag {
             if outcome == State::Done {
                 self.missing[d] -= 1;
                 if self.missing[d] == 0 && self.state[d] == State::Waiting {
-                    self.state[d] = State::Ready;
-                    self.ready.insert(d);
+                    self.make_ready(d);
                 }
             } else if self.state[d] == State::Waiting {
                 self.finish(d, State::Skipped);
