@@ -6,7 +6,7 @@ use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use tempo::stages::Registry;
-use tempo::sweep::local::{LocalOptions, Report, run_local};
+use tempo::sweep::local::{LocalOptions, Report, Summary, run_local};
 use tempo::sweep::plan::plan;
 use tempo::sweep::{JobState, Plan, Store, SweepSpec, registry_for};
 
@@ -63,6 +63,11 @@ fn opts(jobs: usize, retries: usize) -> LocalOptions {
     }
 }
 
+/// Runs every job of `p` that is not done, never asked to stop.
+fn run_all(p: &Plan, store: &Store, registry: &Registry, opts: &LocalOptions) -> Summary {
+    run_local(p, store, registry, opts, &Arc::new(AtomicBool::new(false))).unwrap()
+}
+
 fn starts(log: &Path) -> HashMap<String, usize> {
     let mut n = HashMap::new();
     for line in std::fs::read_to_string(log).unwrap_or_default().lines() {
@@ -89,14 +94,7 @@ fn shared_upstream_job_is_planned_and_run_once() {
     assert_eq!(p.jobs.iter().filter(|j| j.stage() == "beta").count(), 4);
 
     let store = Store::open(&dir.path().join("store")).unwrap();
-    let s = run_local(
-        &p,
-        &store,
-        &registry,
-        &opts(2, 0),
-        &Arc::new(AtomicBool::new(false)),
-    )
-    .unwrap();
+    let s = run_all(&p, &store, &registry, &opts(2, 0));
     assert_eq!(s.ran.len(), 5);
     let n = starts(&log);
     assert_eq!(n[&alphas[0].id], 1);
@@ -107,14 +105,7 @@ fn shared_upstream_job_is_planned_and_run_once() {
         assert!(out.contains(&alphas[0].id), "{out}");
     }
     // Resume: a second run finds everything done and runs nothing.
-    let s = run_local(
-        &p,
-        &store,
-        &registry,
-        &opts(2, 0),
-        &Arc::new(AtomicBool::new(false)),
-    )
-    .unwrap();
+    let s = run_all(&p, &store, &registry, &opts(2, 0));
     assert!(s.ran.is_empty());
     assert_eq!(s.already_done, 5);
     assert_eq!(starts(&log).values().sum::<usize>(), 5);
@@ -131,14 +122,7 @@ fn panicking_job_is_recorded_its_dependents_skipped_and_the_rest_runs() {
     // alpha(6) panics → its 2 betas are skipped; alpha(7) runs, beta(7, seed 1) fails.
     assert_eq!(p.jobs.len(), 6);
     let store = Store::open(&dir.path().join("store")).unwrap();
-    let s = run_local(
-        &p,
-        &store,
-        &registry,
-        &opts(2, 0),
-        &Arc::new(AtomicBool::new(false)),
-    )
-    .unwrap();
+    let s = run_all(&p, &store, &registry, &opts(2, 0));
     assert_eq!(s.ran.len(), 2, "alpha(7) and beta(7, seed 0)");
     assert_eq!(s.failed.len(), 2);
     assert_eq!(s.skipped.len(), 2);
@@ -191,14 +175,7 @@ fn retries_rerun_a_failing_job_and_keep_its_last_error() {
         "preset = \"ci\"\n[selftest]\nlog = {log:?}\nfail_when = {{ stage = \"beta\" }}\n"
     ));
     let store = Store::open(&dir.path().join("store")).unwrap();
-    let s = run_local(
-        &p,
-        &store,
-        &registry,
-        &opts(1, 2),
-        &Arc::new(AtomicBool::new(false)),
-    )
-    .unwrap();
+    let s = run_all(&p, &store, &registry, &opts(1, 2));
     let beta = &p.job_of(&p.runs[0], "beta").unwrap().id;
     assert_eq!(starts(&log)[beta], 3, "one attempt and two retries");
     assert_eq!(s.failed.len(), 1);
@@ -221,14 +198,7 @@ fn a_stop_request_starts_nothing_and_loses_nothing() {
     )
     .unwrap();
     assert_eq!((s.ran.len(), s.stopped), (0, 3));
-    let s = run_local(
-        &p,
-        &store,
-        &registry,
-        &opts(1, 0),
-        &Arc::new(AtomicBool::new(false)),
-    )
-    .unwrap();
+    let s = run_all(&p, &store, &registry, &opts(1, 0));
     assert_eq!(s.ran.len(), 3);
 }
 
@@ -270,14 +240,7 @@ fn run_budgeted(text: &str, cores: usize, fixed: Option<usize>) -> Vec<Ran> {
         threads_per_job: fixed,
         ..opts(1, 0)
     };
-    let s = run_local(
-        &p,
-        &store,
-        &registry,
-        &opts,
-        &Arc::new(AtomicBool::new(false)),
-    )
-    .unwrap();
+    let s = run_all(&p, &store, &registry, &opts);
     assert_eq!(s.ran.len(), p.jobs.len(), "{:?}", s.failed);
     p.jobs
         .iter()
@@ -419,14 +382,7 @@ fn a_job_whose_results_meet_a_full_disk_is_recorded_as_failed_naming_the_file() 
     std::fs::create_dir_all(&work).unwrap();
     std::fs::write(work.join(".stopped"), "").unwrap();
     full_disk_at(&work.join(format!("summary.tmp{}", std::process::id())));
-    let s = run_local(
-        &p,
-        &store,
-        &registry,
-        &opts(1, 0),
-        &Arc::new(AtomicBool::new(false)),
-    )
-    .unwrap();
+    let s = run_all(&p, &store, &registry, &opts(1, 0));
     assert_eq!(s.failed.len(), 1, "{:?}", s.failed);
     assert_eq!(s.skipped.len(), 1, "beta needs alpha");
     let error = store.failure(&alpha).unwrap();
@@ -468,14 +424,7 @@ fn a_job_heading_a_longer_chain_starts_before_a_leaf_beside_it() {
         cores: 1,
         ..opts(1, 0)
     };
-    run_local(
-        &p,
-        &store,
-        &registry,
-        &one,
-        &Arc::new(AtomicBool::new(false)),
-    )
-    .unwrap();
+    run_all(&p, &store, &registry, &one);
     let started: Vec<String> = std::fs::read_to_string(&log)
         .unwrap()
         .lines()
