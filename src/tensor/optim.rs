@@ -66,7 +66,7 @@ impl AdamW {
             let (m, v) = self.moments[id.index()]
                 .get_or_insert_with(|| (vec![0.0; p.len()], vec![0.0; p.len()]));
             // Elementwise, so chunks may run on any thread without changing a bit.
-            let update = |p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]| {
+            let update = |(((p, m), v), g): (((&mut [f32], &mut [f32]), &mut [f32]), &[f32])| {
                 for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
                     *m = b1 * *m + (1.0 - b1) * g;
                     *v = b2 * *v + (1.0 - b2) * g * g;
@@ -79,9 +79,9 @@ impl AdamW {
                     .zip(m.par_chunks_mut(CHUNK))
                     .zip(v.par_chunks_mut(CHUNK))
                     .zip(g.par_chunks(CHUNK))
-                    .for_each(|(((p, m), v), g)| update(p, m, v, g));
+                    .for_each(update);
             } else {
-                update(p, m, v, g);
+                update((((p, &mut m[..]), &mut v[..]), &g[..]));
             }
         }
     }
