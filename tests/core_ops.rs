@@ -39,6 +39,17 @@ fn linear_and_bmm() {
             &|t, v| t.linear(v[0], v[1], None),
         );
     }
+    for f in [Unary::Relu, Unary::Tanh, Unary::Sigmoid, Unary::Gelu] {
+        run(
+            "linear+act",
+            &[
+                away_from_zero(&[7, 3], 8),
+                randn(&[5, 3], 9),
+                randn(&[5], 10),
+            ],
+            &move |t, v| t.linear_act(v[0], v[1], Some(v[2]), f),
+        );
+    }
     for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
         let (b, m, k, n) = (3, 4, 5, 2);
         let a = if ta { [b, k, m] } else { [b, m, k] };
@@ -139,7 +150,8 @@ fn layer_norm() {
 
 #[test]
 fn attention_with_and_without_bias() {
-    for (b, len, heads, dh) in [(1, 1, 1, 2), (2, 5, 2, 3), (2, 20, 4, 4)] {
+    // 70 steps: several row blocks of the causal triangle, the last one partial.
+    for (b, len, heads, dh) in [(1, 1, 1, 2), (2, 5, 2, 3), (2, 20, 4, 4), (1, 70, 2, 3)] {
         let d = heads * dh;
         let qkv = randn(&[b, len, 3 * d], 1);
         run("attention", std::slice::from_ref(&qkv), &move |t, v| {
@@ -159,6 +171,86 @@ fn attention_with_and_without_bias() {
             t.attention(v[0], heads, Some(bias))
         });
     }
+}
+
+/// The fused `linear_act` is `linear` then `unary`, bit for bit, in its value and in every
+/// gradient.
+#[test]
+fn fused_linear_activation_equals_the_two_ops() {
+    let inputs = [randn(&[33, 6], 11), randn(&[9, 6], 12), randn(&[9], 13)];
+    for f in [Unary::Relu, Unary::Tanh, Unary::Sigmoid] {
+        let both = |fused: bool| {
+            let store = ParamStore::new();
+            let mut t = Tape::new(&store);
+            let v: Vec<Var> = inputs
+                .iter()
+                .map(|i| t.leaf(&i.data, i.shape, true))
+                .collect();
+            let y = if fused {
+                t.linear_act(v[0], v[1], Some(v[2]), f)
+            } else {
+                let z = t.linear(v[0], v[1], Some(v[2]));
+                t.unary(z, f)
+            };
+            let y2 = t.mul(y, y);
+            let loss = t.sum(y2);
+            t.backward_seeded(loss, &[1.0]);
+            let mut out = vec![t.value(y).to_vec()];
+            out.extend(v.iter().map(|&x| t.grad(x).expect("a gradient").to_vec()));
+            out
+        };
+        assert_eq!(both(true), both(false), "{f:?}");
+    }
+}
+
+/// Each op's backward both starting an input's gradient (fresh buffer, overwritten) and adding
+/// to one that a later op already gave it: `x` feeds the op and, after it on the tape, a second
+/// term `x ⊙ x` whose backward runs first.
+#[test]
+fn gradients_add_to_earlier_terms() {
+    let with_square = |t: &mut Tape, x: Var, y: Var| {
+        let sq = t.mul(x, x);
+        let sq = t.sum(sq);
+        let y = t.sum(y);
+        t.add(y, sq)
+    };
+    let (heads, len) = (2, 40);
+    run(
+        "attention",
+        &[randn(&[2, len, 3 * 2 * heads], 1)],
+        &move |t, v| {
+            let y = t.attention(v[0], heads, None);
+            with_square(t, v[0], y)
+        },
+    );
+    run(
+        "linear",
+        &[randn(&[9, 5], 2), randn(&[4, 5], 3), randn(&[4], 4)],
+        &move |t, v| {
+            let y = t.linear(v[0], v[1], Some(v[2]));
+            let y = with_square(t, v[0], y);
+            let w = with_square(t, v[1], y);
+            t.add(w, y)
+        },
+    );
+    run(
+        "layer_norm",
+        &[randn(&[3, 7, 8], 5), randn(&[8], 6), randn(&[8], 7)],
+        &|t, v| {
+            let y = t.layer_norm(v[0], v[1], v[2], 1e-5);
+            with_square(t, v[0], y)
+        },
+    );
+    run("gelu", &[randn(&[4, 6], 8)], &|t, v| {
+        let y = t.gelu(v[0]);
+        with_square(t, v[0], y)
+    });
+    run("add", &[randn(&[4, 6], 9), randn(&[6], 10)], &|t, v| {
+        let y = t.add(v[0], v[1]);
+        let y = t.mul(y, y);
+        let y = with_square(t, v[0], y);
+        with_square(t, v[1], y)
+    });
 }
 
 fn gru_inputs(b: usize, len: usize, i: usize, h: usize) -> Vec<Input> {

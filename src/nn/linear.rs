@@ -118,8 +118,8 @@ impl Mlp {
 
     /// The MLP over the last dimension of `x`.
     pub fn forward(&self, t: &mut Tape, x: Var) -> Var {
-        let h = self.hidden.forward(t, x);
-        let h = t.unary(h, self.act);
+        let (w, b) = (t.param(self.hidden.w), t.param(self.hidden.b));
+        let h = t.linear_act(x, w, Some(b), self.act);
         self.out.forward(t, h)
     }
 

@@ -117,6 +117,17 @@ pub fn add_assign(dst: &mut [f32], src: &[f32]) {
     });
 }
 
+/// Adds the vector `b` to every row of the row-major matrix `m` (`b.len()` columns).
+pub fn add_to_rows(m: &mut [f32], b: &[f32]) {
+    par_chunks(m, |o, c| {
+        crate::tensor::vecmath::broadcast_runs(o, c.len(), b.len(), |i, k, n| {
+            for (y, b) in c[i..i + n].iter_mut().zip(&b[k..k + n]) {
+                *y += b;
+            }
+        });
+    });
+}
+
 /// Column sums of a row-major `rows × cols` matrix added into `out` (length `cols`), computed in
 /// fixed row blocks and combined in order so the result does not depend on the thread count.
 pub fn add_col_sums(out: &mut [f32], m: &[f32], cols: usize) {

@@ -83,7 +83,13 @@ impl KvCache {
         }
         self.len += 1;
         let scale = 1.0 / (dh as f32).sqrt();
-        let nb = bias.map_or(0, |(tab, _)| tab.len() / heads);
+        // The bias of query t against every cached position, per head, as one contiguous row.
+        let rows: Option<Vec<f32>> = bias.map(|(tab, bk)| {
+            let nb = tab.len() / heads;
+            (0..heads)
+                .flat_map(|h| (0..=t).map(move |j| tab[h * nb + bk[t - j] as usize]))
+                .collect()
+        });
         let (k, v) = (&self.k, &self.v);
         let task = |bi: usize, ob: &mut [f32], sc: &mut [f32]| {
             for h in 0..heads {
@@ -93,7 +99,7 @@ impl KvCache {
                 for (j, s) in row.iter_mut().enumerate() {
                     *s = scale * super::vecmath::dot(q, &k[base + j * dh..base + (j + 1) * dh]);
                 }
-                let hb = bias.map(|(tab, bk)| (&tab[h * nb..(h + 1) * nb], bk));
+                let hb = rows.as_deref().map(|r| &r[h * (t + 1)..(h + 1) * (t + 1)]);
                 causal_softmax_row(row, t, hb);
                 let o = &mut ob[h * dh..(h + 1) * dh];
                 o.fill(0.0);

@@ -5,6 +5,9 @@
 //! `p ← p − (lr / (1−β₁ᵗ)) · m / (√v / √(1−β₂ᵗ) + ε)`. Frozen parameters and parameters without a
 //! gradient are skipped entirely (no decay, no moment update).
 
+use rayon::prelude::*;
+
+use super::gemm::{CHUNK, PAR_MIN_ELEMS};
 use super::params::{Grads, ParamStore};
 
 /// The AdamW optimiser with its moment estimates.
@@ -62,11 +65,23 @@ impl AdamW {
             let p = store.value_mut(id);
             let (m, v) = self.moments[id.index()]
                 .get_or_insert_with(|| (vec![0.0; p.len()], vec![0.0; p.len()]));
-            for j in 0..p.len() {
-                m[j] = b1 * m[j] + (1.0 - b1) * g[j];
-                v[j] = b2 * v[j] + (1.0 - b2) * g[j] * g[j];
-                p[j] *= decay;
-                p[j] -= step_size * m[j] / (v[j].sqrt() / bc2_sqrt + eps);
+            // Elementwise, so chunks may run on any thread without changing a bit.
+            let update = |p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]| {
+                for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+                    *m = b1 * *m + (1.0 - b1) * g;
+                    *v = b2 * *v + (1.0 - b2) * g * g;
+                    *p *= decay;
+                    *p -= step_size * *m / (v.sqrt() / bc2_sqrt + eps);
+                }
+            };
+            if p.len() >= PAR_MIN_ELEMS && rayon::current_num_threads() > 1 {
+                p.par_chunks_mut(CHUNK)
+                    .zip(m.par_chunks_mut(CHUNK))
+                    .zip(v.par_chunks_mut(CHUNK))
+                    .zip(g.par_chunks(CHUNK))
+                    .for_each(|(((p, m), v), g)| update(p, m, v, g));
+            } else {
+                update(p, m, v, g);
             }
         }
     }

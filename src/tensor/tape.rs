@@ -58,6 +58,8 @@ pub(crate) enum Op {
         x: Var,
         w: Var,
         b: Option<Var>,
+        /// An activation applied to the output (its derivative read from the output).
+        act: Option<Unary>,
     },
     Bmm {
         a: Var,
@@ -184,6 +186,35 @@ impl Slots<'_> {
         Some(self.grads[v.0].take().unwrap_or_else(|| Buf::zeros(n)))
     }
 
+    /// The gradient buffer of `v` to write into, or `None` when `v` needs no gradient. Where `v`
+    /// has no gradient yet the buffer is scratch (`acc` false) and the op overwrites every
+    /// element, sparing a zero fill and a read of zeros (a GEMM writes instead of adding).
+    pub fn take_out(&mut self, v: Var) -> Option<GradOut> {
+        if !self.meta[v.0].requires_grad {
+            return None;
+        }
+        Some(match self.grads[v.0].take() {
+            Some(buf) => GradOut { buf, acc: true },
+            None => GradOut {
+                buf: Buf::scratch(self.meta[v.0].shape.numel()),
+                acc: false,
+            },
+        })
+    }
+
+    /// Returns a buffer from [`take_out`](Self::take_out).
+    pub fn put_out(&mut self, v: Var, g: Option<GradOut>) {
+        self.put(v, g.map(|g| g.buf));
+    }
+
+    /// Hands `g` itself to `v` as (a term of) its gradient, for ops whose input gradient is the
+    /// output gradient unchanged (a sum's addends, a reshape): no copy.
+    pub fn pass(&mut self, v: Var, g: Buf) {
+        if self.meta[v.0].requires_grad {
+            self.put(v, Some(g));
+        }
+    }
+
     /// Returns a buffer from [`take`](Self::take); adds if `v` was taken twice (an op whose
     /// inputs alias).
     pub fn put(&mut self, v: Var, g: Option<Buf>) {
@@ -197,6 +228,25 @@ impl Slots<'_> {
 
     pub fn shape(&self, v: Var) -> Shape {
         self.meta[v.0].shape
+    }
+}
+
+/// A gradient buffer an op writes into, from [`Slots::take_out`].
+pub(crate) struct GradOut {
+    pub buf: Buf,
+    /// Whether `buf` already holds a gradient to add to; if not it is scratch to overwrite.
+    pub acc: bool,
+}
+
+impl GradOut {
+    /// Writes `v` into element `i`: adds when the buffer holds a gradient, else overwrites.
+    #[inline(always)]
+    pub fn store(acc: bool, d: &mut f32, v: f32) {
+        if acc {
+            *d += v;
+        } else {
+            *d = v;
+        }
     }
 }
 
@@ -382,7 +432,7 @@ impl<'p> Tape<'p> {
             };
             let y = vals.get(Var(i));
             let shape = self.meta[i].shape;
-            dispatch(&self.ops[i], &g, y, shape, &vals, &mut slots);
+            dispatch(&self.ops[i], g, y, shape, &vals, &mut slots);
         }
     }
 
@@ -403,19 +453,24 @@ impl<'p> Tape<'p> {
     }
 }
 
-/// Calls the backward of the op that produced a node with output `y` and output gradient `g`.
-fn dispatch(op: &Op, g: &[f32], y: &[f32], shape: Shape, v: &Vals, s: &mut Slots) {
+/// Calls the backward of the op that produced a node with output `y` and output gradient `g`
+/// (owned, so ops that pass it on unchanged need not copy it).
+fn dispatch(op: &Op, g: Buf, y: &[f32], shape: Shape, v: &Vals, s: &mut Slots) {
+    let g = match op {
+        Op::Add { a, b } => return elementwise::add_backward(g, *a, *b, s),
+        Op::Reshape { x } => return s.pass(*x, g),
+        _ => g,
+    };
+    let g = &g[..];
     match op {
-        Op::Leaf => {}
-        Op::Linear { x, w, b } => linear::linear_backward(g, *x, *w, *b, v, s),
+        Op::Leaf | Op::Add { .. } | Op::Reshape { .. } => {}
+        Op::Linear { x, w, b, act } => linear::linear_backward(g, y, *x, *w, *b, *act, v, s),
         Op::Bmm { a, b, ta, tb } => linear::bmm_backward(g, shape, *a, *b, *ta, *tb, v, s),
-        Op::Add { a, b } => elementwise::add_backward(g, *a, *b, s),
         Op::Mul { a, b } => elementwise::mul_backward(g, *a, *b, v, s),
         Op::Affine { x, alpha } => elementwise::affine_backward(g, *x, *alpha, s),
         Op::Unary { x, f } => elementwise::unary_backward(g, y, *x, *f, v, s),
         Op::Concat { xs, axis } => layout::concat_backward(g, shape, xs, *axis, s),
         Op::Slice { x, axis, start } => layout::slice_backward(g, shape, *x, *axis, *start, s),
-        Op::Reshape { x } => layout::reshape_backward(g, *x, s),
         Op::LayerNorm {
             x,
             g: gain,

@@ -44,6 +44,29 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+/// Replaces each x by e^{x − m} and returns their sum (eight partial sums, combined as in
+/// [`sum`]): one pass where a softmax would otherwise make two.
+#[inline]
+pub fn exp_shifted_sum(x: &mut [f32], m: f32) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let mut c = x.chunks_exact_mut(8);
+    for v in &mut c {
+        for k in 0..8 {
+            v[k] = exp(v[k] - m);
+            acc[k] += v[k];
+        }
+    }
+    let tail: f32 = c
+        .into_remainder()
+        .iter_mut()
+        .map(|v| {
+            *v = exp(*v - m);
+            *v
+        })
+        .sum();
+    acc.iter().sum::<f32>() + tail
+}
+
 /// Σ (x − m)², with eight partial sums.
 #[inline]
 pub fn sq_dev(x: &[f32], m: f32) -> f32 {
@@ -84,19 +107,26 @@ pub fn max(x: &[f32]) -> f32 {
 /// eˣ to about 1 ulp for x in [−87, 88] (clamped outside): `2^k · p(r)` with
 /// `k = round(x / ln 2)`, `r = x − k ln 2` (two-part ln 2), `p` the degree-6 Taylor polynomial
 /// (|r| ≤ ln 2 / 2, truncation error < 1.2e-7 relative).
+///
+/// `k` is rounded by adding 1.5·2²³, which leaves the integer k (round to nearest even) in the
+/// low mantissa bits; reading it from the bits keeps the loop in vector registers, where an
+/// `f32 as i32` cast (saturating) is done one lane at a time.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
+    const ROUND: f32 = 12_582_912.0; // 1.5 · 2²³
     let x = x.clamp(-87.0, 88.0);
-    let k = (x * LOG2E).round_ties_even();
+    let shifted = x * LOG2E + ROUND;
+    let k = shifted - ROUND;
+    let ki = shifted.to_bits().wrapping_sub(ROUND.to_bits()) as i32; // k, exactly
     let r = x - k * LN2_HI - k * LN2_LO;
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    p * f32::from_bits(((k as i32 + 127) as u32) << 23)
+    p * f32::from_bits(((ki + 127) as u32) << 23)
 }
 
 /// σ(x) = 1 / (1 + e^{−x}) on the polynomial [`exp`]; relative error below 5e-7 (for x < −88,

@@ -8,14 +8,15 @@
 //!
 //! Backward: `dP = dO·Vᵀ`, `dV = Pᵀ·dO`, `dS = P ⊙ (dP − rowsum(P ⊙ dP))`, `dQ = dS·K/√dh`,
 //! `dK = dSᵀ·Q/√dh`, `dbias[h, k] = Σ_{i−j ∈ bucket k} dS_ij`. Each (batch, head) pair is one
-//! rayon task running sequential GEMMs (these products are tiny; threading inside them is slower).
+//! rayon task running sequential GEMMs (these products are tiny; threading inside them is slower),
+//! over row blocks of the causal triangle so that the zero upper part is mostly skipped.
 
 use std::sync::Arc;
 
 use faer::{MatMut, Par};
 use rayon::prelude::*;
 
-use crate::tensor::gemm::{SharedMut, gemm_with, view};
+use crate::tensor::gemm::{SharedMut, gemm_with, view, view_mut};
 use crate::tensor::pool::Buf;
 use crate::tensor::shape::Shape;
 use crate::tensor::tape::{Op, Slots, Tape, Vals, Var};
@@ -69,61 +70,104 @@ impl AttnDims {
     }
 }
 
-/// Adds the bias, applies the causal mask and softmaxes row `i` of scores in place (`row` has
-/// at least `i + 1` entries; the rest is zeroed).
-pub fn causal_softmax_row(row: &mut [f32], i: usize, bias: Option<(&[f32], &[u32])>) {
-    if let Some((table, bk)) = bias {
-        for (j, s) in row[..=i].iter_mut().enumerate() {
-            *s += table[bk[i - j] as usize];
+/// The bias of every causal distance laid out as rows: `out[h][i·t + j] = table[h, bucket(i −
+/// j)]` for `j ≤ i < t` (`table [H, buckets]`), so that adding it to a row of scores is a
+/// contiguous, vectorised add instead of a gather per score.
+pub fn bias_rows(table: &[f32], heads: usize, buckets: &[u32], t: usize) -> Buf {
+    let nb = table.len() / heads;
+    let mut out = Buf::zeros(heads * t * t);
+    for (h, oh) in out.chunks_mut(t * t).enumerate() {
+        for i in 0..t {
+            for (j, o) in oh[i * t..=i * t + i].iter_mut().enumerate() {
+                *o = table[h * nb + buckets[i - j] as usize];
+            }
+        }
+    }
+    out
+}
+
+/// Adds `bias[..=i]` (a row of [`bias_rows`]), applies the causal mask and softmaxes row `i` of
+/// scores in place (`row` has at least `i + 1` entries; the rest is zeroed).
+pub fn causal_softmax_row(row: &mut [f32], i: usize, bias: Option<&[f32]>) {
+    if let Some(b) = bias {
+        for (s, b) in row[..=i].iter_mut().zip(b) {
+            *s += b;
         }
     }
     let live = &mut row[..=i];
     let max = vecmath::max(live);
-    live.iter_mut().for_each(|s| *s = vecmath::exp(*s - max));
-    let inv = 1.0 / vecmath::sum(live);
+    let inv = 1.0 / vecmath::exp_shifted_sum(live, max);
     live.iter_mut().for_each(|s| *s *= inv);
     row[i + 1..].fill(0.0);
 }
 
-/// Full causal attention: writes `out [B, T, D]` and the probabilities `probs [B, H, T, T]`.
-/// `bias` is the table `[H, buckets]` with the bucket of each distance.
+/// Rows per block of the causal triangle: block `[i0, i1)` of queries sees keys `0..i1` only, so
+/// the score and value products skip much of the zero upper triangle (3/4 of the full work
+/// at T = 64) while each product stays large enough to run at GEMM speed (16-row blocks, 5/8 of
+/// the work in twice the calls, measured no faster).
+const ROW_BLOCK: usize = 32;
+
+/// The row blocks `[i0, i1)` of a length-`t` sequence.
+fn row_blocks(t: usize) -> impl DoubleEndedIterator<Item = (usize, usize)> {
+    (0..t.div_ceil(ROW_BLOCK)).map(move |b| (b * ROW_BLOCK, ((b + 1) * ROW_BLOCK).min(t)))
+}
+
+/// Full causal attention: writes `out [B, T, D]` and the probabilities `probs [B, H, T, T]`
+/// (entries right of each row block's last key are left unspecified; backward never reads them).
+/// `bias` is the relative-position bias as [`bias_rows`] `[H, T, T]`.
 pub fn attention_forward(
     out: &mut [f32],
     probs: &mut [f32],
     qkv: &[f32],
     dims: AttnDims,
-    bias: Option<(&[f32], &[u32])>,
+    bias: Option<&[f32]>,
 ) {
     let AttnDims { t, d, heads, .. } = dims;
     let dh = dims.dh();
     let scale = 1.0 / (dh as f32).sqrt();
     let out_ptr = SharedMut(out.as_mut_ptr());
-    let nb = bias.map_or(0, |(tab, _)| tab.len() / heads);
     let task = |bh: usize, p: &mut [f32]| {
         let (bi, h) = (bh / heads, bh % heads);
         let base = bi * t * 3 * d + h * dh;
         let q = view(&qkv[base..], t, dh, 3 * d);
         let k = view(&qkv[base + d..], t, dh, 3 * d);
         let v = view(&qkv[base + 2 * d..], t, dh, 3 * d);
-        gemm_with(
-            crate::tensor::gemm::view_mut(p, t, t, t),
-            false,
-            q,
-            k.transpose(),
-            scale,
-            Par::Seq,
-        );
-        let hb = bias.map(|(tab, bk)| (&tab[h * nb..(h + 1) * nb], bk));
-        for i in 0..t {
-            causal_softmax_row(&mut p[i * t..(i + 1) * t], i, hb);
+        let hb = bias.map(|b| &b[h * t * t..(h + 1) * t * t]);
+        for (i0, i1) in row_blocks(t) {
+            let rows = i1 - i0;
+            // S[i0..i1, 0..i1]: the rest of these rows is above the diagonal.
+            gemm_with(
+                view_mut(&mut p[i0 * t..], rows, i1, t),
+                false,
+                q.subrows(i0, rows),
+                k.subrows(0, i1).transpose(),
+                scale,
+                Par::Seq,
+            );
+            for i in i0..i1 {
+                causal_softmax_row(&mut p[i * t..i * t + i1], i, hb.map(|b| &b[i * t..]));
+            }
+            // SAFETY: task (bi, h) writes only rows of batch bi, columns h·dh..(h+1)·dh of
+            // `out`; no two tasks share such a block, and `out` outlives the parallel loop.
+            let o = unsafe {
+                let ptr = out_ptr;
+                MatMut::from_raw_parts_mut(
+                    ptr.0.add((bi * t + i0) * d + h * dh),
+                    rows,
+                    dh,
+                    d as isize,
+                    1,
+                )
+            };
+            gemm_with(
+                o,
+                false,
+                view(&p[i0 * t..], rows, i1, t),
+                v.subrows(0, i1),
+                1.0,
+                Par::Seq,
+            );
         }
-        // SAFETY: task (bi, h) writes only rows of batch bi, columns h·dh..(h+1)·dh of `out`;
-        // no two tasks share such a block, and `out` outlives the parallel loop.
-        let o = unsafe {
-            let ptr = out_ptr;
-            MatMut::from_raw_parts_mut(ptr.0.add(bi * t * d + h * dh), t, dh, d as isize, 1)
-        };
-        gemm_with(o, false, view(p, t, t, t), v, 1.0, Par::Seq);
     };
     probs
         .par_chunks_mut(t * t)
@@ -166,10 +210,10 @@ impl Tape<'_> {
         let mut out = Buf::scratch(dims.b * dims.t * dims.d);
         let mut probs = Buf::scratch(dims.b * heads * dims.t * dims.t);
         let vals = self.vals();
-        let bv = bias
+        let rows = bias
             .as_ref()
-            .map(|rb| (vals.get(rb.table), &rb.buckets[..]));
-        attention_forward(&mut out, &mut probs, vals.get(qkv), dims, bv);
+            .map(|rb| bias_rows(vals.get(rb.table), heads, &rb.buckets, dims.t));
+        attention_forward(&mut out, &mut probs, vals.get(qkv), dims, rows.as_deref());
         let inputs = [qkv, bias.as_ref().map_or(qkv, |rb| rb.table)];
         let bias = bias.map(|rb| (rb.table, rb.buckets));
         self.push(
@@ -200,16 +244,15 @@ pub(crate) fn attention_backward(
     let dh = d / heads;
     let scale = 1.0 / (dh as f32).sqrt();
     let qv = v.get(qkv);
-    let mut dqkv = s.take(qkv);
+    let mut dqkv = s.take_out(qkv);
     let mut dtab = bias.and_then(|(tab, _)| s.take(*tab));
     if dqkv.is_none() && dtab.is_none() {
         return;
     }
-    let nb = bias.map_or(0, |(tab, _)| s.shape(*tab).dim(1));
     let mut ds = Buf::scratch(b * heads * t * t);
-    let mut partial = Buf::zeros(b * heads * nb.max(1));
-    let dq_ptr = dqkv.as_deref_mut().map(|x| SharedMut(x.as_mut_ptr()));
-    let task = |bh: usize, dsm: &mut [f32], part: &mut [f32]| {
+    let acc = dqkv.as_ref().is_some_and(|d| d.acc);
+    let dq_ptr = dqkv.as_mut().map(|x| SharedMut(x.buf.as_mut_ptr()));
+    let task = |bh: usize, dsm: &mut [f32]| {
         let (bi, h) = (bh / heads, bh % heads);
         let base = bi * t * 3 * d + h * dh;
         let q = view(&qv[base..], t, dh, 3 * d);
@@ -217,57 +260,98 @@ pub(crate) fn attention_backward(
         let vv = view(&qv[base + 2 * d..], t, dh, 3 * d);
         let dout = view(&g[bi * t * d + h * dh..], t, dh, d);
         let p = &probs[bh * t * t..(bh + 1) * t * t];
-        // dP = dO·Vᵀ
-        gemm_with(
-            crate::tensor::gemm::view_mut(dsm, t, t, t),
-            false,
-            dout,
-            vv.transpose(),
-            1.0,
-            Par::Seq,
-        );
-        for i in 0..t {
-            let (pr, dr) = (&p[i * t..(i + 1) * t], &mut dsm[i * t..(i + 1) * t]);
-            let dot = vecmath::dot(&pr[..=i], &dr[..=i]);
-            for j in 0..=i {
-                dr[j] = pr[j] * (dr[j] - dot);
-            }
-            dr[i + 1..].fill(0.0);
-            if nb > 0 {
-                let bk = &bias.expect("bias").1;
+        // The last row block first: it covers every key row, so it writes dK and dV where the
+        // buffer is fresh and the earlier blocks add to the rows they see.
+        for (n, (i0, i1)) in row_blocks(t).rev().enumerate() {
+            let rows = i1 - i0;
+            // dP = dO·Vᵀ on the block's live columns 0..i1.
+            gemm_with(
+                view_mut(&mut dsm[i0 * t..], rows, i1, t),
+                false,
+                dout.subrows(i0, rows),
+                vv.subrows(0, i1).transpose(),
+                1.0,
+                Par::Seq,
+            );
+            for i in i0..i1 {
+                let (pr, dr) = (&p[i * t..i * t + i1], &mut dsm[i * t..i * t + i1]);
+                let dot = vecmath::dot(&pr[..=i], &dr[..=i]);
                 for j in 0..=i {
-                    part[bk[i - j] as usize] += dr[j];
+                    dr[j] = pr[j] * (dr[j] - dot);
                 }
+                dr[i + 1..].fill(0.0);
             }
-        }
-        if let Some(ptr) = dq_ptr {
-            // SAFETY: task (bi, h) writes rows of batch bi, columns h·dh..(h+1)·dh of each of the
-            // q, k, v thirds of `dqkv`; these blocks are disjoint across tasks.
-            let (dq, dk, dv) = unsafe {
-                let at = |off: usize| {
-                    MatMut::from_raw_parts_mut(ptr.0.add(base + off), t, dh, 3 * d as isize, 1)
+            if let Some(ptr) = dq_ptr {
+                // SAFETY: task (bi, h) writes rows of batch bi, columns h·dh..(h+1)·dh of each
+                // of the q, k, v thirds of `dqkv`; these blocks are disjoint across tasks.
+                let at = |off: usize, row: usize, rows: usize| unsafe {
+                    MatMut::from_raw_parts_mut(
+                        ptr.0.add(base + row * 3 * d + off),
+                        rows,
+                        dh,
+                        3 * d as isize,
+                        1,
+                    )
                 };
-                (at(0), at(d), at(2 * d))
-            };
-            let dsv = view(dsm, t, t, t);
-            gemm_with(dv, true, view(p, t, t, t).transpose(), dout, 1.0, Par::Seq);
-            gemm_with(dq, true, dsv, k, scale, Par::Seq);
-            gemm_with(dk, true, dsv.transpose(), q, scale, Par::Seq);
+                let (dq, dk, dv) = (at(0, i0, rows), at(d, 0, i1), at(2 * d, 0, i1));
+                let (pb, dsb) = (
+                    view(&p[i0 * t..], rows, i1, t),
+                    view(&dsm[i0 * t..], rows, i1, t),
+                );
+                let add = acc || n > 0;
+                gemm_with(
+                    dv,
+                    add,
+                    pb.transpose(),
+                    dout.subrows(i0, rows),
+                    1.0,
+                    Par::Seq,
+                );
+                gemm_with(dq, acc, dsb, k.subrows(0, i1), scale, Par::Seq);
+                gemm_with(
+                    dk,
+                    add,
+                    dsb.transpose(),
+                    q.subrows(i0, rows),
+                    scale,
+                    Par::Seq,
+                );
+            }
         }
     };
     ds.par_chunks_mut(t * t)
-        .zip(partial.par_chunks_mut(nb.max(1)))
         .enumerate()
-        .for_each(|(bh, (dsm, part))| task(bh, dsm, part));
-    s.put(qkv, dqkv);
-    if let (Some(dt), Some((tab, _))) = (dtab.as_deref_mut(), bias) {
-        for bh in 0..b * heads {
-            let h = bh % heads;
-            for (o, x) in dt[h * nb..(h + 1) * nb]
-                .iter_mut()
-                .zip(&partial[bh * nb..(bh + 1) * nb])
-            {
-                *o += x;
+        .for_each(|(bh, dsm)| task(bh, dsm));
+    s.put_out(qkv, dqkv);
+    if let (Some(dt), Some((tab, buckets))) = (dtab.as_deref_mut(), bias) {
+        // dbias[h, k] = Σ_b Σ_{i−j ∈ bucket k} dS: first Σ_b over the lower triangle (vectorised
+        // row adds), then one pass per head over the buckets.
+        let nb = dt.len() / heads;
+        let mut sums = Buf::zeros(heads * t * t);
+        let per_head = |h: usize, acc: &mut [f32]| {
+            for bi in 0..b {
+                let dsm = &ds[(bi * heads + h) * t * t..][..t * t];
+                for i in 0..t {
+                    for (a, x) in acc[i * t..=i * t + i].iter_mut().zip(&dsm[i * t..]) {
+                        *a += x;
+                    }
+                }
+            }
+        };
+        if rayon::current_num_threads() > 1 {
+            sums.par_chunks_mut(t * t)
+                .enumerate()
+                .for_each(|(h, acc)| per_head(h, acc));
+        } else {
+            sums.chunks_mut(t * t)
+                .enumerate()
+                .for_each(|(h, acc)| per_head(h, acc));
+        }
+        for (h, acc) in sums.chunks(t * t).enumerate() {
+            for i in 0..t {
+                for j in 0..=i {
+                    dt[h * nb + buckets[i - j] as usize] += acc[i * t + j];
+                }
             }
         }
         s.put(*tab, dtab);

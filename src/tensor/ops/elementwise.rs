@@ -7,7 +7,7 @@
 
 use crate::tensor::gemm::{add_col_sums, par_chunks};
 use crate::tensor::pool::Buf;
-use crate::tensor::tape::{Op, Slots, Tape, Unary, Vals, Var};
+use crate::tensor::tape::{GradOut, Op, Slots, Tape, Unary, Vals, Var};
 use crate::tensor::vecmath::{broadcast_runs, sigmoid, tanh};
 
 const GELU_C: f32 = 0.797_884_6; // √(2/π)
@@ -49,6 +49,7 @@ macro_rules! per_unary {
         }
     };
 }
+pub(crate) use per_unary;
 
 /// `f(&mut out[i], a[i], b[i mod |b|])` for every i, in parallel chunks; `b` is broadcast over
 /// the leading dimensions, walked in contiguous runs so the loop is a plain slice zip.
@@ -83,9 +84,15 @@ impl Unary {
         }
     }
 
+    /// Whether f'(x) is a function of y = f(x) alone, so [`derivative`](Self::derivative) may be
+    /// given y for x (ReLU: y > 0 exactly when x > 0); a fused op then need not keep x.
+    pub fn derivative_from_output(self) -> bool {
+        !matches!(self, Unary::Gelu | Unary::Softplus)
+    }
+
     /// f'(x), given x and y = f(x).
     #[inline(always)]
-    fn derivative(self, x: f32, y: f32) -> f32 {
+    pub(crate) fn derivative(self, x: f32, y: f32) -> f32 {
         match self {
             Unary::Relu => {
                 if x > 0.0 {
@@ -202,27 +209,36 @@ impl Tape<'_> {
     }
 }
 
-pub(crate) fn add_backward(g: &[f32], a: Var, b: Var, s: &mut Slots) {
-    let mut da = s.take(a);
-    if let Some(da) = da.as_deref_mut() {
-        crate::tensor::gemm::add_assign(da, g);
+pub(crate) fn add_backward(g: Buf, a: Var, b: Var, s: &mut Slots) {
+    let mut db = s.take_out(b);
+    if let Some(db) = db.as_mut() {
+        if db.buf.len() == g.len() {
+            let acc = db.acc;
+            par_chunks(&mut db.buf, |o, c| {
+                for (d, &g) in c.iter_mut().zip(&g[o..]) {
+                    GradOut::store(acc, d, g);
+                }
+            });
+        } else {
+            if !db.acc {
+                db.buf.fill(0.0);
+            }
+            let n = db.buf.len();
+            add_col_sums(&mut db.buf, &g, n);
+        }
     }
-    s.put(a, da);
-    let mut db = s.take(b);
-    if let Some(db) = db.as_deref_mut() {
-        let n = db.len();
-        add_col_sums(db, g, n);
-    }
-    s.put(b, db);
+    s.put_out(b, db);
+    s.pass(a, g);
 }
 
 pub(crate) fn mul_backward(g: &[f32], a: Var, b: Var, v: &Vals, s: &mut Slots) {
     let (av, bv) = (v.get(a), v.get(b));
-    let mut da = s.take(a);
-    if let Some(da) = da.as_deref_mut() {
-        zip_broadcast(da, g, bv, |d, g, b| *d += g * b);
+    let mut da = s.take_out(a);
+    if let Some(da) = da.as_mut() {
+        let acc = da.acc;
+        zip_broadcast(&mut da.buf, g, bv, |d, g, b| GradOut::store(acc, d, g * b));
     }
-    s.put(a, da);
+    s.put_out(a, da);
     let mut db = s.take(b);
     if let Some(db) = db.as_deref_mut() {
         let mut ga = Buf::scratch(g.len());
@@ -238,27 +254,29 @@ pub(crate) fn mul_backward(g: &[f32], a: Var, b: Var, v: &Vals, s: &mut Slots) {
 }
 
 pub(crate) fn affine_backward(g: &[f32], x: Var, alpha: f32, s: &mut Slots) {
-    let mut dx = s.take(x);
-    if let Some(dx) = dx.as_deref_mut() {
-        par_chunks(dx, |o, c| {
+    let mut dx = s.take_out(x);
+    if let Some(dx) = dx.as_mut() {
+        let acc = dx.acc;
+        par_chunks(&mut dx.buf, |o, c| {
             for (d, g) in c.iter_mut().zip(&g[o..]) {
-                *d += alpha * g;
+                GradOut::store(acc, d, alpha * g);
             }
         });
     }
-    s.put(x, dx);
+    s.put_out(x, dx);
 }
 
 pub(crate) fn unary_backward(g: &[f32], y: &[f32], x: Var, f: Unary, v: &Vals, s: &mut Slots) {
     let xv = v.get(x);
-    let mut dx = s.take(x);
-    if let Some(dx) = dx.as_deref_mut() {
-        per_unary!(f, F => par_chunks(dx, |o, c| {
+    let mut dx = s.take_out(x);
+    if let Some(dx) = dx.as_mut() {
+        let acc = dx.acc;
+        per_unary!(f, F => par_chunks(&mut dx.buf, |o, c| {
             let n = c.len();
             for ((d, g), (&x, &y)) in c.iter_mut().zip(&g[o..o + n]).zip(xv[o..o + n].iter().zip(&y[o..o + n])) {
-                *d += g * F.derivative(x, y);
+                GradOut::store(acc, d, g * F.derivative(x, y));
             }
         }));
     }
-    s.put(x, dx);
+    s.put_out(x, dx);
 }

@@ -122,11 +122,3 @@ pub(crate) fn slice_backward(
     }
     s.put(x, dx);
 }
-
-pub(crate) fn reshape_backward(g: &[f32], x: Var, s: &mut Slots) {
-    let mut dx = s.take(x);
-    if let Some(dx) = dx.as_deref_mut() {
-        crate::tensor::gemm::add_assign(dx, g);
-    }
-    s.put(x, dx);
-}

@@ -1,17 +1,23 @@
 //! Linear layers `y = x·Wᵀ + b` (weights `[out, in]` as in PyTorch) and batched matrix products
 //! `C_i = op(A_i)·op(B_i)` (op = optional transpose), e.g. per-time-step controller matrices.
 //!
-//! Backward of `y = x·Wᵀ + b`: `dx = dy·W`, `dW = dyᵀ·x`, `db = Σ_rows dy`.
+//! Backward of `y = x·Wᵀ + b`: `dx = dy·W`, `dW = dyᵀ·x`, `db = Σ_rows dy`. With a fused
+//! activation `y = f(x·Wᵀ + b)` the products see `dz = dy ⊙ f'(z)`, f' read from y, so only y
+//! is kept: an MLP's hidden layer stores one activation tensor instead of two.
 //! Backward of `C = op(A)·op(B)`: `d op(A) = dC·op(B)ᵀ`, `d op(B) = op(A)ᵀ·dC`, each written
 //! through the same transposed view as its input, so no transpose is ever materialised.
 
 use faer::{MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-use crate::tensor::gemm::{PAR_MIN_FLOPS, add_col_sums, gemm, gemm_with, par_for, view, view_mut};
+use crate::tensor::gemm::{
+    PAR_MIN_FLOPS, add_col_sums, add_to_rows, gemm, gemm_with, par_chunks, par_for, view, view_mut,
+};
+use crate::tensor::ops::elementwise::{per_unary, unary_inplace};
 use crate::tensor::pool::Buf;
 use crate::tensor::shape::Shape;
-use crate::tensor::tape::{Op, Slots, Tape, Vals, Var};
+use crate::tensor::tape::{Op, Slots, Tape, Unary, Vals, Var};
+use crate::tensor::vecmath::broadcast_runs;
 
 /// `y[n, o] = x[n, i]·w[o, i]ᵀ + b[o]`.
 pub fn linear_forward(
@@ -23,44 +29,81 @@ pub fn linear_forward(
     i: usize,
     o: usize,
 ) {
-    if let Some(b) = b {
-        y.chunks_mut(o).for_each(|r| r.copy_from_slice(b));
-    }
     gemm(
         view_mut(y, n, o, o),
-        b.is_some(),
+        false,
         view(x, n, i, i),
         view(w, o, i, i).transpose(),
         1.0,
     );
+    // The bias after the product, in one pass (copying it into each row first costs a memmove
+    // call per row and makes the GEMM read its output).
+    if let Some(b) = b {
+        add_to_rows(y, b);
+    }
 }
 
-pub(crate) fn linear_backward(g: &[f32], x: Var, w: Var, b: Option<Var>, v: &Vals, s: &mut Slots) {
+/// `y ← f(y + b)` in one pass (`b` broadcast over the rows).
+fn bias_act(y: &mut [f32], b: Option<&[f32]>, f: Unary) {
+    match b {
+        None => unary_inplace(y, f),
+        Some(b) => per_unary!(f, F => par_chunks(y, |o, c| {
+            broadcast_runs(o, c.len(), b.len(), |i, k, n| {
+                for (y, b) in c[i..i + n].iter_mut().zip(&b[k..k + n]) {
+                    *y = F.apply(*y + b);
+                }
+            });
+        })),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn linear_backward(
+    g: &[f32],
+    y: &[f32],
+    x: Var,
+    w: Var,
+    b: Option<Var>,
+    act: Option<Unary>,
+    v: &Vals,
+    s: &mut Slots,
+) {
+    // dz = dy ⊙ f'(z), with f' read from y.
+    let dz = act.map(|f| {
+        let mut dz = Buf::scratch(g.len());
+        per_unary!(f, F => par_chunks(&mut dz, |o, c| {
+            for ((d, &g), &y) in c.iter_mut().zip(&g[o..]).zip(&y[o..]) {
+                *d = g * F.derivative(y, y);
+            }
+        }));
+        dz
+    });
+    let g = dz.as_deref().unwrap_or(g);
     let ws = s.shape(w);
     let (o, i) = (ws.dim(0), ws.dim(1));
     let n = g.len() / o;
-    let mut dx = s.take(x);
-    if let Some(dx) = dx.as_deref_mut() {
+    let mut dx = s.take_out(x);
+    if let Some(dx) = dx.as_mut() {
         gemm(
-            view_mut(dx, n, i, i),
-            true,
+            view_mut(&mut dx.buf, n, i, i),
+            dx.acc,
             view(g, n, o, o),
             view(v.get(w), o, i, i),
             1.0,
         );
     }
-    s.put(x, dx);
-    let mut dw = s.take(w);
-    if let Some(dw) = dw.as_deref_mut() {
+    s.put_out(x, dx);
+    let mut dw = s.take_out(w);
+    if let Some(dw) = dw.as_mut() {
         gemm(
-            view_mut(dw, o, i, i),
-            true,
+            view_mut(&mut dw.buf, o, i, i),
+            dw.acc,
             view(g, n, o, o).transpose(),
             view(v.get(x), n, i, i),
             1.0,
         );
     }
-    s.put(w, dw);
+    s.put_out(w, dw);
     if let Some(b) = b {
         let mut db = s.take(b);
         if let Some(db) = db.as_deref_mut() {
@@ -127,6 +170,22 @@ fn bmm_dims(a: Shape, b: Shape, ta: bool, tb: bool) -> (usize, usize, usize, usi
 impl Tape<'_> {
     /// `x·Wᵀ + b` over the last dimension of `x` (`w: [out, in]`, `b: [out]`).
     pub fn linear(&mut self, x: Var, w: Var, b: Option<Var>) -> Var {
+        self.linear_fused(x, w, b, None)
+    }
+
+    /// `f(x·Wᵀ + b)`, one op: the activation is applied in the pass that adds the bias and its
+    /// input is not kept. Equal to [`linear`](Self::linear) then [`unary`](Self::unary), bit
+    /// for bit; activations whose derivative needs their input (GELU, softplus) run as those two.
+    pub fn linear_act(&mut self, x: Var, w: Var, b: Option<Var>, f: Unary) -> Var {
+        if f.derivative_from_output() {
+            self.linear_fused(x, w, b, Some(f))
+        } else {
+            let z = self.linear(x, w, b);
+            self.unary(z, f)
+        }
+    }
+
+    fn linear_fused(&mut self, x: Var, w: Var, b: Option<Var>, act: Option<Unary>) -> Var {
         let (xs, ws) = (self.shape(x), self.shape(w));
         assert!(
             ws.rank() == 2 && xs.last() == ws.dim(1),
@@ -138,20 +197,19 @@ impl Tape<'_> {
         }
         let mut y = Buf::scratch(n * o);
         let vals = self.vals();
-        linear_forward(
-            &mut y,
-            vals.get(x),
-            vals.get(w),
-            b.map(|b| vals.get(b)),
-            n,
-            i,
-            o,
-        );
+        let (xv, wv, bv) = (vals.get(x), vals.get(w), b.map(|b| vals.get(b)));
+        match act {
+            None => linear_forward(&mut y, xv, wv, bv, n, i, o),
+            Some(f) => {
+                linear_forward(&mut y, xv, wv, None, n, i, o);
+                bias_act(&mut y, bv, f);
+            }
+        }
         self.push(
             y,
             xs.with_last(o),
             &[x, w, b.unwrap_or(x)],
-            Op::Linear { x, w, b },
+            Op::Linear { x, w, b, act },
         )
     }
 

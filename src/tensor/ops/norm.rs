@@ -8,7 +8,7 @@
 use rayon::prelude::*;
 
 use crate::tensor::pool::Buf;
-use crate::tensor::tape::{Op, Slots, Tape, Vals, Var};
+use crate::tensor::tape::{GradOut, Op, Slots, Tape, Vals, Var};
 use crate::tensor::vecmath;
 
 /// Rows per parallel block.
@@ -120,36 +120,37 @@ pub(crate) fn layer_norm_backward(
     let d = gv.len();
     let rows = xv.len() / d;
     let blocks = rows.div_ceil(BLOCK);
-    let mut dx = s.take(x);
+    let mut dx = s.take_out(x);
+    let acc = dx.as_ref().is_some_and(|d| d.acc);
     // Per block: dγ partial then dβ partial.
     let mut partial = Buf::zeros(blocks * 2 * d);
     let block = |b: usize, dxb: Option<&mut [f32]>, p: &mut [f32]| {
         let (pg, pb) = p.split_at_mut(d);
         let mut dxb = dxb;
+        // dx̂ and x̂ of the current row, so every loop below is a plain vectorisable zip and the
+        // two row sums use vecmath's eight partial sums.
+        let (mut dxh, mut xh) = (Buf::scratch(d), Buf::scratch(d));
         for k in 0..BLOCK.min(rows - b * BLOCK) {
             let r = b * BLOCK + k;
             let (xr, gr) = (&xv[r * d..(r + 1) * d], &g[r * d..(r + 1) * d]);
             let (m, rs) = (mean[r], rstd[r]);
-            let (mut s1, mut s2) = (0.0f32, 0.0f32);
             for j in 0..d {
-                let xh = (xr[j] - m) * rs;
-                let dxh = gr[j] * gv[j];
-                s1 += dxh;
-                s2 += dxh * xh;
-                pg[j] += gr[j] * xh;
+                xh[j] = (xr[j] - m) * rs;
+                dxh[j] = gr[j] * gv[j];
+                pg[j] += gr[j] * xh[j];
                 pb[j] += gr[j];
             }
             if let Some(dxb) = dxb.as_deref_mut() {
-                let (s1, s2) = (s1 / d as f32, s2 / d as f32);
-                for j in 0..d {
-                    let xh = (xr[j] - m) * rs;
-                    dxb[k * d + j] += rs * (gr[j] * gv[j] - s1 - xh * s2);
+                let s1 = vecmath::sum(&dxh) / d as f32;
+                let s2 = vecmath::dot(&dxh, &xh) / d as f32;
+                for (j, dx) in dxb[k * d..(k + 1) * d].iter_mut().enumerate() {
+                    GradOut::store(acc, dx, rs * (dxh[j] - s1 - xh[j] * s2));
                 }
             }
         }
     };
     let par = blocks > 1 && rayon::current_num_threads() > 1;
-    match dx.as_deref_mut() {
+    match dx.as_mut().map(|d| &mut d.buf[..]) {
         Some(dxv) if par => dxv
             .par_chunks_mut(BLOCK * d)
             .zip(partial.par_chunks_mut(2 * d))
@@ -169,7 +170,7 @@ pub(crate) fn layer_norm_backward(
             .enumerate()
             .for_each(|(b, p)| block(b, None, p)),
     }
-    s.put(x, dx);
+    s.put_out(x, dx);
     for (var, off) in [(gain, 0), (shift, d)] {
         let mut dp = s.take(var);
         if let Some(dp) = dp.as_deref_mut() {
