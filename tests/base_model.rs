@@ -339,6 +339,34 @@ fn controller_training_moves_only_the_controllers() {
 }
 
 #[test]
+fn control_task_picks_the_task_the_controllers_are_switched_through() {
+    let mut cfg = config();
+    cfg.control.steps = 2;
+    cfg.control.batch = 4;
+    cfg.control.layers = vec![1];
+    cfg.control.eval_episodes = 64;
+    cfg.control.task = "4-5-2-3".into(); // subgoal labels 2 then 1
+    let d = tempo::stages::data::generate(&cfg, Kind::DStar).unwrap();
+    let base = BaseModel::new(&cfg.env, &cfg.base).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let report =
+        tempo::stages::control::run(&cfg, &base, &d, &JobContext::detached(dir.path())).unwrap();
+    assert_eq!(report.task, vec![4, 5, 2, 3]);
+    for stats in [&report.uncontrolled_post, &report.layers[0].post] {
+        assert_eq!(stats.episodes, 64);
+        // Only the task's subgoals are ever started, the first one first.
+        assert!(stats.pairs.contains_key(&2), "{stats:?}");
+        assert!(stats.pairs.keys().all(|&g| g == 1 || g == 2), "{stats:?}");
+        assert!(stats.transitions.keys().all(|k| k == "2->1"), "{stats:?}");
+    }
+    // A colour the grid does not have, or two tasks, is an error naming the key.
+    for bad in ["0-1-99", "0-1,2-3"] {
+        let err = Config::resolve(Preset::Ci, &[format!("control.task={bad}")]).unwrap_err();
+        assert!(err.to_string().contains("control.task"), "{err}");
+    }
+}
+
+#[test]
 fn probes_find_linearly_encoded_labels_and_not_random_ones() {
     use tempo::stages::probe::{LinearProbe, Rows};
     let job = JobContext::detached(std::path::Path::new("probe-test"));

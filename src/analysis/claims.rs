@@ -264,15 +264,19 @@ fn c1(sweep: &Sweep) -> Vec<Check> {
     ]
 }
 
-/// The post-training task's first subgoal transition that pretraining never shows, as the
-/// `g->h` key of [`crate::eval::RolloutStats::transitions`].
+/// The first subgoal transition of the controllers' task (`control.task`, by default the
+/// post-training task) that pretraining never shows, as the `g->h` key of
+/// [`crate::eval::RolloutStats::transitions`].
 pub fn first_unseen_transition(config: &crate::Config) -> Option<String> {
     let rules = config.env.rules();
     let labels = |t: &[u8]| rules.subgoal_labels(t);
     let pretrain = rules.tasks(&config.data.tasks).ok()?;
     let seen = transitions(pretrain.iter().map(Vec::as_slice), labels);
-    let post = rules.subgoal_labels(&rules.post_task());
-    post.windows(2)
+    let task =
+        crate::stages::one_task(rules.as_ref(), "control.task", &config.control.task).ok()?;
+    rules
+        .subgoal_labels(&task)
+        .windows(2)
         .find(|w| !seen.contains(&(w[0], w[1])))
         .map(|w| format!("{}->{}", w[0], w[1]))
 }

@@ -5,7 +5,7 @@
 //! App. C.3 phrases this as the metacontroller with β ≡ 1 and z = onehot(g): a linear decoder of a
 //! one-hot code selects one factor pair, which is what this is. Then, on the post-training task,
 //! the controllers are switched in ground-truth order (the env's current subgoal) and success is
-//! measured per controlled layer.
+//! measured per controlled layer (`control.task` picks another task).
 //!
 //! `up_g` starts at zero, so training starts from the unmodified base model. Each layer's fit
 //! checkpoints in `layer-L/` of the run folder, so an interrupted stage resumes where it stopped.
@@ -49,7 +49,10 @@ crate::section! {
         /// AdamW decoupled weight decay.
         #[range = closed(0.0, 100.0)]
         pub weight_decay: f64,
-        /// Episodes of the post-training task per evaluation.
+        /// The task the controllers are switched through: `post` (the paper's post-training task,
+        /// 0-1-2-3-4-5-6-7-0-1-2-3 on the grid) or colours such as `0-1-4-5`.
+        pub task: String,
+        /// Episodes of that task per evaluation.
         #[range = at_least(1)]
         pub eval_episodes: usize,
         /// Seed of the controllers' initialisation, batches and rollouts.
@@ -61,12 +64,13 @@ crate::section! {
 impl Section for ControlConfig {
     fn preset(preset: Preset) -> Self {
         let paper = ControlConfig {
-            rank: 16,           // Table A7: low-rank (16) linear controller
-            layers: vec![],     // Table A7: L/2
-            steps: 3200,        // Table A7
-            batch: 512,         // Table A7
-            lr: 1e-3,           // Table A7
-            weight_decay: 0.03, // Table A7
+            rank: 16,            // Table A7: low-rank (16) linear controller
+            layers: vec![],      // Table A7: L/2
+            steps: 3200,         // Table A7
+            batch: 512,          // Table A7
+            lr: 1e-3,            // Table A7
+            weight_decay: 0.03,  // Table A7
+            task: "post".into(), // Fig. 4: the post-training task
             eval_episodes: 1000,
             seed: 0,
         };
@@ -122,6 +126,11 @@ impl Stage for ControlStage {
     }
 
     fn check(&self, config: &Config) -> Result<(), ConfigError> {
+        super::one_task(
+            config.env.rules().as_ref(),
+            "control.task",
+            &config.control.task,
+        )?;
         match config
             .control
             .layers
@@ -238,15 +247,17 @@ pub struct LayerControl {
     /// Wall time of the controller training and its training steps per second.
     pub train_seconds: f64,
     pub train_steps_per_s: f64,
-    /// The post-training task with controllers switched in ground-truth order.
+    /// `control.task` with controllers switched in ground-truth order.
     pub post: RolloutStats,
 }
 
 /// What the control stage reports.
 #[derive(Clone, Debug, Serialize)]
 pub struct ControlReport {
+    /// The evaluation task's colours (`control.task`).
+    pub task: Vec<u8>,
     pub layers: Vec<LayerControl>,
-    /// The uncontrolled base model on the post-training task, for comparison.
+    /// The uncontrolled base model on that task, for comparison.
     pub uncontrolled_post: RolloutStats,
 }
 
@@ -258,6 +269,7 @@ pub fn run(
     job: &JobContext,
 ) -> Result<ControlReport> {
     let c = &config.control;
+    let task = super::one_task(base.input.rules.as_ref(), "control.task", &c.task)?;
     let layers = if c.layers.is_empty() {
         vec![base.layers() / 2]
     } else {
@@ -265,7 +277,7 @@ pub fn run(
     };
     let spec = RolloutSpec {
         input: base.input.clone(),
-        tasks: vec![base.input.rules.post_task()],
+        tasks: vec![task.clone()],
         task_agnostic: false,
         episodes: c.eval_episodes,
         batch: 256,
@@ -302,6 +314,7 @@ pub fn run(
         });
     }
     Ok(ControlReport {
+        task,
         layers: out,
         uncontrolled_post,
     })

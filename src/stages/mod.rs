@@ -318,6 +318,25 @@ impl Registry {
     }
 }
 
+/// The single task of a task key such as `rl.task` (`post`, or colours such as `0-1-4-5`), or an
+/// error naming the key.
+pub fn one_task(
+    rules: &dyn crate::env::Rules,
+    key: &str,
+    spec: &str,
+) -> Result<crate::env::Task, ConfigError> {
+    let mut tasks = rules
+        .tasks(spec)
+        .map_err(|e| ConfigError::invalid(key, e))?;
+    if tasks.len() != 1 {
+        return Err(ConfigError::invalid(
+            key,
+            format!("one task at a time, got {} in `{spec}`", tasks.len()),
+        ));
+    }
+    Ok(tasks.remove(0))
+}
+
 /// The named sections of a config as one table (what a stage's job hash covers).
 pub fn sections(config: &Config, names: &[&str]) -> toml::Value {
     let mut t = toml::Table::new();

@@ -255,29 +255,12 @@ impl Stage for RlStage {
     }
 
     fn check(&self, config: &Config) -> Result<(), ConfigError> {
-        tasks(config.env.rules().as_ref(), &config.rl.task).map(|_| ())
+        super::one_task(config.env.rules().as_ref(), "rl.task", &config.rl.task).map(|_| ())
     }
 
     fn run(&self, config: &Config, job: &JobContext) -> Result<Metrics> {
         super::metrics(&run(config, job)?)
     }
-}
-
-/// The tasks of `rl.task`, or an error naming the key.
-fn tasks(rules: &dyn Rules, spec: &str) -> Result<Vec<Task>, ConfigError> {
-    let tasks = rules
-        .tasks(spec)
-        .map_err(|e| ConfigError::invalid("rl.task", e))?;
-    if tasks.len() != 1 {
-        return Err(ConfigError::invalid(
-            "rl.task",
-            format!(
-                "one task is trained at a time, got {} in `{spec}`",
-                tasks.len()
-            ),
-        ));
-    }
-    Ok(tasks)
 }
 
 /// Whether some subgoal transition of `task` never occurs in the pretraining tasks (the paper's
@@ -366,8 +349,9 @@ pub fn run(config: &Config, job: &JobContext) -> Result<RlReport> {
     let start = std::time::Instant::now();
     let c = &config.rl;
     let rules = config.env.rules();
-    let tasks = tasks(rules.as_ref(), &c.task)?;
-    let ood = out_of_distribution(rules.as_ref(), &tasks[0]);
+    let task = super::one_task(rules.as_ref(), "rl.task", &c.task)?;
+    let ood = out_of_distribution(rules.as_ref(), &task);
+    let tasks = vec![task];
     if !ood {
         job.log(format!(
             "rl.task = {}: every subgoal transition occurs in pretraining (not out of distribution)",
