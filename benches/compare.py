@@ -3,7 +3,7 @@ configuration and prints medians and ratios (the machine is noisy; medians of al
 compare like with like).
 
 Usage: PYTHONPATH=/path/to/torch python3 benches/compare.py --rust target/release/deps/core-HASH
-       [--reps 3] [--seconds 3] [--modes train,forward,controller,infer]
+       [--reps 3] [--seconds 3] [--modes train,forward,controller,infer,meta]
 """
 
 import argparse
@@ -26,7 +26,7 @@ def main():
     p.add_argument("--rust", required=True, help="the built bench binary (cargo bench --no-run)")
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--seconds", type=float, default=3.0)
-    p.add_argument("--modes", default="train,forward,controller,infer")
+    p.add_argument("--modes", default="train,forward,controller,infer,meta")
     p.add_argument("--configs", default="64:1,64:2,128:1,128:2")
     a = p.parse_args()
     rows = []

@@ -4,7 +4,10 @@
 //!
 //! Modes: `train` (the full step), `forward` (no-grad forward), `controller` (a rank-16 linear
 //! controller after block 2, every model weight frozen, gradients through the frozen upper
-//! blocks), `infer` (one incremental time step for B=256 sequences with KV caches).
+//! blocks), `infer` (one incremental time step for B=256 sequences with KV caches), `meta` (the
+//! metacontroller's training step at the cpu preset's sizes: tempo's own [`Metacontroller`] after
+//! block 2 of the frozen model — GRU embedder and history, encoder, step-by-step switch and
+//! integration, rank-16 hypernetwork decoder — on a 64 × 32 batch, loss NLL + α KL, AdamW).
 //!
 //! `cargo bench --bench core` runs every configuration once; `cargo bench --bench core --
 //! --mode train --d 64 --threads 1 --seconds 3` runs one and prints one JSON line (the form
@@ -14,7 +17,10 @@ use std::time::Instant;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use tempo::config::{Preset, Section};
 use tempo::nn::{LowRank, Transformer, TransformerConfig};
+use tempo::stages::meta::MetaConfig;
+use tempo::stages::meta::model::{Metacontroller, Noise};
 use tempo::tensor::{AdamW, Init, ParamStore, Tape, Unary, params::normal};
 
 const OBS: usize = 32;
@@ -26,6 +32,9 @@ const SEQ: usize = 64;
 const INFER_BATCH: usize = 256;
 const CTRL_LAYER: usize = 2;
 const CTRL_RANK: usize = 16;
+/// The cpu preset's metacontroller batch (trajectories), and a padded length near D*'s longest.
+const META_BATCH: usize = 64;
+const META_SEQ: usize = 32;
 
 struct Args {
     mode: String,
@@ -168,7 +177,58 @@ fn run(a: &Args) -> String {
                 + 2 * a.d * CLASSES) as f64;
             (sps, per * INFER_BATCH as f64)
         }
-        m => panic!("unknown --mode {m} (train | forward | controller | infer)"),
+        "meta" => {
+            store.set_frozen_prefix("", true);
+            let mc = MetaConfig {
+                layer: CTRL_LAYER,
+                ..MetaConfig::preset(Preset::Cpu)
+            };
+            let meta = Metacontroller::new(&mut store, &mc, a.d, &mut rng).expect("metacontroller");
+            let (b, steps) = (META_BATCH, META_SEQ);
+            let x = randn(b * steps * OBS, &mut rng);
+            let y: Vec<u32> = (0..b * steps).map(|i| (i * 7 % CLASSES) as u32).collect();
+            let last = vec![steps - 1; b];
+            let noise = Noise::draw(b, steps, mc.n_z, false, &mut rng);
+            let mut opt = AdamW::new(mc.lr as f32, mc.weight_decay as f32);
+            let sps = time(a.seconds, || {
+                let mut t = Tape::new(&store);
+                let obs = t.input(&x, [b, steps, OBS]);
+                let e = model.embed(&mut t, obs);
+                let e = model.blocks(&mut t, e, 0, CTRL_LAYER);
+                let out = meta.forward(&mut t, e, &last, &noise);
+                let e = model.blocks(&mut t, out.e_hat, CTRL_LAYER, LAYERS);
+                let logits = model.head(&mut t, e);
+                let nll = t.cross_entropy(logits, &y, None);
+                let kl = t.kl_std_normal(out.mu, out.logvar);
+                let kl = t.sum(kl);
+                let kl = t.scale(kl, (mc.kl_weight / (b * steps) as f64) as f32);
+                let loss = t.add(nll, kl);
+                let g = t.backward(loss).expect("backward");
+                drop(t);
+                opt.step(&mut store, &g);
+            });
+            // The frozen model's forward and the input gradients through its upper blocks, as in
+            // `controller`, plus the metacontroller's GEMMs three times (forward and backward):
+            // three GRUs-worth of gates (embedder n_s, history n_h), encoder, switch, and the
+            // decoder's hypernetwork and its two rank-r products per step.
+            let tok = (b * steps) as f64;
+            let fwd = fwd_flops_per_token(a.d, LAYERS, steps) * tok;
+            let upper = (LAYERS - CTRL_LAYER) as f64 * (24 * a.d * a.d + 4 * steps * a.d) as f64
+                + (2 * a.d * CLASSES) as f64;
+            let (d, r) = (a.d, mc.rank);
+            let gru = |i: usize, h: usize| 2 * 3 * h * (i + h);
+            let per = gru(d, mc.n_s)
+                + gru(d, mc.n_h)
+                + 2 * (d + mc.n_h + mc.n_s) * mc.encoder_hidden
+                + 2 * mc.encoder_hidden * 2 * mc.n_z
+                + 2 * (d + mc.n_h + mc.n_z) * mc.switch_hidden
+                + 2 * mc.switch_hidden
+                + 2 * mc.n_z * mc.decoder_hidden
+                + 2 * 2 * mc.decoder_hidden * d * r
+                + 2 * 2 * d * r;
+            (sps, fwd + tok * (upper + 3.0 * per as f64))
+        }
+        m => panic!("unknown --mode {m} (train | forward | controller | infer | meta)"),
     };
     format!(
         "{{\"impl\": \"tempo\", \"mode\": \"{}\", \"d\": {}, \"threads\": {}, \"steps_per_s\": {:.3}, \"gflops\": {:.2}, \"peak_rss_mib\": {:.1}}}",
@@ -184,7 +244,7 @@ fn run(a: &Args) -> String {
 fn main() {
     let configs: Vec<Args> = match parse() {
         Some(a) => vec![a],
-        None => ["train", "forward", "controller", "infer"]
+        None => ["train", "forward", "controller", "infer", "meta"]
             .iter()
             .flat_map(|m| {
                 [(64, 1), (64, 2), (128, 1), (128, 2)].map(|(d, t)| Args {

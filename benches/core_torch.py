@@ -4,7 +4,10 @@ Model: observation 32 -> Linear -> learned positions -> 4 pre-LN blocks (4-head 
 via scaled_dot_product_attention, 4x ReLU MLP) -> LN -> Linear to 4 classes; cross-entropy at all
 2048 positions of a 32x64 batch; AdamW. Modes: train, forward (no_grad), controller (rank-16
 linear controller after block 2, model frozen, gradients through the frozen upper blocks), infer
-(one incremental step for B=256 sequences with a KV cache, inference_mode).
+(one incremental step for B=256 sequences with a KV cache, inference_mode), meta (the
+metacontroller of src/stages/meta/model.rs at the cpu preset's sizes after block 2 of the frozen
+model, on a 64x32 batch: GRU embedder and history, encoder, step-by-step switch and temporal
+integration, rank-16 hypernetwork decoder; loss NLL + alpha KL; AdamW).
 
 Usage: python3 benches/core_torch.py --mode train --d 64 --threads 1 --seconds 3
 (torch is not a project dependency: install it into a cache folder and put it on PYTHONPATH.)
@@ -21,6 +24,10 @@ import torch.nn.functional as F
 
 OBS, LAYERS, HEADS, CLASSES, BATCH, SEQ = 32, 4, 4, 4, 32, 64
 INFER_BATCH, CTRL_LAYER, CTRL_RANK = 256, 2, 16
+# The cpu preset's MetaConfig (src/stages/meta/mod.rs) and the bench's batch.
+META_BATCH, META_SEQ = 64, 32
+N_Z, N_H, N_S, ENC_HIDDEN, SWITCH_HIDDEN, DEC_HIDDEN, META_RANK = 8, 32, 32, 64, 32, 32, 16
+META_LR, META_WD, META_ALPHA = 3e-3, 0.03, 0.1
 
 
 class Block(nn.Module):
@@ -73,6 +80,42 @@ class Model(nn.Module):
             e = e + blk.out(a.reshape(b, d))
             e = e + blk.fc2(F.relu(blk.fc1(blk.ln2(e))))
         return self.head(self.ln_f(e))
+
+
+class Metacontroller(nn.Module):
+    """Eqs. 11-18 as src/stages/meta/model.rs computes them (embedder = last, one GRU layer)."""
+
+    def __init__(self, d):
+        super().__init__()
+        self.embedder = nn.GRU(d, N_S, batch_first=True)
+        self.history = nn.GRU(d, N_H, batch_first=True)
+        self.encoder = nn.Sequential(nn.Linear(d + N_H + N_S, ENC_HIDDEN), nn.ReLU(),
+                                     nn.Linear(ENC_HIDDEN, 2 * N_Z))
+        self.switch = nn.Sequential(nn.Linear(d + N_H + N_Z, SWITCH_HIDDEN), nn.ReLU(),
+                                    nn.Linear(SWITCH_HIDDEN, 1))
+        self.dec_hidden = nn.Linear(N_Z, DEC_HIDDEN)
+        self.dec_up = nn.Linear(DEC_HIDDEN, d * META_RANK)
+        self.dec_down = nn.Linear(DEC_HIDDEN, META_RANK * d)
+        nn.init.zeros_(self.dec_up.weight)
+
+    def forward(self, e, eps):
+        b, t, d = e.shape
+        seq = self.embedder(e)[0][:, -1:].expand(b, t, N_S)
+        h = self.history(e)[0]
+        h_prev = torch.cat([torch.zeros(b, 1, N_H), h[:, :-1]], 1)
+        mu, logvar = self.encoder(torch.cat([e, h_prev, seq], 2)).split(N_Z, 2)
+        z_tilde = mu + torch.exp(0.5 * logvar) * eps
+        z_prev, zs = z_tilde[:, 0], [z_tilde[:, 0]]
+        for s in range(1, t):
+            beta = torch.sigmoid(self.switch(torch.cat([e[:, s], h_prev[:, s], z_prev], 1)))
+            z_prev = z_prev + beta * (z_tilde[:, s] - z_prev)
+            zs.append(z_prev)
+        hid = F.relu(self.dec_hidden(torch.stack(zs, 1)))
+        up = self.dec_up(hid).view(b * t, d, META_RANK)
+        down = self.dec_down(hid).view(b * t, META_RANK, d)
+        u = torch.bmm(up, torch.bmm(down, e.reshape(b * t, d, 1)))
+        kl = 0.5 * (mu.pow(2) + logvar.exp() - 1 - logvar).sum()
+        return e + u.view(b, t, d), kl
 
 
 def fwd_flops_per_token(d, t):
@@ -155,6 +198,36 @@ def main():
 
         per = 2 * OBS * d + LAYERS * (24 * d * d + 2 * (SEQ + 1) * d) + 2 * d * CLASSES
         sps, flops = timed(a.seconds, step), per * INFER_BATCH
+    elif a.mode == "meta":
+        model.requires_grad_(False)
+        meta = Metacontroller(d)
+        opt = torch.optim.AdamW(meta.parameters(), lr=META_LR, weight_decay=META_WD)
+        b, t = META_BATCH, META_SEQ
+        xm = torch.randn(b, t, OBS)
+        ym = (torch.arange(b * t) * 7 % CLASSES)
+        eps = torch.randn(b, t, N_Z)
+
+        def step():
+            e = model.embed_pos(xm)
+            for blk in model.blocks[:CTRL_LAYER]:
+                e = blk(e)
+            e, kl = meta(e, eps)
+            for blk in model.blocks[CTRL_LAYER:]:
+                e = blk(e)
+            nll = F.cross_entropy(model.head(model.ln_f(e)).reshape(-1, CLASSES), ym)
+            loss = nll + META_ALPHA * kl / (b * t)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+        # The same count as benches/core.rs.
+        tok = b * t
+        upper = (LAYERS - CTRL_LAYER) * (24 * d * d + 4 * t * d) + 2 * d * CLASSES
+        gru = lambda i, h: 2 * 3 * h * (i + h)
+        per = (gru(d, N_S) + gru(d, N_H) + 2 * (d + N_H + N_S) * ENC_HIDDEN + 2 * ENC_HIDDEN * 2 * N_Z
+               + 2 * (d + N_H + N_Z) * SWITCH_HIDDEN + 2 * SWITCH_HIDDEN + 2 * N_Z * DEC_HIDDEN
+               + 2 * 2 * DEC_HIDDEN * d * META_RANK + 2 * 2 * d * META_RANK)
+        sps, flops = timed(a.seconds, step), fwd_flops_per_token(d, t) * tok + tok * (upper + 3 * per)
     else:
         raise SystemExit(f"unknown --mode {a.mode}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
