@@ -347,18 +347,34 @@ fn solve(u: &Unit) -> Result<Vec<f64>, FrontierError> {
     let a = CscMatrix::new_from_triplets(m, n, rows, cols, vals);
     let p = CscMatrix::zeros((n, n));
     let q = vec![-1.0; n];
-    let settings = DefaultSettings {
-        verbose: false,
-        ..DefaultSettings::default()
-    };
-    let mut solver = DefaultSolver::new(&p, &q, &a, &b, &[NonnegativeConeT(m)], settings)
-        .map_err(|e| FrontierError::Solver(e.to_string()))?;
-    solver.solve();
-    match solver.solution.status {
-        SolverStatus::Solved | SolverStatus::AlmostSolved => Ok(solver.solution.x.clone()),
-        status => Err(FrontierError::Solver(format!("{status:?}"))),
+    // Dense clusters of nearly equal x can leave the last digits of the duality gap out of reach
+    // (a real one reached 2.8e-8, then wandered until the iteration limit), so a failed solve is
+    // retried at a looser tolerance; snapping and the repair pass absorb the difference.
+    let mut failures = vec![];
+    for tol in SOLVER_TOLERANCES {
+        let settings = DefaultSettings {
+            verbose: false,
+            tol_gap_abs: tol,
+            tol_gap_rel: tol,
+            tol_feas: tol,
+            ..DefaultSettings::default()
+        };
+        let mut solver = DefaultSolver::new(&p, &q, &a, &b, &[NonnegativeConeT(m)], settings)
+            .map_err(|e| FrontierError::Solver(e.to_string()))?;
+        solver.solve();
+        match solver.solution.status {
+            SolverStatus::Solved | SolverStatus::AlmostSolved => {
+                return Ok(solver.solution.x.clone());
+            }
+            status => failures.push(format!("{status:?} at tolerance {tol:e}")),
+        }
     }
+    Err(FrontierError::Solver(failures.join(", ")))
 }
+
+/// The solver's gap and feasibility tolerances, tried in turn: clarabel's default 1e-8, then
+/// looser ones that stay below [`SNAP_TOL`] and [`KINK_TOL`].
+const SOLVER_TOLERANCES: [f64; 3] = [1e-8, 1e-7, 1e-6 / 4.0];
 
 /// Knot indices from the solution `f` (unit scale): the first point, the interior points up to
 /// `last` where the slope of `f` changes by more than [`KINK_TOL`] and that the solution touches,
