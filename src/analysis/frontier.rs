@@ -374,7 +374,7 @@ fn solve(u: &Unit) -> Result<Vec<f64>, FrontierError> {
 
 /// The solver's gap and feasibility tolerances, tried in turn: clarabel's default 1e-8, then
 /// looser ones that stay below [`SNAP_TOL`] and [`KINK_TOL`].
-const SOLVER_TOLERANCES: [f64; 3] = [1e-8, 1e-7, 1e-6 / 4.0];
+const SOLVER_TOLERANCES: [f64; 3] = [1e-8, 1e-7, 2.5e-7];
 
 /// Knot indices from the solution `f` (unit scale): the first point, the interior points up to
 /// `last` where the slope of `f` changes by more than [`KINK_TOL`] and that the solution touches,
