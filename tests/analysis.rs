@@ -522,6 +522,25 @@ fn odd_summaries_are_not_measured_rather_than_a_panic_or_a_pass() {
 }
 
 #[test]
+fn controllers_on_a_task_without_an_unseen_transition_say_so() {
+    // 0-1-4-5 is labels 0 -> 2, which pretraining shows (Table A1's first task).
+    let text = SWEEP.replace(
+        "control.layers = [0, 2, 4]",
+        "control.layers = [0, 2, 4]\ncontrol.task = \"0-1-4-5\"",
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = store(dir.path(), &text, paper_like);
+    for c in check(&sweep).iter().filter(|c| c.id == "C2") {
+        assert_eq!(c.verdict, Verdict::NotMeasured, "{c:?}");
+        assert!(
+            c.measured
+                .contains("control.task = 0-1-4-5 has no subgoal transition"),
+            "{c:?}"
+        );
+    }
+}
+
+#[test]
 fn a_probe_must_beat_the_majority_guess_when_the_labels_are_imbalanced() {
     let dir = tempfile::tempdir().unwrap();
     let sweep = store(dir.path(), SWEEP, |job| {

@@ -328,11 +328,17 @@ fn c2(sweep: &Sweep) -> Vec<Check> {
         "mid-depth control beats control at the last layer",
     ];
     let Some(c) = control_layers(sweep) else {
-        let why = if sweep.finished("control").is_empty() {
-            absent(sweep, "control")
-        } else {
-            "no control summary has the uncontrolled rollout with its episodes and transitions"
-                .into()
+        let jobs = sweep.finished("control");
+        let why = match jobs.first() {
+            None => absent(sweep, "control"),
+            Some((job, _)) if first_unseen_transition(&job.config).is_none() => format!(
+                "control.task = {} has no subgoal transition absent from pretraining",
+                job.config.control.task
+            ),
+            Some(_) => {
+                "no control summary has the uncontrolled rollout with its episodes and transitions"
+                    .into()
+            }
         };
         return claims
             .iter()
