@@ -148,6 +148,9 @@ pub(crate) enum Op {
 pub(crate) enum Val {
     Owned(Buf),
     Param(ParamId),
+    /// The value of another node (always an `Owned` or `Param` one): a reshape shares its
+    /// input's buffer instead of copying it.
+    Alias(usize),
 }
 
 pub(crate) struct Meta {
@@ -166,6 +169,7 @@ impl<'a> Vals<'a> {
         match &self.vals[v.0] {
             Val::Owned(b) => b,
             Val::Param(id) => self.params.expect("param without store").value(*id),
+            Val::Alias(root) => self.get(Var(*root)),
         }
     }
 }
@@ -351,10 +355,24 @@ impl<'p> Tape<'p> {
     /// Appends a node computed by an op from `inputs`; keeps `op` only if a gradient is needed.
     pub(crate) fn push(&mut self, value: Buf, shape: Shape, inputs: &[Var], op: Op) -> Var {
         debug_assert_eq!(value.len(), shape.numel());
+        self.push_val(Val::Owned(value), shape, inputs, op)
+    }
+
+    /// Appends a node whose value is `x`'s, seen with another shape of the same size.
+    pub(crate) fn push_alias(&mut self, x: Var, shape: Shape, op: Op) -> Var {
+        debug_assert_eq!(self.shape(x).numel(), shape.numel());
+        let root = match self.vals[x.0] {
+            Val::Alias(root) => root,
+            _ => x.0,
+        };
+        self.push_val(Val::Alias(root), shape, &[x], op)
+    }
+
+    fn push_val(&mut self, val: Val, shape: Shape, inputs: &[Var], op: Op) -> Var {
         let requires_grad =
             self.grad_enabled && inputs.iter().any(|v| self.meta[v.0].requires_grad);
         let v = Var(self.vals.len());
-        self.vals.push(Val::Owned(value));
+        self.vals.push(val);
         self.meta.push(Meta {
             shape,
             requires_grad,

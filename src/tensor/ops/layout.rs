@@ -65,7 +65,7 @@ impl Tape<'_> {
         self.push(y, out, &[x], Op::Slice { x, axis, start })
     }
 
-    /// `x` with a new shape of the same size.
+    /// `x` with a new shape of the same size (no copy: the node shares `x`'s values).
     pub fn reshape(&mut self, x: Var, shape: impl Into<Shape>) -> Var {
         let shape = shape.into();
         assert_eq!(
@@ -74,8 +74,7 @@ impl Tape<'_> {
             "reshape {:?} to {shape:?}",
             self.shape(x)
         );
-        let y = Buf::from_slice(self.value(x));
-        self.push(y, shape, &[x], Op::Reshape { x })
+        self.push_alias(x, shape, Op::Reshape { x })
     }
 }
 
