@@ -3,8 +3,9 @@
 //! Splitting a small product (an attention head's 64×16 GEMM) over threads costs far more than it
 //! saves, while a large projection gains from every core. So a product runs sequentially below
 //! [`PAR_MIN_FLOPS`] and small products are parallelised over batch or heads with rayon by the
-//! callers instead. faer's threaded GEMM splits only the output, so results are
-//! bit-identical for a given thread count.
+//! callers instead. A threaded product is cut into blocks of output rows or columns, one per
+//! thread, each a sequential faer product ([`gemm_with`]), so results are bit-identical whatever
+//! the thread count.
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
@@ -62,6 +63,12 @@ pub fn gemm(
 }
 
 /// [`gemm`] with explicit parallelism (callers already inside a rayon task pass `Par::Seq`).
+///
+/// A threaded product is cut into one block of output rows (or columns, when there are more of
+/// those) per thread, each a sequential product on its own thread: every element is the same
+/// sequence of multiply-adds as in the whole sequential product, so the bits do not depend on
+/// the thread count, and each thread packs only its own block instead of synchronising inside
+/// one product.
 pub fn gemm_with(
     dst: MatMut<'_, f32>,
     accumulate: bool,
@@ -75,7 +82,48 @@ pub fn gemm_with(
     } else {
         Accum::Replace
     };
-    matmul(dst, acc, a, b, alpha, par);
+    let threads = match par {
+        Par::Seq => 1,
+        Par::Rayon(n) => n.get(),
+    };
+    split(dst, acc, a, b, alpha, threads);
+}
+
+/// Rows (or columns) of output below which a block is not cut further.
+const SPLIT_MIN: usize = 32;
+
+fn split(
+    dst: MatMut<'_, f32>,
+    acc: Accum,
+    a: MatRef<'_, f32>,
+    b: MatRef<'_, f32>,
+    alpha: f32,
+    threads: usize,
+) {
+    let (m, n) = (dst.nrows(), dst.ncols());
+    if threads < 2 || m.max(n) < 2 * SPLIT_MIN {
+        return matmul(dst, acc, a, b, alpha, Par::Seq);
+    }
+    // The first part's share of the dimension, at a multiple of 16 (the kernels' tile height).
+    let first = threads.div_ceil(2);
+    let at = |len: usize| (len * first / threads).next_multiple_of(16).min(len - 1);
+    if m >= n {
+        let mid = at(m);
+        let (d0, d1) = dst.split_at_row_mut(mid);
+        let (a0, a1) = a.split_at_row(mid);
+        rayon::join(
+            || split(d0, acc, a0, b, alpha, first),
+            || split(d1, acc, a1, b, alpha, threads - first),
+        );
+    } else {
+        let mid = at(n);
+        let (d0, d1) = dst.split_at_col_mut(mid);
+        let (b0, b1) = b.split_at_col(mid);
+        rayon::join(
+            || split(d0, acc, a, b0, alpha, first),
+            || split(d1, acc, a, b1, alpha, threads - first),
+        );
+    }
 }
 
 /// A raw pointer that rayon tasks share to write disjoint regions of one buffer.
@@ -156,6 +204,69 @@ pub fn add_col_sums(out: &mut [f32], m: &[f32], cols: usize) {
     for p in parts.chunks(cols) {
         for (o, x) in out.iter_mut().zip(p) {
             *o += x;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        (0..n as u32)
+            .map(|i| ((i.wrapping_mul(2_654_435_761) ^ seed) % 1000) as f32 / 500.0 - 1.0)
+            .collect()
+    }
+
+    /// The per-thread blocks give the bits of the one sequential product, for shapes cut along
+    /// rows and along columns, with and without accumulation, and a long inner dimension.
+    #[test]
+    fn threaded_products_equal_the_sequential_one_bit_for_bit() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        for &(m, n, k) in &[
+            (2048, 64, 64),
+            (2048, 192, 64),
+            (64, 256, 2048),
+            (256, 64, 2048),
+            (100, 333, 77),
+            (31, 4096, 16),
+            (65, 65, 3000),
+        ] {
+            let (a, b) = (values(m * k, 1), values(k * n, 2));
+            for accumulate in [false, true] {
+                let run = |threads: usize| {
+                    let mut c = values(m * n, 3);
+                    pool.install(|| {
+                        let par = if threads > 1 {
+                            Par::rayon(threads)
+                        } else {
+                            Par::Seq
+                        };
+                        gemm_with(
+                            view_mut(&mut c, m, n, n),
+                            accumulate,
+                            view(&a, m, k, k),
+                            view(&b, k, n, n),
+                            0.5,
+                            par,
+                        );
+                    });
+                    c
+                };
+                let seq = run(1);
+                for threads in [2, 3, 4] {
+                    let par = run(threads);
+                    assert!(
+                        seq.iter()
+                            .zip(&par)
+                            .all(|(x, y)| x.to_bits() == y.to_bits()),
+                        "{m}×{k} by {k}×{n}, {threads} threads, accumulate {accumulate}"
+                    );
+                }
+            }
         }
     }
 }
