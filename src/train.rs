@@ -71,6 +71,16 @@ pub trait Objective<M: Trainable> {
     }
 }
 
+/// How the learning rate moves after its warm-up ([`Schedule::lr_at`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrDecay {
+    /// `lr` until the last step.
+    Constant,
+    /// From `lr` down towards 0 at the last step along a half cosine (SGDR without restarts).
+    Cosine,
+}
+
 /// How one fit runs.
 #[derive(Clone, Debug)]
 pub struct Schedule {
@@ -78,8 +88,12 @@ pub struct Schedule {
     pub label: String,
     /// Optimiser steps.
     pub steps: usize,
-    /// AdamW learning rate (constant).
+    /// AdamW learning rate (the peak, with a warm-up or a decay).
     pub lr: f64,
+    /// Steps of linear warm-up from 0 to `lr` (0: none).
+    pub warmup: usize,
+    /// The learning rate after the warm-up.
+    pub decay: LrDecay,
     /// AdamW decoupled weight decay.
     pub weight_decay: f64,
     /// Clip the gradient's global norm to this (0: no clipping; the norm is logged either way).
@@ -102,12 +116,32 @@ impl Schedule {
             label: label.into(),
             steps,
             lr,
+            warmup: 0,
+            decay: LrDecay::Constant,
             weight_decay,
             grad_clip: 0.0,
             log_every: steps,
             patience: 0,
             keep_best: false,
             diverged_hint: "lower the learning rate",
+        }
+    }
+
+    /// The learning rate of step `step` (counted from 0): `lr · (step + 1) / warmup` during the
+    /// warm-up, then `lr`, or under [`LrDecay::Cosine`] `lr · (1 + cos(π p)) / 2` with p the
+    /// fraction of the steps after the warm-up already done. A function of the step alone, so a
+    /// resumed fit continues on the same curve.
+    pub fn lr_at(&self, step: usize) -> f64 {
+        if step < self.warmup {
+            return self.lr * (step + 1) as f64 / self.warmup as f64;
+        }
+        match self.decay {
+            LrDecay::Constant => self.lr,
+            LrDecay::Cosine => {
+                let span = self.steps.saturating_sub(self.warmup).max(1);
+                let p = (step - self.warmup) as f64 / span as f64;
+                0.5 * self.lr * (1.0 + (std::f64::consts::PI * p).cos())
+            }
         }
     }
 }
@@ -252,6 +286,7 @@ pub fn fit<M: Trainable + Send, O: Objective<M> + Send>(
                     s.diverged_hint
                 );
             }
+            adam.lr = s.lr_at(state.step) as f32;
             adam.step(model.store_mut(), &grads);
             Ok((parts, norm))
         })?;
@@ -485,7 +520,94 @@ fn resume(store: &mut ParamStore, adam: &mut AdamW, dir: &Path) -> Result<State>
 
 #[cfg(test)]
 mod tests {
-    use super::{Bits, State};
+    use super::*;
+    use crate::tensor::ParamId;
+
+    #[test]
+    fn the_learning_rate_warms_up_linearly_then_follows_its_decay() {
+        let s = Schedule {
+            warmup: 4,
+            ..Schedule::new("s", 104, 0.1, 0.0)
+        };
+        let lr: Vec<f64> = (0..104).map(|i| s.lr_at(i)).collect();
+        for (i, &x) in lr[..4].iter().enumerate() {
+            assert!(
+                (x - 0.1 * (i + 1) as f64 / 4.0).abs() < 1e-15,
+                "warm-up step {i}: {x}"
+            );
+        }
+        assert!(
+            lr[4..].iter().all(|&x| x == 0.1),
+            "constant after the warm-up"
+        );
+        let cos = Schedule {
+            decay: LrDecay::Cosine,
+            ..s.clone()
+        };
+        let lr: Vec<f64> = (0..104).map(|i| cos.lr_at(i)).collect();
+        assert_eq!(lr[3], 0.1, "the warm-up ends at the peak");
+        assert_eq!(lr[4], 0.1, "the decay starts from the peak");
+        assert!(
+            (lr[54] - 0.05).abs() < 1e-12,
+            "half way down at the middle: {}",
+            lr[54]
+        );
+        assert!(
+            lr[4..].windows(2).all(|w| w[1] < w[0]),
+            "strictly decreasing"
+        );
+        assert!(
+            lr[103] > 0.0 && lr[103] < 1e-4,
+            "near 0 at the last step: {}",
+            lr[103]
+        );
+    }
+
+    /// One parameter x and the loss x: AdamW's first step moves x by its learning rate (the
+    /// bias-corrected moments give |m̂ / √v̂| = 1), so the fit's step shows the rate it used.
+    struct Scalar(ParamStore, ParamId);
+    impl Trainable for Scalar {
+        fn store(&self) -> &ParamStore {
+            &self.0
+        }
+        fn store_mut(&mut self) -> &mut ParamStore {
+            &mut self.0
+        }
+    }
+    struct Identity;
+    impl Objective<Scalar> for Identity {
+        type Batch = ();
+        fn batch(&mut self, _: &Scalar, _: usize) -> Result<()> {
+            Ok(())
+        }
+        fn skip(&mut self, _: usize) {}
+        fn loss(&self, m: &Scalar, t: &mut Tape, _: &(), _: usize) -> (Var, Scalars) {
+            let x = t.param(m.1);
+            (t.sum(x), vec![])
+        }
+    }
+
+    #[test]
+    fn a_fit_steps_at_the_scheduled_learning_rate() {
+        let moved = |warmup: usize| {
+            let mut store = ParamStore::new();
+            let id = store.insert("x", [1], vec![1.0]).unwrap();
+            let mut m = Scalar(store, id);
+            let s = Schedule {
+                warmup,
+                ..Schedule::new("scalar", 1, 0.1, 0.0)
+            };
+            let job = JobContext::detached(Path::new("scalar"));
+            fit(&mut m, &mut Identity, &s, None, &job).unwrap();
+            1.0 - m.0.value(id)[0]
+        };
+        assert!((moved(0) - 0.1).abs() < 1e-6, "{}", moved(0));
+        assert!(
+            (moved(10) - 0.01).abs() < 1e-6,
+            "warm-up step 0: lr / 10, {}",
+            moved(10)
+        );
+    }
 
     #[test]
     fn a_state_with_non_finite_numbers_reads_back_exactly() {

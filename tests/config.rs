@@ -143,6 +143,23 @@ fn a_bidirectional_embedder_needs_an_even_embedding() {
 }
 
 #[test]
+fn a_learning_rate_warm_up_must_end_before_the_last_step() {
+    let err = set(&["base.steps=100", "base.lr_warmup=100"]).unwrap_err();
+    assert!(
+        err.to_string().contains("base.lr_warmup") && err.to_string().contains("100"),
+        "{err}"
+    );
+    let c = set(&[
+        "base.lr_warmup=99",
+        "base.steps=100",
+        "base.lr_decay=cosine",
+    ])
+    .unwrap();
+    assert_eq!(c.base.lr_decay, tempo::train::LrDecay::Cosine);
+    assert!(set(&["base.lr_decay=linear"]).is_err());
+}
+
+#[test]
 fn every_key_has_a_doc_line_and_every_number_a_range() {
     let c = Config::preset(Preset::Paper);
     for key in c.keys() {
@@ -245,4 +262,56 @@ fn leaf_keys_read_and_write_in_place_as_through_the_toml_tree() {
         .set_value("meta.no_such_key", toml::Value::Integer(1))
         .unwrap_err();
     assert!(matches!(e, ConfigError::UnknownKey { .. }), "{e}");
+}
+
+/// A key added to a section that stores already hold (`#[since = …]`) must not orphan their
+/// jobs: a stored section without it reads as its value before it existed, and a job hashes the
+/// same with the key at that value as without it. Any other key is still required.
+#[test]
+fn a_key_added_later_reads_and_hashes_as_before_it_existed() {
+    use std::collections::BTreeMap;
+    use tempo::stages::base::BaseConfig;
+    use tempo::sweep::plan::job_hash;
+
+    let base = Config::preset(Preset::Cpu).base;
+    let mut stored: toml::Table = toml::from_str(&toml::to_string(&base).unwrap()).unwrap();
+    for key in ["lr_warmup", "lr_decay"] {
+        stored.remove(key).expect("the key is in today's section");
+    }
+    let read: BaseConfig = toml::from_str(&toml::to_string(&stored).unwrap()).unwrap();
+    assert_eq!(
+        read, base,
+        "the missing keys take their values from before they existed"
+    );
+    let mut incomplete = stored.clone();
+    incomplete.remove("steps");
+    let err = toml::from_str::<BaseConfig>(&toml::to_string(&incomplete).unwrap()).unwrap_err();
+    assert!(err.to_string().contains("steps"), "{err}");
+
+    let hash = |section: toml::Table| {
+        let mut t = toml::Table::new();
+        t.insert("base".into(), toml::Value::Table(section));
+        job_hash("base", 1, &toml::Value::Table(t), &BTreeMap::new())
+    };
+    let today: toml::Table = toml::from_str(&toml::to_string(&base).unwrap()).unwrap();
+    assert_eq!(
+        hash(today.clone()),
+        hash(stored),
+        "the same job as before the keys existed"
+    );
+    let mut warmed = today;
+    warmed.insert("lr_warmup".into(), toml::Value::Integer(100));
+    assert_ne!(
+        hash(warmed),
+        hash(toml::from_str(&toml::to_string(&base).unwrap()).unwrap()),
+        "a value other than the old behaviour is a different job"
+    );
+    // Every `since` value is one the key accepts (it is what older stores run with).
+    for (name, keys) in Config::sections() {
+        for key in keys.iter().filter(|k| k.since.is_some()) {
+            let v = (key.since.unwrap())();
+            let text = format!("{name}.{}={}", key.name, v);
+            assert!(set(&[&text]).is_ok(), "{text}");
+        }
+    }
 }

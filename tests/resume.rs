@@ -24,8 +24,13 @@ fn ok(out: Output) -> Output {
     out
 }
 
-/// A small ci-preset base model that trains for a few seconds, checkpointing every 25 steps.
-const SETS: [&str; 12] = [
+/// A small ci-preset base model that trains for a few seconds, checkpointing every 25 steps,
+/// on a learning-rate warm-up and cosine decay (a resumed fit continues on the same curve).
+const SETS: [&str; 16] = [
+    "--set",
+    "base.lr_warmup=50",
+    "--set",
+    "base.lr_decay=cosine",
     "--set",
     "data.episodes_per_task=20",
     "--set",

@@ -14,6 +14,10 @@ pub struct Key {
     pub doc: &'static str,
     /// The values it accepts, when it is a number.
     pub range: Option<Range>,
+    /// For a key added after stores existed (`#[since = …]`): the value at which its stage does
+    /// what it did before the key existed. A stored section without the key reads as this
+    /// value, and a job hash leaves the key out at this value, so adding a key orphans no job.
+    pub since: Option<fn() -> toml::Value>,
 }
 
 impl Key {
@@ -152,7 +156,9 @@ impl fmt::Display for Range {
 
 /// Declares a config section: the struct (serde, unknown keys refused) and its key table
 /// ([`Keys::KEYS`](crate::config::Keys): each field's name, doc comment and `#[range = …]`, in
-/// declaration order).
+/// declaration order). A key added to a section that stores already hold is declared with
+/// `#[since = VALUE]` (after any range), its value before it existed ([`Key::since`]); every other
+/// key must be present in a stored section.
 ///
 /// ```ignore
 /// section! {
@@ -172,16 +178,38 @@ macro_rules! section {
             $(
                 $(#[doc = $fdoc:literal])*
                 $(#[range = $range:expr])?
+                $(#[since = $since:expr])?
                 pub $field:ident : $ty:ty
             ),* $(,)?
         }
     ) => {
         $(#[doc = $doc])*
-        #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-        #[serde(deny_unknown_fields)]
+        #[derive(Clone, Debug, PartialEq, serde::Serialize)]
         pub struct $name {
             $( $(#[doc = $fdoc])* pub $field: $ty, )*
         }
+
+        // Read through a table of optional fields, so that a missing `since` key takes its
+        // value before it existed and any other missing key is an error naming it.
+        const _: () = {
+            #[derive(serde::Deserialize)]
+            #[serde(deny_unknown_fields)]
+            struct Stored {
+                $( $field: Option<$ty>, )*
+            }
+
+            impl<'de> serde::Deserialize<'de> for $name {
+                fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                    let stored = Stored::deserialize(d)?;
+                    Ok($name {
+                        $( $field: match stored.$field {
+                            Some(v) => v,
+                            None => $crate::section!(@missing D $field $($since)?),
+                        }, )*
+                    })
+                }
+            }
+        };
 
         impl $crate::config::Keys for $name {
             const KEYS: &'static [$crate::config::Key] = &[$(
@@ -189,6 +217,7 @@ macro_rules! section {
                     name: stringify!($field),
                     doc: concat!($($fdoc, " ",)*),
                     range: $crate::section!(@range $($range)?),
+                    since: $crate::section!(@since $ty, $($since)?),
                 }
             ),*];
         }
@@ -217,6 +246,17 @@ macro_rules! section {
                 }
             }
         }
+    };
+    (@missing $d:ident $field:ident) => {
+        return Err(<$d::Error as serde::de::Error>::missing_field(stringify!($field)))
+    };
+    (@missing $d:ident $field:ident $since:expr) => { $since };
+    (@since $ty:ty,) => { None };
+    (@since $ty:ty, $since:expr) => {
+        Some(|| {
+            let v: $ty = $since;
+            toml::Value::try_from(v).expect("a key's value always serialises")
+        })
     };
     (@range) => { None };
     (@range $range:expr) => {{

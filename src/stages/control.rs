@@ -51,6 +51,7 @@ crate::section! {
         pub weight_decay: f64,
         /// The task the controllers are switched through: `post` (the paper's post-training task,
         /// 0-1-2-3-4-5-6-7-0-1-2-3 on the grid) or colours such as `0-1-4-5`.
+        #[since = "post".to_string()]
         pub task: String,
         /// Episodes of that task per evaluation.
         #[range = at_least(1)]

@@ -2,7 +2,8 @@
 //! runs become a DAG of stage jobs ("expand" and "plan" in the data flow).
 //!
 //! A job is identified by the hash of (stage name, stage version, store format, the stage's
-//! config section, its upstream job ids). Runs that agree on everything a stage reads share its
+//! config section, its upstream job ids); a key declared `#[since = …]` is left out of the hash
+//! at that value, so a key added later does not change the ids of jobs that do not use it. Runs that agree on everything a stage reads share its
 //! job, so a dataset used by forty metacontroller runs is generated once, and a finished job is
 //! recognised by its id alone: that is what makes caching, resume and concurrent workers safe.
 //!
@@ -1061,7 +1062,7 @@ impl Planner<'_> {
                     ));
                 }
                 let mut text = String::new();
-                canonical(&section, &mut text);
+                canonical(&without_since_values(&section), &mut text);
                 let text: Arc<str> = text.into();
                 if few {
                     let texts = self.texts.entry((stage, reads)).or_default();
@@ -1137,8 +1138,30 @@ pub fn job_hash(
     upstream: &BTreeMap<String, String>,
 ) -> String {
     let mut text = String::new();
-    canonical(section, &mut text);
+    canonical(&without_since_values(section), &mut text);
     hash_of(stage, version, &text, upstream)
+}
+
+/// A stage's sections (`{name: {key: value}}`) without the keys that sit at their
+/// [`since`](crate::config::Key::since) value: a job hashes as it did before such a key existed,
+/// so stores made then keep their jobs.
+fn without_since_values(section: &Value) -> Value {
+    let mut section = section.clone();
+    if let Some(sections) = section.as_table_mut() {
+        for (name, keys) in Config::sections() {
+            let Some(table) = sections.get_mut(name).and_then(Value::as_table_mut) else {
+                continue;
+            };
+            for key in keys {
+                if let Some(since) = key.since
+                    && table.get(key.name) == Some(&since())
+                {
+                    table.remove(key.name);
+                }
+            }
+        }
+    }
+    section
 }
 
 /// [`job_hash`] of a section already in canonical text.

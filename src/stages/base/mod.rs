@@ -19,6 +19,7 @@ use crate::env::ObsEncoding;
 use crate::eval::{RolloutSpec, RolloutStats, rollout};
 use crate::job::JobContext;
 use crate::seed::Stream;
+use crate::train::LrDecay;
 use anyhow::Result;
 use policy::ModelPolicy;
 use serde::Serialize;
@@ -63,9 +64,17 @@ crate::section! {
         /// Trajectories per batch.
         #[range = at_least(1)]
         pub batch: usize,
-        /// AdamW learning rate (constant).
+        /// AdamW learning rate (the peak, with a warm-up or a decay).
         #[range = open(0.0, 1.0)]
         pub lr: f64,
+        /// Steps of linear warm-up from 0 to `lr` (0: none; fewer than `steps`).
+        #[range = at_least(0)]
+        #[since = 0]
+        pub lr_warmup: usize,
+        /// The learning rate after the warm-up: `constant`, or `cosine` (a half cosine from `lr`
+        /// down towards 0 at the last step).
+        #[since = LrDecay::Constant]
+        pub lr_decay: LrDecay,
         /// AdamW decoupled weight decay.
         #[range = closed(0.0, 100.0)]
         pub weight_decay: f64,
@@ -109,9 +118,11 @@ impl Section for BaseConfig {
             steps: 256_000,          // Table A4
             batch: 1024,             // Table A4
             lr: 3e-4,                // Table A4: AdamW, constant
-            weight_decay: 0.03,      // Table A4
-            grad_clip: 0.0,          // not in the paper
-            val_fraction: 0.02,      // tempo's own: held-out D for validation NLL
+            lr_warmup: 0,            // Table A4: constant
+            lr_decay: LrDecay::Constant,
+            weight_decay: 0.03, // Table A4
+            grad_clip: 0.0,     // not in the paper
+            val_fraction: 0.02, // tempo's own: held-out D for validation NLL
             eval_every: 4000,
             patience: 0, // the paper trains a fixed budget
             eval_episodes: 1000,
@@ -151,6 +162,15 @@ impl Section for BaseConfig {
     }
 
     fn check(&self) -> Result<(), ConfigError> {
+        if self.lr_warmup >= self.steps {
+            return Err(ConfigError::invalid(
+                "lr_warmup",
+                format!(
+                    "must be fewer than base.steps = {}, got {}",
+                    self.steps, self.lr_warmup
+                ),
+            ));
+        }
         if !self.width.is_multiple_of(self.heads) {
             return Err(ConfigError::invalid(
                 "heads",

@@ -136,6 +136,8 @@ pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Res
         log_every: cfg.eval_every,
         patience: cfg.patience,
         keep_best: true,
+        warmup: cfg.lr_warmup,
+        decay: cfg.lr_decay,
         diverged_hint: "lower base.lr or set base.grad_clip",
         ..Schedule::new("base", cfg.steps, cfg.lr, cfg.weight_decay)
     };
