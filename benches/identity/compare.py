@@ -7,16 +7,19 @@ A job is matched by run index and stage (the store's index.jsonl). Per matched j
   *.safetensors, *.mcap   byte for byte (checkpoints included, wherever the baseline has them);
   summary.json            numbers equal after dropping timing keys (seconds, *_per_s, ...);
                           a baseline metrics.json counts as its summary.json;
-  config.toml             text equal;
+  config.toml             equal as TOML, except keys only the candidate has (a key added with its
+                          old behaviour as the value, `#[since]`: listed as a note);
   metrics.jsonl           line by line, timing keys dropped, except for stages named by
                           --log-changed (a deliberate change of the log's format, printed);
-  job.json                section and upstream equal (the job id then is too).
+  job.json                upstream equal, section equal but for keys only the candidate has (the
+                          job id then is equal too).
 Files only the candidate has are listed as added. Exits 1 on any difference.
 """
 
 import argparse
 import json
 import sys
+import tomllib
 from pathlib import Path
 
 TIMING = ("seconds", "per_s", "started_unix", "host", "threads", "attempt")
@@ -40,6 +43,20 @@ def index(store):
     return out
 
 
+def without_added(old, new, path=""):
+    """`new` without the keys of its tables that `old` lacks, and the dotted names of those."""
+    if not (isinstance(old, dict) and isinstance(new, dict)):
+        return new, []
+    kept, added = {}, []
+    for k, v in new.items():
+        if k not in old:
+            added.append(path + k)
+            continue
+        kept[k], more = without_added(old[k], v, path + k + ".")
+        added += more
+    return kept, added
+
+
 def summary(job):
     for name in ("summary.json", "metrics.json"):
         if (job / name).exists():
@@ -59,8 +76,16 @@ def compare_job(old, new, stage, log_changed, problems, notes):
                 bad(f"{rel} missing")
             elif f.read_bytes() != g.read_bytes():
                 bad(f"{rel} differs")
-        elif rel.name == "config.toml" and f.read_text() != (g.read_text() if g.exists() else None):
-            bad(f"{rel} differs")
+        elif rel.name == "config.toml":
+            if not g.exists():
+                bad(f"{rel} missing")
+                continue
+            a = tomllib.loads(f.read_text())
+            b, added = without_added(a, tomllib.loads(g.read_text()))
+            if a != b:
+                bad(f"{rel} differs")
+            if added:
+                notes.append(f"{stage}: {rel} adds keys {', '.join(added)}")
         elif rel.name == "metrics.jsonl":
             if stage in log_changed:
                 notes.append(f"{stage}: {rel} not compared (its format changed on purpose)")
@@ -72,9 +97,11 @@ def compare_job(old, new, stage, log_changed, problems, notes):
     if summary(old) != summary(new):
         bad("summary differs:\n  old " + json.dumps(summary(old))[:600] + "\n  new " + json.dumps(summary(new))[:600])
     jo, jn = (json.loads((d / "job.json").read_text()) for d in (old, new))
-    for key in ("section", "upstream"):
-        if jo.get(key) != jn.get(key):
-            bad(f"job.json {key} differs")
+    if jo.get("upstream") != jn.get("upstream"):
+        bad("job.json upstream differs")
+    section, _ = without_added(jo.get("section"), jn.get("section"))
+    if jo.get("section") != section:
+        bad("job.json section differs")
     added = sorted(str(g.relative_to(new)) for g in new.rglob("*") if g.is_file() and not (old / g.relative_to(new)).exists())
     added = [a for a in added if a not in ("summary.json", "metrics.json")]
     if added:
