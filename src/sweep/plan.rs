@@ -3,9 +3,10 @@
 //!
 //! A job is identified by the hash of (stage name, stage version, store format, the stage's
 //! config section, its upstream job ids); a key declared `#[since = …]` is left out of the hash
-//! at that value, so a key added later does not change the ids of jobs that do not use it. Runs that agree on everything a stage reads share its
-//! job, so a dataset used by forty metacontroller runs is generated once, and a finished job is
-//! recognised by its id alone: that is what makes caching, resume and concurrent workers safe.
+//! at that value, so a key added later does not change the ids of jobs that do not use it. Runs
+//! that agree on everything a stage reads share its job, so a dataset used by forty
+//! metacontroller runs is generated once, and a finished job is recognised by its id alone: that
+//! is what makes caching, resume and concurrent workers safe.
 //!
 //! A plan is compact, so that a million runs fit in well under a gigabyte: a run is its cell of
 //! the sweep's product ([`Expansion`]) and the positions of its jobs; its labels and its
