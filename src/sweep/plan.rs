@@ -19,6 +19,7 @@ use super::spec::{SpecError, SweepSpec, is_label};
 use crate::stages::{Config, Registry};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
+use std::borrow::Cow;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::Arc;
 use toml::Value;
@@ -1145,24 +1146,28 @@ pub fn job_hash(
 
 /// A stage's sections (`{name: {key: value}}`) without the keys that sit at their
 /// [`since`](crate::config::Key::since) value: a job hashes as it did before such a key existed,
-/// so stores made then keep their jobs.
-fn without_since_values(section: &Value) -> Value {
-    let mut section = section.clone();
-    if let Some(sections) = section.as_table_mut() {
-        for (name, keys) in Config::sections() {
-            let Some(table) = sections.get_mut(name).and_then(Value::as_table_mut) else {
-                continue;
-            };
-            for key in keys {
-                if let Some(since) = key.since
-                    && table.get(key.name) == Some(&since())
-                {
-                    table.remove(key.name);
-                }
+/// so stores made then keep their jobs. Borrowed when no key is left out (most sections).
+fn without_since_values(section: &Value) -> Cow<'_, Value> {
+    let at_since = |name: &str, key: &crate::config::Key| {
+        key.since
+            .is_some_and(|since| section.get(name).and_then(|t| t.get(key.name)) == Some(&since()))
+    };
+    let sections = Config::sections();
+    if !sections
+        .iter()
+        .any(|(name, keys)| keys.iter().any(|k| at_since(name, k)))
+    {
+        return Cow::Borrowed(section);
+    }
+    let mut out = section.clone();
+    for (name, keys) in sections {
+        for key in keys.iter().filter(|k| at_since(name, k)) {
+            if let Some(table) = out.get_mut(name).and_then(Value::as_table_mut) {
+                table.remove(key.name);
             }
         }
     }
-    section
+    Cow::Owned(out)
 }
 
 /// [`job_hash`] of a section already in canonical text.
