@@ -77,54 +77,45 @@ pub fn gemm_with(
     alpha: f32,
     par: Par,
 ) {
-    let acc = if accumulate {
-        Accum::Add
-    } else {
-        Accum::Replace
-    };
     let threads = match par {
         Par::Seq => 1,
         Par::Rayon(n) => n.get(),
     };
-    split(dst, acc, a, b, alpha, threads);
-}
-
-/// Rows (or columns) of output below which a block is not cut further.
-const SPLIT_MIN: usize = 32;
-
-fn split(
-    dst: MatMut<'_, f32>,
-    acc: Accum,
-    a: MatRef<'_, f32>,
-    b: MatRef<'_, f32>,
-    alpha: f32,
-    threads: usize,
-) {
     let (m, n) = (dst.nrows(), dst.ncols());
     if threads < 2 || m.max(n) < 2 * SPLIT_MIN {
+        let acc = if accumulate {
+            Accum::Add
+        } else {
+            Accum::Replace
+        };
         return matmul(dst, acc, a, b, alpha, Par::Seq);
     }
-    // The first part's share of the dimension, at a multiple of 16 (the kernels' tile height).
+    // The first block's share of the dimension, at a multiple of 16 (the kernels' tile height).
     let first = threads.div_ceil(2);
+    let par = |t: usize| if t > 1 { Par::rayon(t) } else { Par::Seq };
+    let (p0, p1) = (par(first), par(threads - first));
     let at = |len: usize| (len * first / threads).next_multiple_of(16).min(len - 1);
     if m >= n {
         let mid = at(m);
         let (d0, d1) = dst.split_at_row_mut(mid);
         let (a0, a1) = a.split_at_row(mid);
         rayon::join(
-            || split(d0, acc, a0, b, alpha, first),
-            || split(d1, acc, a1, b, alpha, threads - first),
+            || gemm_with(d0, accumulate, a0, b, alpha, p0),
+            || gemm_with(d1, accumulate, a1, b, alpha, p1),
         );
     } else {
         let mid = at(n);
         let (d0, d1) = dst.split_at_col_mut(mid);
         let (b0, b1) = b.split_at_col(mid);
         rayon::join(
-            || split(d0, acc, a, b0, alpha, first),
-            || split(d1, acc, a, b1, alpha, threads - first),
+            || gemm_with(d0, accumulate, a, b0, alpha, p0),
+            || gemm_with(d1, accumulate, a, b1, alpha, p1),
         );
     }
 }
+
+/// Rows (or columns) of output below which a block is not cut further.
+const SPLIT_MIN: usize = 32;
 
 /// A raw pointer that rayon tasks share to write disjoint regions of one buffer.
 #[derive(Clone, Copy)]

@@ -13,7 +13,7 @@
 
 use std::sync::Arc;
 
-use faer::{MatMut, Par};
+use faer::{MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 use crate::tensor::gemm::{SharedMut, gemm_with, view, view_mut};
@@ -67,6 +67,16 @@ pub struct AttnDims {
 impl AttnDims {
     fn dh(&self) -> usize {
         self.d / self.heads
+    }
+
+    /// Task `bh` (batch row, head) of the packed `qkv [B, T, 3D]`: its batch row `bi`, the
+    /// offset `base` of its query columns, and its q, k, v as `[T, dh]` views.
+    fn head<'a>(&self, qkv: &'a [f32], bh: usize) -> (usize, usize, [MatRef<'a, f32>; 3]) {
+        let (t, d, dh) = (self.t, self.d, self.dh());
+        let (bi, h) = (bh / self.heads, bh % self.heads);
+        let base = bi * t * 3 * d + h * dh;
+        let part = |k: usize| view(&qkv[base + k * d..], t, dh, 3 * d);
+        (bi, base, [part(0), part(1), part(2)])
     }
 }
 
@@ -127,11 +137,8 @@ pub fn attention_forward(
     let scale = 1.0 / (dh as f32).sqrt();
     let out_ptr = SharedMut(out.as_mut_ptr());
     let task = |bh: usize, p: &mut [f32]| {
-        let (bi, h) = (bh / heads, bh % heads);
-        let base = bi * t * 3 * d + h * dh;
-        let q = view(&qkv[base..], t, dh, 3 * d);
-        let k = view(&qkv[base + d..], t, dh, 3 * d);
-        let v = view(&qkv[base + 2 * d..], t, dh, 3 * d);
+        let (bi, _, [q, k, v]) = dims.head(qkv, bh);
+        let h = bh % heads;
         let hb = bias.map(|b| &b[h * t * t..(h + 1) * t * t]);
         for (i0, i1) in row_blocks(t) {
             let rows = i1 - i0;
@@ -252,12 +259,10 @@ pub(crate) fn attention_backward(
     let mut ds = Buf::scratch(b * heads * t * t);
     let acc = dqkv.as_ref().is_some_and(|d| d.acc);
     let dq_ptr = dqkv.as_mut().map(|x| SharedMut(x.buf.as_mut_ptr()));
+    let dims = AttnDims { b, t, d, heads };
     let task = |bh: usize, dsm: &mut [f32]| {
-        let (bi, h) = (bh / heads, bh % heads);
-        let base = bi * t * 3 * d + h * dh;
-        let q = view(&qv[base..], t, dh, 3 * d);
-        let k = view(&qv[base + d..], t, dh, 3 * d);
-        let vv = view(&qv[base + 2 * d..], t, dh, 3 * d);
+        let (bi, base, [q, k, vv]) = dims.head(qv, bh);
+        let h = bh % heads;
         let dout = view(&g[bi * t * d + h * dh..], t, dh, d);
         let p = &probs[bh * t * t..(bh + 1) * t * t];
         // The last row block first: it covers every key row, so it writes dK and dV where the
