@@ -350,6 +350,27 @@ fn log_prob_per_row() {
 }
 
 #[test]
+fn log_softmax_per_row() {
+    for shape in [vec![1, 2], vec![6, 4], vec![2, 5, 7]] {
+        run("log_softmax", &[randn(&shape, 5)], &|t, v| {
+            t.log_softmax(v[0])
+        });
+    }
+    // The values, and a class ruled out by a logit of −10⁹: probability 0.
+    let mut t = Tape::without_params();
+    let x = t.input(&[1.0, 2.0, 0.5, -1e9], [1, 4]);
+    let y = t.log_softmax(x);
+    let lse = [1.0f32, 2.0, 0.5].iter().map(|v| v.exp()).sum::<f32>().ln();
+    for (&got, want) in t.value(y)[..3]
+        .iter()
+        .zip([1.0 - lse, 2.0 - lse, 0.5 - lse])
+    {
+        assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+    }
+    assert_eq!(t.value(y)[3].exp(), 0.0);
+}
+
+#[test]
 fn masked_rows_get_no_gradient() {
     let mut t = Tape::without_params();
     let x = t.leaf(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], [3, 2], true);

@@ -418,11 +418,12 @@ fn the_low_rank_controller_equals_its_dense_matrix() {
         .collect();
     let mut t = Tape::new(&model.base.store);
     let (ev, zv) = (t.input(&e, [1, n, w]), t.input(&z, [1, n, nz]));
-    let e_hat = model.meta.control(&mut t, ev, zv);
+    let e_hat = model.meta.steer.control(&mut t, ev, zv);
     let got = t.value(e_hat).to_vec();
     for s in 0..n {
         let u = model
             .meta
+            .steer
             .dense_u(&model.base.store, &z[s * nz..(s + 1) * nz]);
         assert!(u.iter().any(|&x| x != 0.0));
         for i in 0..w {

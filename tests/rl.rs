@@ -104,20 +104,22 @@ impl Intervention for ByHand<'_> {
             }
             let mut beta = [1.0];
             if self.t > 0 {
-                self.meta.switch_rows(
+                self.meta.steer.switch_rows(
                     self.store,
                     (row, &self.h[i], &self.z[i]),
                     &mut self.scratch,
                     &mut beta,
                 );
             }
-            self.meta.history_rows(self.store, &mut self.h[i], row);
+            self.meta
+                .steer
+                .history_rows(self.store, &mut self.h[i], row);
             if beta[0] >= self.threshold {
                 let k = self.decisions[i].len();
                 self.z[i] = code(i, k, c.n_z);
                 let dr = width * c.rank;
                 let (mut up, mut down) = (vec![0.0; dr], vec![0.0; dr]);
-                self.meta.decode_rows(
+                self.meta.steer.decode_rows(
                     self.store,
                     &self.z[i],
                     &mut self.scratch,
@@ -130,7 +132,9 @@ impl Intervention for ByHand<'_> {
             }
             *self.spans[i].last_mut().unwrap() += 1;
             let (up, down) = &self.factors[i];
-            self.meta.control_rows(up, down, &mut self.scratch, row);
+            self.meta
+                .steer
+                .control_rows(up, down, &mut self.scratch, row);
         }
         self.t += 1;
     }
@@ -170,7 +174,7 @@ fn internal_env_equals_a_rollout_by_hand_with_a_fixed_code_schedule() {
     )
     .unwrap();
     // The internal env on the same episodes.
-    let mut env = InternalEnv::new(&m.base, &m.meta, tasks, thr, true);
+    let mut env = InternalEnv::new(&m.base, &m.meta.steer, tasks, thr, true);
     env.reset(b, tempo::eval::ROUND.seed(spec.seed, &[0]), 0)
         .unwrap();
     let n_z = c.meta.n_z;
@@ -601,6 +605,7 @@ fn the_row_functions_match_the_metacontrollers_tape_forward() {
                 let mut bs = vec![0.0; b];
                 let zp = rows(z, s - 1, n_z);
                 m.meta
+                    .steer
                     .switch_rows(store, (&es, &h, &zp), &mut scratch, &mut bs);
                 for i in 0..b {
                     let want = beta[i * steps + s];
@@ -611,13 +616,15 @@ fn the_row_functions_match_the_metacontrollers_tape_forward() {
                     );
                 }
             }
-            m.meta.history_rows(store, &mut h, &es);
+            m.meta.steer.history_rows(store, &mut h, &es);
             let dr = d * c.meta.rank;
             let (mut up, mut down) = (vec![0.0; b * dr], vec![0.0; b * dr]);
             m.meta
+                .steer
                 .decode_rows(store, &rows(z, s, n_z), &mut scratch, &mut up, &mut down);
             let mut controlled = es.clone();
             m.meta
+                .steer
                 .control_rows(&up, &down, &mut scratch, &mut controlled);
             for (x, y) in controlled.iter().zip(rows(e_hat, s, d)) {
                 assert!((x - y).abs() < 1e-4, "ê {x} vs {y}");
@@ -639,7 +646,7 @@ fn the_first_update_of_an_iteration_starts_at_ratio_one() {
     )
     .unwrap();
     let agent = rl::internal::InternalAgent {
-        env: InternalEnv::new(&m.base, &m.meta, tasks, 0.5, false),
+        env: InternalEnv::new(&m.base, &m.meta.steer, tasks, 0.5, false),
         rollout_batch: 32,
         greedy: false,
     };

@@ -133,6 +133,9 @@ pub(crate) enum Op {
         targets: Vec<u32>,
         probs: Buf,
     },
+    LogSoftmax {
+        logits: Var,
+    },
     KlStdNormal {
         mu: Var,
         logvar: Var,
@@ -513,6 +516,7 @@ fn dispatch(op: &Op, g: Buf, y: &[f32], shape: Shape, v: &Vals, s: &mut Slots) {
             targets,
             probs,
         } => loss::log_prob_backward(g, *logits, targets, probs, s),
+        Op::LogSoftmax { logits } => loss::log_softmax_backward(g, y, *logits, s),
         Op::KlStdNormal { mu, logvar } => loss::kl_backward(g, *mu, *logvar, v, s),
         Op::Sum { x } => loss::sum_backward(g[0], *x, s),
         Op::Mean { x } => loss::mean_backward(g[0], *x, s),

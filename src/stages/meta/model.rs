@@ -27,7 +27,9 @@ use crate::nn::{Gru, Linear, Mlp};
 use crate::tensor::{Init, ParamError, ParamStore, Tape, Var};
 use rand::Rng;
 
-/// The metacontroller's parameters (names under `meta.`, in the base model's store).
+/// The metacontroller's parameters (names under `meta.`, in the base model's store): the
+/// non-causal inference side (sequence embedder, encoder) and the causal [`Steering`] that
+/// internal RL keeps.
 #[derive(Clone, Debug)]
 pub struct Metacontroller {
     pub cfg: MetaConfig,
@@ -36,8 +38,56 @@ pub struct Metacontroller {
     /// The embedder's forward GRU stack (empty for `none`) and, when bidirectional, its backward one.
     embedder: Vec<Gru>,
     embedder_reverse: Vec<Gru>,
-    history: Gru,
     encoder: Mlp,
+    /// The history GRU, the switching unit and the decoder.
+    pub steer: Steering,
+}
+
+/// The sizes and switching rule of a [`Steering`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SteeringSpec {
+    /// Controlled layer l (after block l; 0 = the embedding).
+    pub layer: usize,
+    /// Residual width n_e.
+    pub width: usize,
+    pub n_z: usize,
+    /// History GRU size n_h.
+    pub n_h: usize,
+    /// Rank r of U.
+    pub rank: usize,
+    pub switch_hidden: usize,
+    pub decoder_hidden: usize,
+    /// β ≡ 1 (App. C.4.1).
+    pub forced: bool,
+    /// Some(τ): the switch is a Gumbel-sigmoid, used noise-free as σ(logit / τ) (App. C.6).
+    pub temperature: Option<f32>,
+}
+
+impl SteeringSpec {
+    /// The steering of a metacontroller configured by `cfg` on a residual of width `width`.
+    pub fn of_meta(cfg: &MetaConfig, width: usize) -> SteeringSpec {
+        SteeringSpec {
+            layer: cfg.layer,
+            width,
+            n_z: cfg.n_z,
+            n_h: cfg.n_h,
+            rank: cfg.rank,
+            switch_hidden: cfg.switch_hidden,
+            decoder_hidden: cfg.decoder_hidden,
+            forced: cfg.forced_switch,
+            temperature: cfg.gumbel.then_some(cfg.gumbel_temperature as f32),
+        }
+    }
+}
+
+/// The causal half of a controller of the residual stream, which internal RL makes part of its
+/// environment (docs/paper.md, "Internal RL"): the history GRU h_t = GRU(e_t, h_{t−1}) (Eq. 12),
+/// the switching unit β_t = σ(f_switch(e_t, h_{t−1}, z_{t−1})) (Eq. 16) and the hypernetwork
+/// decoder z → U = up(z) · down(z) (Eq. 18). The metacontroller and CompILE each train one.
+#[derive(Clone, Debug)]
+pub struct Steering {
+    pub spec: SteeringSpec,
+    history: Gru,
     switch: Mlp,
     dec_hidden: Linear,
     dec_up: Linear,
@@ -110,6 +160,128 @@ pub fn integrate(t: &mut Tape, beta: Var, z_tilde: Var, z_prev: Var, ones: Var) 
     t.add(z_prev, step)
 }
 
+impl Steering {
+    /// Registers the history GRU `PREFIX.history` (e_t → h_t).
+    pub fn history_unit(
+        store: &mut ParamStore,
+        prefix: &str,
+        s: &SteeringSpec,
+        rng: &mut impl Rng,
+    ) -> Result<Gru, ParamError> {
+        Gru::new(store, &format!("{prefix}.history"), s.width, s.n_h, rng)
+    }
+
+    /// Registers the switching unit's MLP `PREFIX.switch` on (e_t, h_{t−1}, z_{t−1}).
+    pub fn switch_unit(
+        store: &mut ParamStore,
+        prefix: &str,
+        s: &SteeringSpec,
+        rng: &mut impl Rng,
+    ) -> Result<Mlp, ParamError> {
+        Mlp::relu(
+            store,
+            &format!("{prefix}.switch"),
+            [s.width + s.n_h + s.n_z, s.switch_hidden, 1],
+            [Init::fan_in(1.0), Init::fan_in(0.1)],
+            rng,
+        )
+    }
+
+    /// Registers the decoder `PREFIX.decoder.{hidden, up, down}` and joins it to the units made
+    /// by [`Steering::history_unit`] and [`Steering::switch_unit`] (separate, so that each owner
+    /// keeps its own order of initialisation). `up` starts at zero: U = 0, the unmodified base.
+    pub fn assemble(
+        store: &mut ParamStore,
+        prefix: &str,
+        spec: SteeringSpec,
+        (history, switch): (Gru, Mlp),
+        rng: &mut impl Rng,
+    ) -> Result<Steering, ParamError> {
+        let (d, s) = (spec.width, &spec);
+        let name = |part: &str| format!("{prefix}.decoder.{part}");
+        Ok(Steering {
+            history,
+            switch,
+            dec_hidden: Linear::new(
+                store,
+                &name("hidden"),
+                [s.decoder_hidden, s.n_z],
+                Init::fan_in(1.0),
+                rng,
+            )?,
+            dec_up: Linear::new(
+                store,
+                &name("up"),
+                [d * s.rank, s.decoder_hidden],
+                Init::Constant(0.0),
+                rng,
+            )?,
+            dec_down: Linear::new(
+                store,
+                &name("down"),
+                [s.rank * d, s.decoder_hidden],
+                Init::fan_in(1.0),
+                rng,
+            )?,
+            spec,
+        })
+    }
+
+    /// h_{t−1} of every step of `e [B, T, d]`: the history GRU's states shifted by one step,
+    /// zeros first, `[B, T, n_h]`.
+    pub fn history_prev(&self, t: &mut Tape, e: Var) -> Var {
+        let s = t.shape(e);
+        let (b, steps, n_h) = (s.dim(0), s.dim(1), self.spec.n_h);
+        let h = self.history.forward(t, e, None);
+        let zeros = t.input(&vec![0.0; b * n_h], [b, 1, n_h]);
+        if steps > 1 {
+            let head = t.slice(h, 1, 0, steps - 1);
+            t.concat(&[zeros, head], 1)
+        } else {
+            zeros
+        }
+    }
+
+    /// The switch logit `[B, 1]` on `e_t [B, d]`, `h_{t−1} [B, n_h]` and `z_{t−1} [B, n_z]`.
+    pub fn switch_logit(&self, t: &mut Tape, e: Var, h_prev: Var, z_prev: Var) -> Var {
+        let x = t.concat(&[e, h_prev, z_prev], 1);
+        self.switch.forward(t, x)
+    }
+
+    /// ê = e + U(z) e for `e [B, T, d]` and per-step codes `z [B, T, n_z]`.
+    pub fn control(&self, t: &mut Tape, e: Var, z: Var) -> Var {
+        let s = t.shape(e);
+        let (n, d) = (s.dim(0) * s.dim(1), self.spec.width);
+        let (up, down) = self.factors(t, z, n);
+        let col = t.reshape(e, [n, d, 1]);
+        let y = t.bmm(down, col, false, false);
+        let u = t.bmm(up, y, false, false);
+        let u = t.reshape(u, s);
+        t.add(e, u)
+    }
+
+    /// ê = e + U(z_b) e for `e [B, T, d]` and one code per sequence, `z [B, n_z]`: the factors
+    /// are decoded once per sequence, not per step.
+    pub fn control_constant(&self, t: &mut Tape, e: Var, z: Var) -> Var {
+        let b = t.shape(e).dim(0);
+        let (up, down) = self.factors(t, z, b);
+        let y = t.bmm(e, down, false, true);
+        let u = t.bmm(y, up, false, true);
+        t.add(e, u)
+    }
+
+    /// The factors `up [N, d, r]` and `down [N, r, d]` of `N` codes (`z` of any shape `[.., n_z]`).
+    fn factors(&self, t: &mut Tape, z: Var, n: usize) -> (Var, Var) {
+        let (d, r) = (self.spec.width, self.spec.rank);
+        let h = self.dec_hidden.forward(t, z);
+        let h = t.relu(h);
+        let up = self.dec_up.forward(t, h);
+        let up = t.reshape(up, [n, d, r]);
+        let down = self.dec_down.forward(t, h);
+        (up, t.reshape(down, [n, r, d]))
+    }
+}
+
 impl Metacontroller {
     /// Registers the metacontroller's parameters in `store` for a residual of width `width`.
     pub fn new(
@@ -119,7 +291,6 @@ impl Metacontroller {
         rng: &mut impl Rng,
     ) -> Result<Self, ParamError> {
         let (d, c) = (width, cfg);
-        let he = Init::fan_in(1.0);
         let directions = match c.embedder {
             Embedder::None => 0,
             Embedder::Last | Embedder::Mean => 1,
@@ -151,46 +322,24 @@ impl Metacontroller {
             }
         }
         let [embedder, embedder_reverse] = stacks;
-        let small = Init::fan_in(0.1);
+        let spec = SteeringSpec::of_meta(c, width);
+        // Registration order (embedder, history, encoder, switch, decoder) fixes the draws of
+        // the initialisation.
+        let history = Steering::history_unit(store, "meta", &spec, rng)?;
+        let encoder = Mlp::relu(
+            store,
+            "meta.encoder",
+            [d + c.n_h + n_s, c.encoder_hidden, 2 * c.n_z],
+            [Init::fan_in(1.0), Init::fan_in(0.1)],
+            rng,
+        )?;
+        let switch = Steering::switch_unit(store, "meta", &spec, rng)?;
+        let steer = Steering::assemble(store, "meta", spec, (history, switch), rng)?;
         Ok(Metacontroller {
             embedder,
             embedder_reverse,
-            history: Gru::new(store, "meta.history", d, c.n_h, rng)?,
-            encoder: Mlp::relu(
-                store,
-                "meta.encoder",
-                [d + c.n_h + n_s, c.encoder_hidden, 2 * c.n_z],
-                [he, small],
-                rng,
-            )?,
-            switch: Mlp::relu(
-                store,
-                "meta.switch",
-                [d + c.n_h + c.n_z, c.switch_hidden, 1],
-                [he, small],
-                rng,
-            )?,
-            dec_hidden: Linear::new(
-                store,
-                "meta.decoder.hidden",
-                [c.decoder_hidden, c.n_z],
-                he,
-                rng,
-            )?,
-            dec_up: Linear::new(
-                store,
-                "meta.decoder.up",
-                [d * c.rank, c.decoder_hidden],
-                Init::Constant(0.0),
-                rng,
-            )?,
-            dec_down: Linear::new(
-                store,
-                "meta.decoder.down",
-                [c.rank * d, c.decoder_hidden],
-                Init::fan_in(1.0),
-                rng,
-            )?,
+            encoder,
+            steer,
             cfg: cfg.clone(),
             width,
         })
@@ -202,15 +351,7 @@ impl Metacontroller {
         let s = t.shape(e);
         let (b, steps, d) = (s.dim(0), s.dim(1), s.dim(2));
         let seq = self.embed(t, e, last);
-        // h_{t−1}: the history GRU's states shifted by one step, zeros first.
-        let h = self.history.forward(t, e, None);
-        let zeros_h = t.input(&vec![0.0; b * c.n_h], [b, 1, c.n_h]);
-        let h_prev = if steps > 1 {
-            let head = t.slice(h, 1, 0, steps - 1);
-            t.concat(&[zeros_h, head], 1)
-        } else {
-            zeros_h
-        };
+        let h_prev = self.steer.history_prev(t, e);
         // Encoder → μ, log σ², and z̃ = μ + σ ⊙ ε.
         let enc_in = match seq {
             Some(seq) => t.concat(&[e, h_prev, seq], 2),
@@ -240,8 +381,7 @@ impl Metacontroller {
                 let et = t.reshape(et, [b, d]);
                 let ht = t.slice(h_prev, 1, step, 1);
                 let ht = t.reshape(ht, [b, c.n_h]);
-                let sw_in = t.concat(&[et, ht, z_prev], 1);
-                let mut logit = self.switch.forward(t, sw_in);
+                let mut logit = self.steer.switch_logit(t, et, ht, z_prev);
                 if c.gumbel {
                     let g: Vec<f32> = (0..b).map(|i| noise.logistic[i * steps + step]).collect();
                     let g = t.input(&g, [b, 1]);
@@ -261,7 +401,7 @@ impl Metacontroller {
         }
         let z = t.concat(&zs, 1);
         let beta = t.concat(&betas, 1);
-        let e_hat = self.control(t, e, z);
+        let e_hat = self.steer.control(t, e, z);
         MetaOutput {
             e_hat,
             mu,
@@ -318,27 +458,12 @@ impl Metacontroller {
         let ones = t.input(&vec![1.0; b * steps], [b, steps, 1]);
         Some(t.bmm(ones, pooled, false, false))
     }
+}
 
-    /// ê = e + up(z) · (down(z) · e) for `e [B, T, d]` and codes `z [B, T, n_z]`.
-    pub fn control(&self, t: &mut Tape, e: Var, z: Var) -> Var {
-        let s = t.shape(e);
-        let (n, d, r) = (s.dim(0) * s.dim(1), self.width, self.cfg.rank);
-        let h = self.dec_hidden.forward(t, z);
-        let h = t.relu(h);
-        let up = self.dec_up.forward(t, h);
-        let up = t.reshape(up, [n, d, r]);
-        let down = self.dec_down.forward(t, h);
-        let down = t.reshape(down, [n, r, d]);
-        let col = t.reshape(e, [n, d, 1]);
-        let y = t.bmm(down, col, false, false);
-        let u = t.bmm(up, y, false, false);
-        let u = t.reshape(u, s);
-        t.add(e, u)
-    }
-
+impl Steering {
     /// β_t of each of `B` running episodes without a tape (internal RL): the switch on
     /// `e [B, d]`, `h [B, n_h]` (h_{t−1}) and `z [B, n_z]` (z_{t−1}), into `beta [B]`; 1 under
-    /// forced switching, the noise-free Gumbel-sigmoid σ(logit / τ) with `meta.gumbel`.
+    /// forced switching, the noise-free Gumbel-sigmoid σ(logit / τ) with a temperature.
     pub fn switch_rows(
         &self,
         store: &ParamStore,
@@ -346,12 +471,12 @@ impl Metacontroller {
         scratch: &mut RowScratch,
         beta: &mut [f32],
     ) {
-        let c = &self.cfg;
-        if c.forced_switch {
+        let c = &self.spec;
+        if c.forced {
             beta.fill(1.0);
             return;
         }
-        let (d, b) = (self.width, beta.len());
+        let (d, b) = (c.width, beta.len());
         let inp = &mut scratch.input;
         inp.clear();
         for i in 0..b {
@@ -361,11 +486,7 @@ impl Metacontroller {
         }
         scratch.hidden.resize(b * c.switch_hidden, 0.0);
         self.switch.rows(store, inp, &mut scratch.hidden, beta);
-        let scale = if c.gumbel {
-            1.0 / c.gumbel_temperature as f32
-        } else {
-            1.0
-        };
+        let scale = c.temperature.map_or(1.0, |tau| 1.0 / tau);
         beta.iter_mut()
             .for_each(|x| *x = crate::tensor::Unary::Sigmoid.apply(*x * scale));
     }
@@ -385,9 +506,9 @@ impl Metacontroller {
         up: &mut [f32],
         down: &mut [f32],
     ) {
-        let b = z.len() / self.cfg.n_z;
+        let b = z.len() / self.spec.n_z;
         let h = &mut scratch.hidden;
-        h.resize(b * self.cfg.decoder_hidden, 0.0);
+        h.resize(b * self.spec.decoder_hidden, 0.0);
         self.dec_hidden.rows(store, z, h);
         crate::tensor::infer::unary_inplace(h, crate::tensor::Unary::Relu);
         self.dec_up.rows(store, h, up);
@@ -395,9 +516,9 @@ impl Metacontroller {
     }
 
     /// `e ← e + up · (down · e)` for each row of `e [B, d]` with its factors from
-    /// [`Metacontroller::decode_rows`] (Eq. 11).
+    /// [`Steering::decode_rows`] (Eq. 11).
     pub fn control_rows(&self, up: &[f32], down: &[f32], scratch: &mut RowScratch, e: &mut [f32]) {
-        let (d, r) = (self.width, self.cfg.rank);
+        let (d, r) = (self.spec.width, self.spec.rank);
         let y = &mut scratch.hidden;
         y.resize(r, 0.0);
         for (i, row) in e.chunks_mut(d).enumerate() {
@@ -418,13 +539,8 @@ impl Metacontroller {
     pub fn dense_u(&self, store: &ParamStore, z: &[f32]) -> Vec<f32> {
         let mut t = Tape::new(store);
         t.set_grad_enabled(false);
-        let zv = t.input(z, [1, self.cfg.n_z]);
-        let h = self.dec_hidden.forward(&mut t, zv);
-        let h = t.relu(h);
-        let up = self.dec_up.forward(&mut t, h);
-        let down = self.dec_down.forward(&mut t, h);
-        let up = t.reshape(up, [1, self.width, self.cfg.rank]);
-        let down = t.reshape(down, [1, self.cfg.rank, self.width]);
+        let zv = t.input(z, [1, self.spec.n_z]);
+        let (up, down) = self.factors(&mut t, zv, 1);
         let u = t.bmm(up, down, false, false);
         t.value(u).to_vec()
     }

@@ -29,7 +29,7 @@ use crate::nn::StepState;
 use crate::seed::Stream;
 use crate::stages::base::BaseModel;
 use crate::stages::base::policy::choose_actions;
-use crate::stages::meta::model::{Metacontroller, RowScratch};
+use crate::stages::meta::model::{RowScratch, Steering};
 use crate::tensor::{Tape, Var};
 use anyhow::Result;
 use rand::SeedableRng;
@@ -55,7 +55,7 @@ pub struct Ended {
 /// `B` episodes of the environment seen through the base model and a metacontroller.
 pub struct InternalEnv<'a> {
     base: &'a BaseModel,
-    meta: &'a Metacontroller,
+    meta: &'a Steering,
     tasks: Vec<Task>,
     threshold: f32,
     greedy: bool,
@@ -114,12 +114,12 @@ impl Spans {
 }
 
 impl<'a> InternalEnv<'a> {
-    /// The environment of `tasks` through `base` steered by `meta` (whose parameters are in
-    /// `base.store`); an abstract step ends where β ≥ `threshold`; raw actions are sampled from
+    /// The environment of `tasks` through `base` steered by `meta` (a metacontroller's or
+    /// CompILE's steering, whose parameters are in `base.store`); an abstract step ends where β ≥ `threshold`; raw actions are sampled from
     /// the head, or its arg max with `greedy`.
     pub fn new(
         base: &'a BaseModel,
-        meta: &'a Metacontroller,
+        meta: &'a Steering,
         tasks: Vec<Task>,
         threshold: f32,
         greedy: bool,
@@ -160,7 +160,7 @@ impl<'a> InternalEnv<'a> {
 
     /// Code size n_z.
     pub fn n_z(&self) -> usize {
-        self.meta.cfg.n_z
+        self.meta.spec.n_z
     }
 
     /// Residual width n_e.
@@ -172,7 +172,7 @@ impl<'a> InternalEnv<'a> {
     /// first observation, and every episode waiting for its first code (β_1 ≡ 1). `episodes` is
     /// the environment's seed (its [`Episodes::seed`]), `actions` the raw actions' seed.
     pub fn reset(&mut self, batch: usize, episodes: u64, actions: u64) -> Result<()> {
-        let (b, d, m) = (batch, self.width(), &self.meta.cfg);
+        let (b, d, m) = (batch, self.width(), &self.meta.spec);
         let rules = &self.base.input.rules;
         self.env = Some(rules.make(&Episodes {
             tasks: self.tasks.clone(),
@@ -249,7 +249,7 @@ impl<'a> InternalEnv<'a> {
     /// switch fires or every episode has ended. Returns the abstract steps that ended.
     pub fn step(&mut self, codes: &[f32]) -> &[Ended] {
         let (d, n_z) = (self.width(), self.n_z());
-        let dr = d * self.meta.cfg.rank;
+        let dr = d * self.meta.spec.rank;
         let store = &self.base.store;
         self.spans.ended.clear();
         self.slots.clear();
@@ -277,7 +277,7 @@ impl<'a> InternalEnv<'a> {
             }
         }
         self.pending.fill(false);
-        let (net, layers, l) = (&self.base.net, self.base.layers(), self.meta.cfg.layer);
+        let (net, layers, l) = (&self.base.net, self.base.layers(), self.meta.spec.layer);
         loop {
             self.work.copy_from_slice(&self.e);
             self.meta
@@ -342,7 +342,7 @@ impl<'a> InternalEnv<'a> {
         }
         let (net, store) = (&self.base.net, &self.base.store);
         net.step_embed(store, &self.st, &self.inputs, &mut self.e);
-        net.step_blocks(store, &mut self.st, &mut self.e, 0, self.meta.cfg.layer);
+        net.step_blocks(store, &mut self.st, &mut self.e, 0, self.meta.spec.layer);
     }
 }
 

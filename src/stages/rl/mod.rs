@@ -21,7 +21,7 @@ pub mod raw;
 
 use super::base::policy::{Intervention, ModelPolicy};
 use super::base::{self, BaseModel};
-use super::meta::model::{Metacontroller, RowScratch};
+use super::meta::model::{RowScratch, Steering};
 use super::meta::train::MetaModel;
 use super::{Config, Metrics, Stage};
 use crate::config::{ConfigError, Preset, Section};
@@ -395,7 +395,7 @@ pub fn run(config: &Config, job: &JobContext) -> Result<RlReport> {
             )?;
             let env = InternalEnv::new(
                 &model.base,
-                &model.meta,
+                &model.meta.steer,
                 tasks.clone(),
                 c.threshold as f32,
                 c.greedy_actions,
@@ -523,8 +523,8 @@ fn centroid_rollout(
     tasks: &[Task],
     (layouts, seed): (u64, u64),
 ) -> Result<RolloutStats> {
-    let meta = &model.meta;
-    let (n_z, dr) = (meta.cfg.n_z, model.base.width() * meta.cfg.rank);
+    let meta = &model.meta.steer;
+    let (n_z, dr) = (meta.spec.n_z, model.base.width() * meta.spec.rank);
     let mut factors = Vec::new();
     let mut scratch = RowScratch::default();
     for c in centroids {
@@ -616,14 +616,14 @@ fn search_codes(
 
 /// The decoded centroid code of each episode's true subgoal, applied at the metacontroller's layer.
 struct CentroidSwitching<'a> {
-    meta: &'a Metacontroller,
+    meta: &'a Steering,
     factors: Vec<(Vec<f32>, Vec<f32>)>,
     scratch: RowScratch,
 }
 
 impl Intervention for CentroidSwitching<'_> {
     fn layer(&self) -> usize {
-        self.meta.cfg.layer
+        self.meta.spec.layer
     }
 
     fn reset(&mut self, _batch: usize) {}

@@ -10,6 +10,9 @@
 //! * Log-probability of a class per row: `ln softmax(ℓ_i)_{y_i} = ℓ_{i,y_i} − lse(ℓ_i)`, with
 //!   `dℓ_{i,j} = g_i ([j = y_i] − softmax(ℓ_i)_j)` (the softmax is kept from the forward pass).
 //!   Unlike the cross-entropy it returns every row, so a policy gradient can weight each one.
+//! * Log-softmax per row: `y_{i,j} = ℓ_{i,j} − lse(ℓ_i)`, with `dℓ_{i,j} = g_{i,j} − e^{y_{i,j}} Σ_k g_{i,k}`
+//!   (the softmax read back from the output). A logit of −10⁹ or less gets probability 0
+//!   exactly, which is how a caller rules a class out.
 //! * KL to the standard normal per row: `½ Σ_d (e^{v} + μ² − 1 − v)`; `dμ = μ`, `dv = ½(e^{v} − 1)`.
 //! * Sum and mean of all elements.
 
@@ -146,6 +149,22 @@ impl Tape<'_> {
         )
     }
 
+    /// `ln softmax` over the last dimension of `logits [.., C]`; returns the same shape.
+    pub fn log_softmax(&mut self, logits: Var) -> Var {
+        let s = self.shape(logits);
+        let c = s.last();
+        let lv = self.value(logits);
+        let mut out = Buf::scratch(lv.len());
+        for (row, o) in lv.chunks(c).zip(out.chunks_mut(c)) {
+            let (max, sum) = exp_shifted(row, o);
+            let lse = max + sum.ln();
+            for (o, &x) in o.iter_mut().zip(row) {
+                *o = x - lse;
+            }
+        }
+        self.push(out, s, &[logits], Op::LogSoftmax { logits })
+    }
+
     /// Per-row `KL(N(μ, diag e^{logvar}) ‖ N(0, I))` of `mu, logvar [.., D]`; returns `[..]`.
     pub fn kl_std_normal(&mut self, mu: Var, logvar: Var) -> Var {
         let s = self.shape(mu);
@@ -249,6 +268,20 @@ pub(crate) fn log_prob_backward(
                 *d -= g[i] * p;
             }
             d[y as usize] += g[i];
+        }
+    }
+    s.put(logits, dl);
+}
+
+pub(crate) fn log_softmax_backward(g: &[f32], y: &[f32], logits: Var, s: &mut Slots) {
+    let mut dl = s.take(logits);
+    if let Some(dl) = dl.as_deref_mut() {
+        let c = s.shape(logits).last();
+        for ((d, g), y) in dl.chunks_mut(c).zip(g.chunks(c)).zip(y.chunks(c)) {
+            let total: f32 = g.iter().sum();
+            for ((d, &g), &y) in d.iter_mut().zip(g).zip(y) {
+                *d += g - y.exp() * total;
+            }
         }
     }
     s.put(logits, dl);
