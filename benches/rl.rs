@@ -68,7 +68,7 @@ fn main() {
     )
     .expect("policy");
     let mut agent = InternalAgent {
-        env: InternalEnv::new(&model.base, &model.meta, tasks.clone(), 0.5, false),
+        env: InternalEnv::new(&model.base, &model.meta.steer, tasks.clone(), 0.5, false),
         rollout_batch: B,
         greedy: false,
     };
