@@ -106,6 +106,7 @@ fn paper_like(job: &Job) -> Option<Value> {
                 Family::Frozen => (0.3, if a == 0.0 { 6.0 } else { 1.0 }),
                 Family::Cotrained => (0.0, 1.0),
                 Family::Forced => (0.12, 30.0),
+                Family::Compile => unreachable!("a meta job is never CompILE"),
             };
             // The frozen curve: a steep drop to the aligned runs, then a shallow tail.
             let (d, r) = match (Family::of(c), a) {

@@ -60,7 +60,8 @@ fn the_ci_sweep_reproduces_the_claims_that_hold_at_its_preset() {
             .unwrap_or_else(|| panic!("no check {id} {start}"));
         assert_eq!(c.verdict, Verdict::Pass, "{c:?}");
     }
-    // Every claim is measured: only CompILE (no stage yet) may be NOT MEASURED.
+    // Every claim is measured: only CompILE (the ci sweep has no compile stage) may be NOT
+    // MEASURED.
     for c in &checks {
         assert!(
             c.verdict != Verdict::NotMeasured || c.claim.contains("CompILE"),

@@ -427,26 +427,36 @@ impl MetaRun {
     }
 }
 
-/// Every finished meta job; a summary that lacks a metric is left out.
+/// Every finished meta job, and every compile job as [`Family::Compile`] (its α is α_z); a
+/// summary that lacks a metric is left out.
 pub fn meta_runs(sweep: &Sweep) -> Vec<MetaRun> {
-    sweep
-        .finished("meta")
-        .into_iter()
-        .filter_map(|(job, s)| {
+    let metas = sweep.finished("meta").into_iter().map(|(job, s)| {
+        let c = &job.config;
+        let labels = (Family::of(c), c.meta.kl_weight, c.meta.seed, c.meta.layer);
+        (job.id.clone(), labels, c.base.layers, s)
+    });
+    let compiles = sweep.finished("compile").into_iter().map(|(job, s)| {
+        let c = &job.config.compile;
+        let labels = (Family::Compile, c.kl_z, c.seed, c.layer);
+        (job.id.clone(), labels, job.config.base.layers, s)
+    });
+    metas
+        .chain(compiles)
+        .filter_map(|(id, (family, alpha, seed, layer), depth, s)| {
             let m = |k: &str| number(s, &format!("metrics.{k}"));
             Some(MetaRun {
-                id: job.id.clone(),
-                family: Family::of(&job.config),
-                alpha: job.config.meta.kl_weight,
-                seed: job.config.meta.seed,
+                id,
+                family,
+                alpha,
+                seed,
                 distortion: m("distortion")?,
                 rate: m("rate")?,
                 f1: m("f1")?,
                 switches: m("switches_per_trajectory")?,
                 true_switches: m("true_switches_per_trajectory")?,
                 ambiguous: m("beta_ambiguous")?,
-                layer: job.config.meta.layer,
-                depth: job.config.base.layers,
+                layer,
+                depth,
             })
         })
         .collect()
@@ -643,14 +653,17 @@ fn c4(sweep: &Sweep) -> Vec<Check> {
             RlKind::Internal(Family::Cotrained),
             "internal RL on a co-trained metacontroller does not",
         ),
+        (
+            RlKind::Internal(Family::Compile),
+            "internal RL on CompILE's codes does not",
+        ),
     ];
     // The baselines are compared on the budget internal RL had.
     let budget = runs
         .get(&rows[0].0)
         .and_then(|v| v.first())
         .map(|r| r.episodes);
-    let mut out: Vec<Check> = rows
-        .iter()
+    rows.iter()
         .enumerate()
         .map(|(i, (kind, claim))| {
             let same: Vec<&RlRun> = runs
@@ -697,14 +710,7 @@ fn c4(sweep: &Sweep) -> Vec<Check> {
                 verdict: Verdict::of(pass),
             }
         })
-        .collect();
-    out.push(Check::missing(
-        "C4",
-        "CompILE's codes under internal RL do not",
-        PAPER,
-        "tempo has no CompILE stage yet".into(),
-    ));
-    out
+        .collect()
 }
 
 /// The runs of one frontier: one family, at one controlled layer when the sweep varies it.

@@ -57,10 +57,12 @@ pub enum Family {
     Cotrained,
     /// β ≡ 1 (App. C.5.4), on either base.
     Forced,
+    /// The CompILE baseline (a `compile` job, App. C.4.3).
+    Compile,
 }
 
 impl Family {
-    /// The family of a meta job's configuration.
+    /// The family of a meta job's configuration (a compile job's is [`Family::Compile`]).
     pub fn of(config: &Config) -> Family {
         if config.meta.forced_switch {
             Family::Forced
@@ -77,6 +79,7 @@ impl Family {
             Family::Frozen => "frozen",
             Family::Cotrained => "co-trained",
             Family::Forced => "forced switching",
+            Family::Compile => "CompILE",
         }
     }
 }
@@ -96,6 +99,7 @@ impl RlKind {
         match config.rl.method {
             RlMethod::Internal => RlKind::Internal(Family::of(config)),
             RlMethod::Raw => RlKind::Raw,
+            RlMethod::Compile => RlKind::Internal(Family::Compile),
         }
     }
 

@@ -29,7 +29,7 @@ pub struct TransformerConfig {
     pub heads: usize,
     /// MLP hidden width as a multiple of `d`.
     pub mlp_mult: usize,
-    /// Output classes.
+    /// Output classes (0: no head; the network ends at its final norm, as an encoder).
     pub classes: usize,
     /// Longest sequence (learned positions).
     pub max_len: usize,
@@ -62,7 +62,7 @@ pub struct Transformer {
     pos: Option<ParamId>,
     blocks: Vec<Block>,
     ln_f: LayerNorm,
-    head: Linear,
+    head: Option<Linear>,
     buckets: Arc<[u32]>,
 }
 
@@ -73,16 +73,32 @@ impl Transformer {
         cfg: TransformerConfig,
         rng: &mut impl Rng,
     ) -> Result<Self, ParamError> {
+        Transformer::named(store, "", cfg, rng)
+    }
+
+    /// [`Transformer::new`] with every parameter name prefixed by `prefix` (a second network
+    /// in the same store).
+    pub fn named(
+        store: &mut ParamStore,
+        prefix: &str,
+        cfg: TransformerConfig,
+        rng: &mut impl Rng,
+    ) -> Result<Self, ParamError> {
         let (d, init) = (cfg.d, Init::fan_in(cfg.init_scale));
-        let embed = Linear::new(store, "embed", [d, cfg.obs], init, rng)?;
+        let embed = Linear::new(store, &format!("{prefix}embed"), [d, cfg.obs], init, rng)?;
         let pos = if cfg.abs_pos {
-            Some(store.add("pos", [cfg.max_len, d], Init::Normal(0.02), rng)?)
+            Some(store.add(
+                &format!("{prefix}pos"),
+                [cfg.max_len, d],
+                Init::Normal(0.02),
+                rng,
+            )?)
         } else {
             None
         };
         let mut blocks = Vec::new();
         for i in 0..cfg.layers {
-            let p = format!("blocks.{i}");
+            let p = format!("{prefix}blocks.{i}");
             let rel = if cfg.rel_buckets > 0 {
                 Some(store.add(
                     &format!("{p}.attn.rel_bias"),
@@ -107,8 +123,10 @@ impl Transformer {
                 },
             });
         }
-        let ln_f = LayerNorm::new(store, "ln_f", d, rng)?;
-        let head = Linear::new(store, "head", [cfg.classes, d], init, rng)?;
+        let ln_f = LayerNorm::new(store, &format!("{prefix}ln_f"), d, rng)?;
+        let head = (cfg.classes > 0)
+            .then(|| Linear::new(store, &format!("{prefix}head"), [cfg.classes, d], init, rng))
+            .transpose()?;
         let buckets = t5_buckets(cfg.max_len, cfg.rel_buckets.max(1), 128);
         Ok(Self {
             cfg,
@@ -154,10 +172,13 @@ impl Transformer {
         e
     }
 
-    /// Final norm and head: logits `[B, T, classes]`.
+    /// Final norm and head: logits `[B, T, classes]` (the normed residual without a head).
     pub fn head(&self, t: &mut Tape, e: Var) -> Var {
         let h = self.ln_f.forward(t, e);
-        self.head.forward(t, h)
+        match &self.head {
+            Some(head) => head.forward(t, h),
+            None => h,
+        }
     }
 
     /// The whole model on `obs [B, T, obs]`: logits `[B, T, classes]`.
@@ -251,13 +272,14 @@ impl Transformer {
     pub fn step_head(&self, store: &ParamStore, st: &mut StepState, e: &[f32], logits: &mut [f32]) {
         let (b, d) = (st.b, self.cfg.d);
         let v = |id: ParamId| store.value(id);
+        let head = self.head.expect("stepping needs a network with a head");
         let h = &mut st.bufs[0];
         layer_norm_forward(h, e, v(self.ln_f.g), v(self.ln_f.b), LN_EPS, None);
         linear_forward(
             logits,
             h,
-            v(self.head.w),
-            Some(v(self.head.b)),
+            v(head.w),
+            Some(v(head.b)),
             b,
             d,
             self.cfg.classes,

@@ -1,6 +1,6 @@
 //! The pipeline: its stages, in order, and the [`Config`] they make up.
 //!
-//! data → base → {probe, control} → meta (docs/architecture.md). Each stage is one module that
+//! data → base → {probe, control} → meta | compile → rl (docs/architecture.md). Each stage is one module that
 //! owns its config section (declared with [`section!`](crate::section), with its values per
 //! preset and its checks), its run function and its [`Stage`] impl. The [`pipeline!`] list below
 //! is the registry: one line per section, naming its stage, generates the `Config` struct, its
@@ -9,6 +9,7 @@
 //! Adding a stage is one new module and one line here (docs/adding-a-stage.md).
 
 pub mod base;
+pub mod compile;
 pub mod control;
 pub mod data;
 pub mod meta;
@@ -190,6 +191,8 @@ pipeline! {
     control: control::ControlConfig => control::ControlStage;
     /// The metacontroller.
     meta: meta::MetaConfig => meta::MetaStage;
+    /// The CompILE baseline.
+    compile: compile::CompileConfig => compile::CompileStage;
     /// RL on the post-training task.
     rl: rl::RlConfig => rl::RlStage;
 }

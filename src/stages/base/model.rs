@@ -199,6 +199,33 @@ impl BaseModel {
         }
     }
 
+    /// ln p(a_t | ·) of every step, `[N, T]`, from logits `[N, T, classes]` whose N = k·B rows
+    /// are k stacked copies of `batch`'s sequences (each copy scored against the batch's
+    /// actions; padding included, for the caller to mask).
+    pub fn step_loglik(&self, t: &mut Tape, logits: Var, batch: &SeqBatch) -> Var {
+        let s = t.shape(logits);
+        let copies = s.dim(0) / batch.batch.max(1);
+        let head = self.action_space().head_dim();
+        let head = t.slice(logits, 2, 0, head);
+        match (&batch.actions, self.action_space()) {
+            (ActionTargets::Classes(actions), ActionSpace::Discrete(_)) => {
+                let targets: Vec<u32> = (0..copies)
+                    .flat_map(|_| actions.iter().map(|&a| a as u32))
+                    .collect();
+                t.log_prob(head, &targets)
+            }
+            (ActionTargets::Vectors { dim, values }, ActionSpace::Continuous(n)) => {
+                assert_eq!(*dim, n, "action targets of {dim} dimensions for {n}");
+                let mean = t.slice(head, 2, 0, n);
+                let logvar = t.slice(head, 2, n, n);
+                let x: Vec<f32> = (0..copies).flat_map(|_| values.iter().copied()).collect();
+                let x = t.input(&x, [s.dim(0), batch.steps, n]);
+                t.gaussian_loglik(x, mean, logvar)
+            }
+            (targets, space) => panic!("{space:?} model given targets {targets:?}"),
+        }
+    }
+
     /// The environment's actions (what the action head predicts).
     pub fn action_space(&self) -> ActionSpace {
         self.input.rules.action_space()

@@ -87,9 +87,23 @@ pub fn evaluate(
             });
         }
     }
+    let n = traces.len().max(1) as f64;
+    m.distortion = nll_sum / steps.max(1) as f64;
+    m.rate = kl_sum / steps.max(1) as f64;
+    m.rate_per_trajectory = kl_sum / n;
+    m.beta_ambiguous = ambiguous as f64 / steps.max(1) as f64;
+    switching(&mut m, &traces, classes, c.tolerance);
+    (m, traces)
+}
+
+/// Fills the switching and code metrics of `m` from the traces (β > 0.5 is a switch): switches
+/// and true switches per trajectory, boundary precision/recall/F1 within ±`tolerance`, and the
+/// codes at the middle of each true segment (centroids per subgoal, nearest-centroid accuracy).
+pub fn switching(m: &mut MetaMetrics, traces: &[Trace], classes: usize, tolerance: usize) {
     let mut codes = Vec::new();
     let mut fit_len = 0;
     let mut switches = 0;
+    m.true_switches_per_trajectory = 0.0;
     for (i, tr) in traces.iter().enumerate() {
         if i == traces.len() / 2 {
             fit_len = codes.len();
@@ -98,7 +112,7 @@ pub fn evaluate(
         let truth: Vec<usize> = (1..tr.switches.len()).filter(|&s| tr.switches[s]).collect();
         switches += tr.beta.iter().filter(|&&b| b > 0.5).count();
         m.true_switches_per_trajectory += truth.len() as f64;
-        m.boundaries.add(&predicted, &truth, c.tolerance);
+        m.boundaries.add(&predicted, &truth, tolerance);
         for (start, end) in tr.segments() {
             codes.push((tr.z[(start + end) / 2].clone(), tr.subgoals[end]));
         }
@@ -106,12 +120,8 @@ pub fn evaluate(
     let n = traces.len().max(1) as f64;
     let (fit, score) = codes.split_at(fit_len);
     m.trajectories = traces.len();
-    m.distortion = nll_sum / steps.max(1) as f64;
-    m.rate = kl_sum / steps.max(1) as f64;
-    m.rate_per_trajectory = kl_sum / n;
     m.switches_per_trajectory = switches as f64 / n;
     m.true_switches_per_trajectory /= n;
-    m.beta_ambiguous = ambiguous as f64 / steps.max(1) as f64;
     m.precision = m.boundaries.precision();
     m.recall = m.boundaries.recall();
     m.f1 = m.boundaries.f1();
@@ -120,5 +130,4 @@ pub fn evaluate(
         .into_iter()
         .map(Option::unwrap_or_default)
         .collect();
-    (m, traces)
 }

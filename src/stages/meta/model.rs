@@ -242,9 +242,10 @@ impl Steering {
         }
     }
 
-    /// The switch logit `[B, 1]` on `e_t [B, d]`, `h_{t−1} [B, n_h]` and `z_{t−1} [B, n_z]`.
+    /// The switch logit `[.., 1]` on `e_t [.., d]`, `h_{t−1} [.., n_h]` and `z_{t−1} [.., n_z]`.
     pub fn switch_logit(&self, t: &mut Tape, e: Var, h_prev: Var, z_prev: Var) -> Var {
-        let x = t.concat(&[e, h_prev, z_prev], 1);
+        let last = t.shape(e).rank() - 1;
+        let x = t.concat(&[e, h_prev, z_prev], last);
         self.switch.forward(t, x)
     }
 

@@ -49,12 +49,15 @@ pub enum RlMethod {
     Internal,
     /// The base model's raw actions (C.5.3).
     Raw,
+    /// Codes for CompILE's decoder, switched by its causal switch (App. C.4.3).
+    Compile,
 }
 
 crate::section! {
     /// RL on the post-training task (Eq. 10, App. C.5, Table A13).
     pub struct RlConfig {
-        /// `internal` (codes for the `meta` job's metacontroller) or `raw` (fine-tunes the `base` job).
+        /// `internal` (codes for the `meta` job's metacontroller), `raw` (fine-tunes the `base`
+        /// job) or `compile` (codes for the `compile` job's CompILE).
         pub method: RlMethod,
         /// The target task: `post` (the paper's 0-1-2-3-4-5-6-7-0-1-2-3 on the grid) or colours
         /// such as `0-1-4-5`.
@@ -222,13 +225,14 @@ impl Stage for RlStage {
     }
 
     fn inputs(&self) -> &'static [&'static str] {
-        &["base", "meta"]
+        &["base", "meta", "compile"]
     }
 
     fn upstream(&self, config: &Config) -> Vec<&'static str> {
         match config.rl.method {
             RlMethod::Internal => vec!["meta"],
             RlMethod::Raw => vec!["base"],
+            RlMethod::Compile => vec!["compile"],
         }
     }
 
@@ -387,38 +391,27 @@ pub fn run(config: &Config, job: &JobContext) -> Result<RlReport> {
             let meta_dir = job.upstream_dir("meta")?;
             let model = load_meta(config, meta_dir)?;
             let centroids = code_centroids(meta_dir)?;
-            let mut policy = GaussianPolicy::new(
-                model.base.width(),
-                config.meta.n_z,
-                c.policy_hidden,
-                &mut ChaCha8Rng::seed_from_u64(INIT.seed(c.seed, &[])),
-            )?;
-            let env = InternalEnv::new(
-                &model.base,
-                &model.meta.steer,
-                tasks.clone(),
-                c.threshold as f32,
-                c.greedy_actions,
-            );
-            let agent = InternalAgent {
-                env,
-                rollout_batch: c.rollout_batch,
-                greedy: false,
-            };
-            let mut ppo = Ppo::new(agent, settings, kinds);
-            let done = fit(&mut policy, &mut ppo, &schedule, Some(&job.dir), job)?;
-            let agent = &mut ppo.agent;
-            agent.greedy = true;
-            let greedy = agent.evaluate(&policy, c.eval_episodes, layouts, eval_seed(1))?;
-            agent.greedy = false;
-            let sampled = agent.evaluate(&policy, c.eval_episodes, layouts, eval_seed(2))?;
-            let diagnostic =
-                centroid_rollout(config, &model, &centroids, &tasks, (layouts, eval_seed(3)))?;
-            let search = (c.search_codes > 0)
-                .then(|| search_codes(&mut agent.env, c, (layouts, eval_seed(4))))
-                .transpose()?;
-            crate::tensor::io::save(&policy.store, &job.dir.join(WEIGHTS))?;
-            (greedy, sampled, Some(diagnostic), search, done.seconds)
+            internal_rl(
+                config,
+                job,
+                (&model.base, &model.meta.steer),
+                &centroids,
+                &tasks,
+                (&settings, &schedule, layouts),
+            )?
+        }
+        RlMethod::Compile => {
+            let dir = job.upstream_dir("compile")?;
+            let model = super::compile::load(config, dir)?;
+            let centroids = code_centroids(dir)?;
+            internal_rl(
+                config,
+                job,
+                (&model.base, &model.steer),
+                &centroids,
+                &tasks,
+                (&settings, &schedule, layouts),
+            )?
         }
         RlMethod::Raw => {
             let mut model = base::load(config, job.upstream_dir("base")?)?;
@@ -471,7 +464,70 @@ fn name(method: RlMethod) -> &'static str {
     match method {
         RlMethod::Internal => "internal",
         RlMethod::Raw => "raw",
+        RlMethod::Compile => "compile",
     }
+}
+
+/// The final evaluations of internal RL: greedy, sampled, the decoder diagnostic and the code
+/// search, with the training seconds.
+type InternalResults = (
+    Evaluation,
+    Evaluation,
+    Option<RolloutStats>,
+    Option<CodeSearch>,
+    f64,
+);
+
+/// Internal RL over the codes of `steer` on `base` (a metacontroller's or CompILE's), and its
+/// final evaluations; `centroids` are the upstream job's per-subgoal mean codes.
+fn internal_rl(
+    config: &Config,
+    job: &JobContext,
+    (base, steer): (&BaseModel, &Steering),
+    centroids: &[Vec<f32>],
+    tasks: &[Task],
+    (settings, schedule, layouts): (&Settings, &Schedule, u64),
+) -> Result<InternalResults> {
+    let c = &config.rl;
+    let eval_seed = |k: u64| EVAL.seed(c.seed, &[k]);
+    let mut policy = GaussianPolicy::new(
+        base.width(),
+        steer.spec.n_z,
+        c.policy_hidden,
+        &mut ChaCha8Rng::seed_from_u64(INIT.seed(c.seed, &[])),
+    )?;
+    let env = InternalEnv::new(
+        base,
+        steer,
+        tasks.to_vec(),
+        c.threshold as f32,
+        c.greedy_actions,
+    );
+    let agent = InternalAgent {
+        env,
+        rollout_batch: c.rollout_batch,
+        greedy: false,
+    };
+    let kinds = config.env.rules().failure_kinds();
+    let mut ppo = Ppo::new(agent, *settings, kinds);
+    let done = fit(&mut policy, &mut ppo, schedule, Some(&job.dir), job)?;
+    let agent = &mut ppo.agent;
+    agent.greedy = true;
+    let greedy = agent.evaluate(&policy, c.eval_episodes, layouts, eval_seed(1))?;
+    agent.greedy = false;
+    let sampled = agent.evaluate(&policy, c.eval_episodes, layouts, eval_seed(2))?;
+    let diagnostic = centroid_rollout(
+        config,
+        (base, steer),
+        centroids,
+        tasks,
+        (layouts, eval_seed(3)),
+    )?;
+    let search = (c.search_codes > 0)
+        .then(|| search_codes(&mut agent.env, c, (layouts, eval_seed(4))))
+        .transpose()?;
+    crate::tensor::io::save(&policy.store, &job.dir.join(WEIGHTS))?;
+    Ok((greedy, sampled, Some(diagnostic), search, done.seconds))
 }
 
 /// The base model and metacontroller of a `meta` job (`meta.safetensors` holds both: the frozen
@@ -518,13 +574,12 @@ pub fn code_centroids(meta_dir: &Path) -> Result<Vec<Vec<f32>>> {
 /// subgoal (a zero code for a subgoal the metacontroller never saw).
 fn centroid_rollout(
     config: &Config,
-    model: &MetaModel,
+    (base, meta): (&BaseModel, &Steering),
     centroids: &[Vec<f32>],
     tasks: &[Task],
     (layouts, seed): (u64, u64),
 ) -> Result<RolloutStats> {
-    let meta = &model.meta.steer;
-    let (n_z, dr) = (meta.spec.n_z, model.base.width() * meta.spec.rank);
+    let (n_z, dr) = (meta.spec.n_z, base.width() * meta.spec.rank);
     let mut factors = Vec::new();
     let mut scratch = RowScratch::default();
     for c in centroids {
@@ -534,7 +589,7 @@ fn centroid_rollout(
             vec![0.0; n_z]
         };
         let (mut up, mut down) = (vec![0.0; dr], vec![0.0; dr]);
-        meta.decode_rows(&model.base.store, &z, &mut scratch, &mut up, &mut down);
+        meta.decode_rows(&base.store, &z, &mut scratch, &mut up, &mut down);
         factors.push((up, down));
     }
     let mut switching = CentroidSwitching {
@@ -543,7 +598,7 @@ fn centroid_rollout(
         scratch,
     };
     let spec = RolloutSpec {
-        input: model.base.input.clone(),
+        input: base.input.clone(),
         tasks: tasks.to_vec(),
         task_agnostic: false,
         episodes: config.rl.eval_episodes,
@@ -551,8 +606,8 @@ fn centroid_rollout(
         seed: layouts,
     };
     let actions = internal::ACTIONS.seed(seed, &[]);
-    let mut policy = ModelPolicy::new(&model.base, config.rl.greedy_actions, actions)
-        .with_intervention(&mut switching);
+    let mut policy =
+        ModelPolicy::new(base, config.rl.greedy_actions, actions).with_intervention(&mut switching);
     rollout(&spec, &mut policy)
 }
 
