@@ -52,6 +52,24 @@ fn meta_columns() -> Vec<Column> {
     .collect()
 }
 
+/// The headline columns of the CompILE table: the metacontroller's, each KL, the
+/// reconstruction accuracy and the causal switch's F1 (docs/paper.md, "CompILE").
+fn compile_columns() -> Vec<Column> {
+    [
+        ("distortion (nats/step)", "metrics.distortion"),
+        ("rate (nats/step)", "metrics.rate"),
+        ("KL_z (nats/step)", "metrics.rate_z"),
+        ("KL_b (nats/step)", "metrics.rate_b"),
+        ("switches/traj.", "metrics.switches_per_trajectory"),
+        ("F1", "metrics.f1"),
+        ("reconstruction acc.", "metrics.reconstruction_accuracy"),
+        ("causal switch F1", "metrics.causal_f1"),
+    ]
+    .iter()
+    .map(|(h, p)| Column::new(h, "compile", p))
+    .collect()
+}
+
 /// The headline columns of the RL table.
 fn rl_columns() -> Vec<Column> {
     [
@@ -182,13 +200,26 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
         md += spread_text(spread);
         md += "; metrics on held-out D* trajectories; switches count β > 0.5 including the \
                first step; boundaries match within ±2 steps.\n\n";
-        let cols = meta_columns();
-        let rows = table::aggregate(sweep, &cols);
-        md += &table::markdown(&rows, &cols, spread);
-        write_atomic(
-            &tables.join("meta.csv"),
-            table::csv(&rows, &cols).as_bytes(),
-        )?;
+        for (stage, cols, title) in [
+            ("meta", meta_columns(), ""),
+            (
+                "compile",
+                compile_columns(),
+                "CompILE (App. C.4.3), measured the same way:\n\n",
+            ),
+        ] {
+            if sweep.finished(stage).is_empty() {
+                continue;
+            }
+            md += title;
+            let rows = table::aggregate(sweep, &cols);
+            md += &table::markdown(&rows, &cols, spread);
+            md += "\n";
+            write_atomic(
+                &tables.join(format!("{stage}.csv")),
+                table::csv(&rows, &cols).as_bytes(),
+            )?;
+        }
         let fits = claims::frontiers(&metas);
         md += &frontier_section(&metas, &fits);
         figure(

@@ -199,7 +199,7 @@ impl Stage for CompileStage {
     fn memory(&self, config: &Config) -> Option<crate::stages::Memory> {
         // M copies of the upper blocks and M encoder passes: M times a batch of the base.
         Some(crate::stages::Memory::transformer(
-            "compile.batch",
+            "compile.batch × compile.segments",
             config.compile.batch * config.compile.segments,
             config,
         ))

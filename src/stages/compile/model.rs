@@ -23,7 +23,7 @@
 //! t ∈ 1 … len−1 (renormalised per sequence; λ = `prior_rate`).
 
 use crate::nn::{Mlp, Transformer, TransformerConfig};
-use crate::tensor::{Init, ParamError, ParamStore, Tape, Var};
+use crate::tensor::{Init, ParamError, ParamStore, Shape, Tape, Var};
 use rand::Rng;
 
 /// A logit that rules a position out: its probability under the softmax is exactly 0.
@@ -177,15 +177,9 @@ impl Segmenter {
         let ones_in = t.input(&vec![1.0; width], [width, 1]);
         let mut mask = real;
         let mut claimed = t.input(&vec![1.0; b * steps], [b, steps]);
-        let mut out = Segmentation {
-            probs: vec![],
-            boundaries: vec![],
-            mu: vec![],
-            logvar: vec![],
-            z: vec![],
-            kl_z: real, // replaced below
-            kl_b: real,
-        };
+        let (mut probs, mut boundaries) = (vec![], vec![]);
+        let (mut mus, mut logvars, mut zs) = (vec![], vec![], vec![]);
+        let mut kl_b = None;
         let mut kls = Vec::new();
         for i in 0..m_segs {
             let m3 = t.reshape(mask, [b, steps, 1]);
@@ -199,7 +193,7 @@ impl Segmenter {
                 let logit = t.reshape(logit, [b, steps]);
                 let logit = t.add(logit, bias);
                 if i == 0 {
-                    out.kl_b = self.kl_boundary(t, logit, lens);
+                    kl_b = Some(self.kl_boundary(t, logit, lens));
                 }
                 let sample = match noise {
                     Some(n) => {
@@ -222,16 +216,16 @@ impl Segmenter {
                 let c = t.linear(sample, tri, None);
                 let open = t.affine(c, -1.0, 1.0);
                 let p = t.mul(open, claimed);
-                out.probs.push(t.mul(p, real));
+                probs.push(t.mul(p, real));
                 claimed = t.mul(claimed, c);
                 mask = t.mul(claimed, real);
-                out.boundaries.push(sample);
+                boundaries.push(sample);
                 // The encoding at the segment's last step: weights b_i(t + 1).
                 let next = t.slice(sample, 1, 1, steps - 1);
                 let zero = t.input(&vec![0.0; b], [b, 1]);
                 t.concat(&[next, zero], 1)
             } else {
-                out.probs.push(t.mul(claimed, real));
+                probs.push(t.mul(claimed, real));
                 let mut last = vec![0.0; b * steps];
                 for (row, &len) in lens.iter().enumerate() {
                     last[row * steps + len.max(1) - 1] = 1.0;
@@ -255,17 +249,23 @@ impl Segmenter {
                 None => mu,
             };
             kls.push(t.kl_std_normal(mu, logvar));
-            out.mu.push(mu);
-            out.logvar.push(logvar);
-            out.z.push(z);
+            mus.push(mu);
+            logvars.push(logvar);
+            zs.push(z);
         }
         let kl = t.concat(&kls, 0);
-        out.kl_z = t.sum(kl);
-        if m_segs == 1 {
-            out.kl_b = t.input(&[0.0], [1]);
-            out.kl_b = t.sum(out.kl_b);
+        let kl_z = t.sum(kl);
+        // One segment has no boundary to pay for.
+        let kl_b = kl_b.unwrap_or_else(|| t.input(&[0.0], Shape::scalar()));
+        Segmentation {
+            probs,
+            boundaries,
+            mu: mus,
+            logvar: logvars,
+            z: zs,
+            kl_z,
+            kl_b,
         }
-        out
     }
 
     /// KL_b = M · Σ_b KL(softmax(ℓ_0) ‖ π) for boundary logits `[B, T]` with the invalid
