@@ -432,6 +432,39 @@ fn it_recovers_the_segments_of_repeated_symbols() {
 }
 
 #[test]
+fn the_balanced_switch_loss_is_least_at_one_half_for_a_switch_blind_to_its_inputs() {
+    // One start in four steps: with the positives weighted 3:1, a constant logit ℓ pays
+    // (3 softplus(−ℓ) + 3 softplus(ℓ)) / 4, least at ℓ = 0 (σ = ½), and 6 ln 2 / 4 there.
+    let (y, w) = ([1.0, 0.0, 0.0, 0.0], [1.0; 4]);
+    let at = |l: f32| {
+        let mut t = Tape::without_params();
+        let logit = t.input(&[l; 4], [1, 4]);
+        let v = tempo::stages::compile::train::bce(&mut t, logit, &y, &w);
+        t.value(v)[0]
+    };
+    assert!(
+        (at(0.0) - 6.0 * 2f32.ln() / 4.0).abs() < 1e-6,
+        "{}",
+        at(0.0)
+    );
+    assert!(at(-0.2) > at(0.0) && at(0.2) > at(0.0));
+    // Unbalanced it would sit at σ = ¼; balanced, the minimum does not move with the weights of
+    // masked steps.
+    let masked = {
+        let mut t = Tape::without_params();
+        let logit = t.input(&[0.0, 0.0, 0.0, 0.0, 5.0], [1, 5]);
+        let v = tempo::stages::compile::train::bce(
+            &mut t,
+            logit,
+            &[1.0, 0.0, 0.0, 0.0, 1.0],
+            &[1.0, 1.0, 1.0, 1.0, 0.0],
+        );
+        t.value(v)[0]
+    };
+    assert!((masked - at(0.0)).abs() < 1e-6);
+}
+
+#[test]
 fn the_grid_model_trains_and_its_causal_switch_learns_compiles_boundaries() {
     let mut c = common::tiny_meta();
     c.compile.layer = 1;

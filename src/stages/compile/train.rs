@@ -7,9 +7,10 @@
 //!   the code of the segment it lies in, in expectation over the relaxed boundaries;
 //! * α_z KL_z + α_β KL_b ([`super::model`]), both scaled by the KL warm-up;
 //! * the causal switch (what internal RL runs instead of CompILE's non-causal boundaries): the
-//!   binary cross-entropy of β_t = σ(f_switch(e_t, h_{t−1}, z̄_{t−1})) against the probability
-//!   1 − Σ_i p_i(t) p_i(t−1) that a new segment starts at t (t ≥ 1), where z̄ = Σ_i p_i z_i.
-//!   Its inputs and target are detached, so it learns to imitate CompILE without changing it.
+//!   class-balanced binary cross-entropy ([`bce`]) of β_t = σ(f_switch(e_t, h_{t−1}, z̄_{t−1}))
+//!   against the probability 1 − Σ_i p_i(t) p_i(t−1) that a new segment starts at t (t ≥ 1),
+//!   where z̄ = Σ_i p_i z_i. Its inputs and target are detached, so it learns to imitate CompILE
+//!   without changing it.
 
 use super::CompileConfig;
 use super::model::{SegNoise, Segmentation, Segmenter, SegmenterSpec};
@@ -222,16 +223,28 @@ impl CompileModel {
     }
 }
 
-/// Σ w (softplus(ℓ) − y ℓ) / Σ w: the binary cross-entropy of σ(ℓ) against targets y.
+/// The class-balanced binary cross-entropy of σ(ℓ) against targets y on the steps of weight
+/// w: Σ w [k y softplus(−ℓ) + (1 − y) softplus(ℓ)] / Σ w, with the positives weighted by
+/// k = Σ w (1 − y) / Σ w y. A segment starts at one step in several, so the unweighted loss is
+/// met by a switch that never fires; balanced, σ(ℓ) > ½ where a start is likelier than its base
+/// rate. (softplus(−ℓ) = softplus(ℓ) − ℓ gives the form computed.)
 pub fn bce(t: &mut Tape, logit: Var, target: &[f32], weight: &[f32]) -> Var {
     let shape = t.shape(logit);
     let total: f32 = weight.iter().sum();
+    let pos: f32 = target.iter().zip(weight).map(|(y, w)| y * w).sum();
+    let k = if pos > 0.0 { (total - pos) / pos } else { 1.0 };
+    let a: Vec<f32> = target
+        .iter()
+        .zip(weight)
+        .map(|(y, w)| w * (1.0 - y + k * y))
+        .collect();
+    let c: Vec<f32> = target.iter().zip(weight).map(|(y, w)| w * k * y).collect();
     let sp = t.unary(logit, Unary::Softplus);
-    let y = t.input(target, shape);
-    let yl = t.mul(logit, y);
-    let per = t.sub(sp, yl);
-    let w = t.input(weight, shape);
-    let per = t.mul(per, w);
+    let a = t.input(&a, shape);
+    let c = t.input(&c, shape);
+    let neg = t.mul(sp, a);
+    let pos = t.mul(logit, c);
+    let per = t.sub(neg, pos);
     let s = t.sum(per);
     t.scale(s, 1.0 / total.max(1.0))
 }
