@@ -7,6 +7,8 @@
 //!   or co-trained (`meta.base = "cotrain"`) metacontroller it is the C.5.4 / C.4.2 ablations: the
 //!   upstream `meta` job decides.
 //! * `rl.method = "raw"`: the base model itself fine-tuned on raw actions (C.5.3).
+//! * `rl.method = "compile"`: internal RL on a `compile` job's codes, through its causal switch
+//!   and decoder (the CompILE baseline, App. C.4.3).
 //!
 //! Both go through the one trainer ([`ppo`], critic-free PPO on the one training loop) with the
 //! same episode budget. The stage logs success against episodes seen to `metrics.jsonl` each
@@ -221,7 +223,8 @@ impl Stage for RlStage {
 
     fn about(&self) -> &'static str {
         "RL on the sparse-reward post-training task: internal RL over the metacontroller's codes \
-         (--meta), or raw-action RL fine-tuning the base model (rl.method=raw, --base) (Fig. 8)"
+         (--meta) or CompILE's (rl.method=compile, --compile), or raw-action RL fine-tuning the \
+         base model (rl.method=raw, --base) (Fig. 8)"
     }
 
     fn inputs(&self) -> &'static [&'static str] {
@@ -387,28 +390,22 @@ pub fn run(config: &Config, job: &JobContext) -> Result<RlReport> {
     let eval_seed = |k: u64| EVAL.seed(c.seed, &[k]);
     let layouts = eval_seed(0);
     let (greedy, sampled, centroid_diagnostic, code_search, train_seconds) = match c.method {
-        RlMethod::Internal => {
-            let meta_dir = job.upstream_dir("meta")?;
-            let model = load_meta(config, meta_dir)?;
-            let centroids = code_centroids(meta_dir)?;
+        RlMethod::Internal | RlMethod::Compile => {
+            // The upstream job's base model and steering: a metacontroller's, or CompILE's.
+            let (dir, (base, steer)) = if c.method == RlMethod::Internal {
+                let dir = job.upstream_dir("meta")?;
+                let m = load_meta(config, dir)?;
+                (dir, (m.base, m.meta.steer))
+            } else {
+                let dir = job.upstream_dir("compile")?;
+                let m = super::compile::load(config, dir)?;
+                (dir, (m.base, m.steer))
+            };
             internal_rl(
                 config,
                 job,
-                (&model.base, &model.meta.steer),
-                &centroids,
-                &tasks,
-                (&settings, &schedule, layouts),
-            )?
-        }
-        RlMethod::Compile => {
-            let dir = job.upstream_dir("compile")?;
-            let model = super::compile::load(config, dir)?;
-            let centroids = code_centroids(dir)?;
-            internal_rl(
-                config,
-                job,
-                (&model.base, &model.steer),
-                &centroids,
+                (&base, &steer),
+                &code_centroids(dir)?,
                 &tasks,
                 (&settings, &schedule, layouts),
             )?
