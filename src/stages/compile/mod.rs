@@ -11,7 +11,7 @@ pub mod metrics;
 pub mod model;
 pub mod train;
 
-use super::base::{self};
+use super::base;
 use super::{Config, Metrics, Stage, sections};
 use crate::config::{ConfigError, Preset, Section};
 use crate::data::batch::split;

@@ -104,6 +104,7 @@ pub fn switching(m: &mut MetaMetrics, traces: &[Trace], classes: usize, toleranc
     let mut fit_len = 0;
     let mut switches = 0;
     m.true_switches_per_trajectory = 0.0;
+    m.boundaries = BoundaryCounts::default();
     for (i, tr) in traces.iter().enumerate() {
         if i == traces.len() / 2 {
             fit_len = codes.len();
