@@ -62,7 +62,8 @@ pub enum Family {
 }
 
 impl Family {
-    /// The family of a meta job's configuration (a compile job's is [`Family::Compile`]).
+    /// The family of a meta job's configuration (compile jobs are [`Family::Compile`] whatever
+    /// their `meta` section says: the analysis sets it by their stage).
     pub fn of(config: &Config) -> Family {
         if config.meta.forced_switch {
             Family::Forced

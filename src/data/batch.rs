@@ -167,6 +167,14 @@ impl SeqBatch {
         out
     }
 
+    /// The real steps of each sequence (a prefix of its row).
+    pub fn lengths(&self) -> Vec<usize> {
+        self.mask
+            .chunks(self.steps.max(1))
+            .map(|row| row.iter().filter(|&&m| m > 0.0).count())
+            .collect()
+    }
+
     /// Number of real (unpadded) steps.
     pub fn real_steps(&self) -> usize {
         self.mask.iter().filter(|&&m| m > 0.0).count()

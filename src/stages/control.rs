@@ -132,21 +132,11 @@ impl Stage for ControlStage {
             "control.task",
             &config.control.task,
         )?;
-        match config
+        config
             .control
             .layers
             .iter()
-            .find(|&&l| l > config.base.layers)
-        {
-            Some(l) => Err(ConfigError::invalid(
-                "control.layers",
-                format!(
-                    "layer {l} does not exist: the base has layers 0..={}",
-                    config.base.layers
-                ),
-            )),
-            None => Ok(()),
-        }
+            .try_for_each(|&l| super::layer_exists("control.layers", l, config))
     }
 
     fn memory(&self, config: &Config) -> Option<crate::stages::Memory> {

@@ -340,6 +340,19 @@ pub fn one_task(
     Ok(tasks.remove(0))
 }
 
+/// An error naming `key` unless residual layer `layer` exists in the configured base model
+/// (0 = the embedding … L = after the last block).
+pub fn layer_exists(key: &str, layer: usize, config: &Config) -> Result<(), ConfigError> {
+    let depth = config.base.layers;
+    if layer > depth {
+        return Err(ConfigError::invalid(
+            key,
+            format!("layer {layer} does not exist: the base has layers 0..={depth}"),
+        ));
+    }
+    Ok(())
+}
+
 /// The named sections of a config as one table (what a stage's job hash covers).
 pub fn sections(config: &Config, names: &[&str]) -> toml::Value {
     let mut t = toml::Table::new();

@@ -8,7 +8,7 @@
 //! (β_t > 0.5 on the evaluation segmentation's z_{t−1}): its boundary F1 against the ground truth
 //! and against CompILE's own boundaries.
 
-use super::train::{CompileModel, lengths};
+use super::train::CompileModel;
 use crate::data::Dataset;
 use crate::data::batch::SeqBatch;
 use crate::eval::boundaries::BoundaryCounts;
@@ -68,7 +68,7 @@ pub fn evaluate(
         let classes_out = t.shape(out.logits).last();
         let head = model.base.action_space().head_dim();
         let switch = t.value(out.switch_logit);
-        for (row, (&index, &len)) in chunk.iter().zip(&lengths(&batch)).enumerate() {
+        for (row, (&index, &len)) in chunk.iter().zip(&batch.lengths()).enumerate() {
             let at = |s: usize| row * len_max + s;
             let segment: Vec<usize> = (0..len)
                 .map(|s| {

@@ -183,17 +183,7 @@ impl Stage for CompileStage {
     }
 
     fn check(&self, config: &Config) -> Result<(), ConfigError> {
-        let (c, b) = (&config.compile, &config.base);
-        if c.layer > b.layers {
-            return Err(ConfigError::invalid(
-                "compile.layer",
-                format!(
-                    "layer {} does not exist: the base has layers 0..={}",
-                    c.layer, b.layers
-                ),
-            ));
-        }
-        Ok(())
+        super::layer_exists("compile.layer", config.compile.layer, config)
     }
 
     fn memory(&self, config: &Config) -> Option<crate::stages::Memory> {

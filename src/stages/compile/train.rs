@@ -63,10 +63,7 @@ impl CompileModel {
     /// `compile.train_base`.
     pub fn new(config: &crate::Config, mut base: BaseModel) -> Result<CompileModel> {
         let c = &config.compile;
-        let ids: Vec<_> = base.store.iter().map(|(id, _)| id).collect();
-        for id in ids {
-            base.store.set_frozen(id, !c.train_base);
-        }
+        base.store.set_frozen_prefix("", !c.train_base);
         let mut rng = ChaCha8Rng::seed_from_u64(super::INIT.seed(c.seed, &[]));
         let net = base.net.cfg;
         // The lower half of the base model's architecture, with parameters of its own.
@@ -122,7 +119,7 @@ impl CompileModel {
         batch: &SeqBatch,
         noise: Option<&SegNoise>,
     ) -> CompileOutput {
-        let lens = lengths(batch);
+        let lens = batch.lengths();
         let xs = self.segmenter_input(t, batch);
         let seg = self.seg.forward(t, xs, &lens, noise);
         let m = self.seg.spec.segments;
@@ -247,18 +244,6 @@ pub fn bce(t: &mut Tape, logit: Var, target: &[f32], weight: &[f32]) -> Var {
     let per = t.sub(neg, pos);
     let s = t.sum(per);
     t.scale(s, 1.0 / total.max(1.0))
-}
-
-/// The real steps of each sequence of `batch`.
-pub fn lengths(batch: &SeqBatch) -> Vec<usize> {
-    (0..batch.batch)
-        .map(|i| {
-            batch.mask[i * batch.steps..(i + 1) * batch.steps]
-                .iter()
-                .filter(|&&m| m > 0.0)
-                .count()
-        })
-        .collect()
 }
 
 /// The width of the segmenter's input: the base model's inputs and one action.

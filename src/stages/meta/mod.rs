@@ -255,15 +255,7 @@ impl Stage for MetaStage {
 
     fn check(&self, config: &Config) -> Result<(), ConfigError> {
         let (m, b) = (&config.meta, &config.base);
-        if m.layer > b.layers {
-            return Err(ConfigError::invalid(
-                "meta.layer",
-                format!(
-                    "layer {} does not exist: the base has layers 0..={}",
-                    m.layer, b.layers
-                ),
-            ));
-        }
+        super::layer_exists("meta.layer", m.layer, config)?;
         if m.obs_weight > 0.0 && b.obs_weight == 0.0 {
             return Err(ConfigError::invalid(
                 "meta.obs_weight",

@@ -62,16 +62,7 @@ impl MetaModel {
 
     /// Logits through the controlled model and the metacontroller's outputs.
     pub fn forward(&self, t: &mut Tape, batch: &SeqBatch, noise: &Noise) -> (Var, MetaOutput) {
-        let last: Vec<usize> = (0..batch.batch)
-            .map(|i| {
-                batch.mask[i * batch.steps..(i + 1) * batch.steps]
-                    .iter()
-                    .filter(|&&m| m > 0.0)
-                    .count()
-                    .max(1)
-                    - 1
-            })
-            .collect();
+        let last: Vec<usize> = batch.lengths().iter().map(|&n| n.max(1) - 1).collect();
         let x = self.base.inputs(t, batch);
         let mut out = None;
         let logits = self.base.forward_with(t, x, self.meta.cfg.layer, |t, e| {
