@@ -14,6 +14,7 @@
 //! A [`Policy`] picks actions for such a batch: the expert, random play, a model, a model under an
 //! intervention on its residual stream.
 
+pub mod ant;
 pub mod grid;
 pub mod tasks;
 
