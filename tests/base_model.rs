@@ -361,7 +361,12 @@ fn control_task_picks_the_task_the_controllers_are_switched_through() {
     }
     // A colour the grid does not have, or two tasks, is an error naming the key.
     for bad in ["0-1-99", "0-1,2-3"] {
-        let err = Config::resolve(Preset::Ci, &[format!("control.task={bad}")]).unwrap_err();
+        let err = Config::resolve(
+            Preset::Ci,
+            tempo::env::EnvKind::Grid,
+            &[format!("control.task={bad}")],
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("control.task"), "{err}");
     }
 }

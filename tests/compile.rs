@@ -534,9 +534,13 @@ fn the_grid_model_trains_and_its_causal_switch_learns_compiles_boundaries() {
 #[test]
 fn a_controlled_layer_the_base_lacks_is_refused_naming_the_key() {
     for key in ["compile.layer", "meta.layer"] {
-        let e = tempo::Config::resolve(tempo::config::Preset::Ci, &[format!("{key}=9")])
-            .unwrap_err()
-            .to_string();
+        let e = tempo::Config::resolve(
+            tempo::config::Preset::Ci,
+            tempo::env::EnvKind::Grid,
+            &[format!("{key}=9")],
+        )
+        .unwrap_err()
+        .to_string();
         assert!(
             e.contains(key) && e.contains("layer 9 does not exist: the base has layers 0..=4"),
             "{e}"

@@ -7,6 +7,7 @@ use tempo::env::ObsEncoding;
 fn set(overrides: &[&str]) -> Result<Config, ConfigError> {
     Config::resolve(
         Preset::Cpu,
+        tempo::env::EnvKind::Grid,
         &overrides.iter().map(|s| s.to_string()).collect::<Vec<_>>(),
     )
 }

@@ -348,7 +348,7 @@ fn task_agnostic_episodes_accept_any_candidate_and_end_on_the_rest() {
     let layout = Layout::from_cells(&grid, cells, 4).unwrap();
     let candidates: std::sync::Arc<[Vec<u8>]> = vec![vec![1, 0], vec![2, 3]].into();
     // Starting into colour 2 follows the second candidate, though the layout's task is the first.
-    let mut ep = Episode::any_of(layout.clone(), vec![1, 0], candidates.clone());
+    let mut ep = Episode::new(layout.clone(), vec![1, 0]).any_of(candidates.clone());
     ep.step(&grid, RIGHT);
     assert_eq!((ep.visited(), ep.status), (&[2u8][..], Status::Running));
     ep.step(&grid, LEFT);
@@ -358,7 +358,7 @@ fn task_agnostic_episodes_accept_any_candidate_and_end_on_the_rest() {
         "2-3 completes a candidate"
     );
     // Colour 3 first continues no candidate.
-    let mut ep = Episode::any_of(layout.clone(), vec![1, 0], candidates);
+    let mut ep = Episode::new(layout.clone(), vec![1, 0]).any_of(candidates);
     ep.step(&grid, DOWN);
     assert_eq!(ep.status, Status::Failed(WRONG_COLOUR));
     // Without candidates only the task itself counts.

@@ -513,7 +513,12 @@ fn raw_action_gradient_matches_finite_differences() {
 #[test]
 fn bad_input_is_a_clear_error() {
     // A colour the grid does not have.
-    let err = Config::resolve(Preset::Ci, &["rl.task=0-1-99".into()]).unwrap_err();
+    let err = Config::resolve(
+        Preset::Ci,
+        tempo::env::EnvKind::Grid,
+        &["rl.task=0-1-99".into()],
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("rl.task"), "{err}");
     // No upstream meta job.
     let c = config();

@@ -10,6 +10,7 @@ mod stage;
 pub mod sweep;
 
 use crate::config::{ConfigError, Preset};
+use crate::env::EnvKind;
 use crate::stages::{Config, Registry};
 use anyhow::{Context, Result};
 use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
@@ -23,6 +24,10 @@ pub struct ConfigArgs {
     /// Built-in preset to start from.
     #[arg(long, value_enum, default_value_t = Preset::Cpu)]
     pub preset: Preset,
+    /// The environment: `grid` (gridworld-pinpad) or `ant` (ant-pinpad, with the ant's
+    /// preset values; docs/presets.md).
+    #[arg(long, value_enum, default_value_t = EnvKind::Grid)]
+    pub env: EnvKind,
     /// Override one config key, e.g. `--set env.grid=6` (repeatable; `tempo config keys` lists keys).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub overrides: Vec<String>,
@@ -31,7 +36,7 @@ pub struct ConfigArgs {
 impl ConfigArgs {
     /// The preset with the overrides applied and validated.
     pub fn resolve(&self) -> Result<Config, ConfigError> {
-        Config::resolve(self.preset, &self.overrides)
+        Config::resolve(self.preset, self.env, &self.overrides)
     }
 }
 
@@ -105,7 +110,7 @@ enum ConfigCmd {
 
 #[derive(Subcommand)]
 enum BenchCmd {
-    /// Batched env steps per second on one core, and dataset generation time.
+    /// Batched env steps per second on one thread and on all, and dataset generation time.
     Env {
         #[command(flatten)]
         config: ConfigArgs,
@@ -115,6 +120,13 @@ enum BenchCmd {
         /// Batched steps to time.
         #[arg(long, default_value_t = 2000)]
         steps: usize,
+        /// Skip timing the generation of D and D* (minutes for the ant).
+        #[arg(long)]
+        no_datasets: bool,
+        /// Also time MuJoCo's Ant-v5 in the same run (benches/mujoco_ant.py; needs the
+        /// `mujoco` and `gymnasium` Python packages).
+        #[arg(long)]
+        mujoco: bool,
     },
 }
 
@@ -222,7 +234,9 @@ pub fn main() -> Result<()> {
             config,
             batch,
             steps,
-        }) => crate::bench::env::run(&config.resolve()?, batch, steps),
+            no_datasets,
+            mujoco,
+        }) => crate::bench::env::run(&config.resolve()?, batch, steps, !no_datasets, mujoco),
     }
 }
 

@@ -7,7 +7,7 @@
 //! its log time is the episode's start on a 10 Hz clock, so episodes follow each other on a
 //! timeline. A metadata record `tempo.dataset` holds the config, seed, ε, tasks and episode count.
 
-use super::codec::{self, EPISODE_ENCODING, LABEL_ENCODING};
+use super::codec::{self, CONTINUOUS_EPISODE_ENCODING, EPISODE_ENCODING, LABEL_ENCODING};
 use super::{Dataset, DatasetMeta, FORMAT_VERSION, Kind};
 use crate::env::tasks::{self, parse_task};
 use crate::env::{EnvConfig, LayoutStats, Rules, Trajectory};
@@ -23,6 +23,12 @@ const TRACE_SCHEMA: &str = r#"{"title":"tempo.TraceStep","type":"object","proper
 "episode":{"type":"integer"},"t":{"type":"integer"},"task":{"type":"string"},
 "row":{"type":"integer"},"col":{"type":"integer"},"action":{"type":"integer"},
 "subgoal":{"type":"integer"},"switch":{"type":"boolean"}}}"#;
+/// The same with the ant's torso position (m) and heading (rad).
+const ANT_TRACE_SCHEMA: &str = r#"{"title":"tempo.TraceStep","type":"object","properties":{
+"episode":{"type":"integer"},"t":{"type":"integer"},"task":{"type":"string"},
+"row":{"type":"integer"},"col":{"type":"integer"},"subgoal":{"type":"integer"},
+"switch":{"type":"boolean"},"x":{"type":"number"},"y":{"type":"number"},
+"z":{"type":"number"},"yaw":{"type":"number"}}}"#;
 
 /// Writes `dataset` to `path` (never overwriting an existing file), with per-step JSON traces of
 /// its first `trace_episodes` episodes. The file appears only once complete.
@@ -59,21 +65,38 @@ fn write_to<W: std::io::Write + std::io::Seek>(w: W, d: &Dataset, trace: usize) 
     })?;
     let no_meta = BTreeMap::new();
     let layout = |s: &str| BTreeMap::from([("layout".to_string(), s.to_string())]);
-    let episodes = out.add_channel(0, "/episodes", EPISODE_ENCODING, &layout(
-        "u32 index, u16 task, u8 outcome (0 success, 1 wrong colour, 2 truncated), u16 L, \
-         u16 n_cells, n_cells x u8 cell codes (0 empty, 1+c colour c, 1+O+w wall w), \
-         (L+1) x u16 agent cell (row-major), L x u8 action (0 up, 1 right, 2 down, 3 left); little-endian",
-    ))?;
+    let rules = d.meta.env.rules();
+    let continuous = matches!(rules.action_space(), crate::env::ActionSpace::Continuous(_));
+    let episodes = if continuous {
+        out.add_channel(0, "/episodes", CONTINUOUS_EPISODE_ENCODING, &layout(
+            "u32 index, u16 task, u8 outcome (0 success, 1 wrong colour, 2 truncated, 2+k failure \
+             kind k), u16 L, u16 n_cells, n_cells x u8 cell codes (0 empty, 1+c colour c, 1+O+w \
+             wall w), (L+1) x u16 torso cell (row-major), u16 A, L x A f32 controls (MuJoCo's \
+             actuator order), u16 S, (L+1) x S f32 ant state (x y z, quaternion w x y z, 8 hinge \
+             angles, linear and angular velocity, 8 hinge velocities); little-endian",
+        ))?
+    } else {
+        out.add_channel(0, "/episodes", EPISODE_ENCODING, &layout(
+            "u32 index, u16 task, u8 outcome (0 success, 1 wrong colour, 2 truncated), u16 L, \
+             u16 n_cells, n_cells x u8 cell codes (0 empty, 1+c colour c, 1+O+w wall w), \
+             (L+1) x u16 agent cell (row-major), L x u8 action (0 up, 1 right, 2 down, 3 left); little-endian",
+        ))?
+    };
     let labels = out.add_channel(
         0,
         "/labels",
         LABEL_ENCODING,
         &layout("u32 index, u16 L, L x u8 subgoal label, L x u8 switch flag; little-endian"),
     )?;
-    let schema = out.add_schema("tempo.TraceStep", "jsonschema", TRACE_SCHEMA.as_bytes())?;
+    let trace_schema = if continuous {
+        ANT_TRACE_SCHEMA
+    } else {
+        TRACE_SCHEMA
+    };
+    let schema = out.add_schema("tempo.TraceStep", "jsonschema", trace_schema.as_bytes())?;
     let traces = out.add_channel(schema, "/trace", "json", &no_meta)?;
     let g = d.meta.env.grid as u16;
-    let kinds = d.meta.env.rules().failure_kinds();
+    let kinds = rules.failure_kinds();
     let episode_span = (d.meta.env.max_steps as u64 + 1) * STEP_NS;
     let mut sequence = 0u32;
     let mut header = |channel_id: u16, log_time: u64| {
@@ -94,13 +117,24 @@ fn write_to<W: std::io::Write + std::io::Seek>(w: W, d: &Dataset, trace: usize) 
         out.write_to_known_channel(&header(labels, start), &codec::encode_labels(i as u32, t))?;
         if i < trace {
             let task = tasks::format_task(&d.meta.tasks[t.task as usize]);
+            let state_dim = t.states.len() / t.positions.len();
             for (step, &pos) in t.positions.iter().enumerate() {
-                let json = serde_json::json!({
+                let mut json = serde_json::json!({
                     "episode": i, "t": step, "task": task,
                     "row": pos / g, "col": pos % g,
                     "action": t.actions.get(step), "subgoal": t.subgoals.get(step),
                     "switch": t.switches.get(step),
                 });
+                if state_dim > 0 {
+                    let s = crate::env::ant::AntState::from_flat(
+                        &t.states[step * state_dim..(step + 1) * state_dim],
+                    );
+                    let yaw = crate::env::ant::gait::yaw(s.orientation);
+                    json["x"] = s.position[0].into();
+                    json["y"] = s.position[1].into();
+                    json["z"] = s.position[2].into();
+                    json["yaw"] = yaw.into();
+                }
                 let time = start + step as u64 * STEP_NS;
                 out.write_to_known_channel(&header(traces, time), json.to_string().as_bytes())?;
             }
@@ -220,10 +254,10 @@ fn read_bytes(bytes: &[u8]) -> Result<Dataset> {
                 meta = Some(parsed.0);
             }
             Record::Channel(c) => {
-                topics.insert(c.id, c.topic);
+                topics.insert(c.id, (c.topic, c.message_encoding));
             }
             Record::Message { header, data } => {
-                let topic = topics
+                let (topic, encoding) = topics
                     .get(&header.channel_id)
                     .ok_or_else(|| anyhow!("message on unknown channel {}", header.channel_id))?;
                 let Some(rules) = &rules else {
@@ -231,7 +265,7 @@ fn read_bytes(bytes: &[u8]) -> Result<Dataset> {
                 };
                 match topic.as_str() {
                     "/episodes" => {
-                        let (i, t) = codec::decode_episode(&data, rules.failure_kinds())
+                        let (i, t) = codec::decode_episode(&data, rules.failure_kinds(), encoding)
                             .map_err(|e| anyhow!("episode message {}: {e}", header.sequence))?;
                         *slot(&mut episodes, i)? = Some(t);
                     }

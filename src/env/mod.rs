@@ -26,9 +26,24 @@ use std::sync::Arc;
 
 pub use tasks::Task;
 
+/// Which environment a configuration runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum EnvKind {
+    /// Gridworld-pinpad (App. A.1).
+    Grid,
+    /// Ant-pinpad (App. A.2): the rapier ant on the pinpad's cells.
+    Ant,
+}
+
 crate::section! {
-    /// The environment section of a configuration: gridworld-pinpad's rules (App. A.1.2).
+    /// The environment section of a configuration: which environment, and its rules
+    /// (gridworld-pinpad's by default, App. A.1.2; [`EnvConfig::ant`] gives ant-pinpad's).
     pub struct EnvConfig {
+        /// `grid` (gridworld-pinpad) or `ant` (ant-pinpad); `--env ant` also sets the ant's G,
+        /// O, W and T.
+        #[since = EnvKind::Grid]
+        pub kind: EnvKind,
         /// G: the grid is G×G.
         #[range = ints(2, 32)]
         pub grid: usize,
@@ -41,18 +56,34 @@ crate::section! {
         /// T: episodes are truncated after this many steps.
         #[range = ints(1, 10_000)]
         pub max_steps: usize,
+        /// Ant only: the side of one cell, metres (docs/environments.md: the ant spans about
+        /// 1.5 m; 1.75 m cells let its expert pass the paper's success rates within T).
+        #[range = open(0.0, 100.0)]
+        #[since = ANT_CELL]
+        pub cell: f64,
+        /// Ant only: rapier's solver iterations per physics step (4 keeps the joint limits
+        /// within 2°; 1 is about 3× faster).
+        #[range = ints(1, 64)]
+        #[since = 4]
+        pub solver_iterations: usize,
     }
 }
+
+/// The ant's cell side, m (see `env.cell`).
+pub const ANT_CELL: f64 = 1.75;
 
 impl Section for EnvConfig {
     /// The paper's rules in every preset but `ci`, whose smaller grid (the rules are the paper's,
     /// only G and W shrink) lets a small base learn the tasks in minutes (docs/presets.md).
     fn preset(preset: Preset) -> Self {
         let paper = EnvConfig {
+            kind: EnvKind::Grid,
             grid: 7,        // App. A.1.2: G = 7
             colours: 8,     // App. A.1.2: O = 8
             walls: 4,       // App. A.1.2: W = 4
             max_steps: 100, // App. A.1.2: T = 100
+            cell: ANT_CELL,
+            solver_iterations: 4,
         };
         match preset {
             Preset::Paper | Preset::Cpu => paper,
@@ -79,9 +110,25 @@ impl Section for EnvConfig {
 }
 
 impl EnvConfig {
+    /// Ant-pinpad's settings in `preset`: the paper's rules (App. A.2.2) in every preset.
+    pub fn ant(_preset: Preset) -> EnvConfig {
+        EnvConfig {
+            kind: EnvKind::Ant,
+            grid: 4,        // App. A.2.2: G = 4
+            colours: 4,     // App. A.2.2: O = 4
+            walls: 1,       // App. A.2.2: W = 1
+            max_steps: 500, // App. A.2.2: T = 500
+            cell: ANT_CELL,
+            solver_iterations: 4,
+        }
+    }
+
     /// The environment these settings describe.
     pub fn rules(&self) -> Arc<dyn Rules> {
-        Arc::new(grid::Grid::new(self))
+        match self.kind {
+            EnvKind::Grid => Arc::new(grid::Grid::new(self)),
+            EnvKind::Ant => Arc::new(ant::Arena::new(self)),
+        }
     }
 }
 
@@ -230,10 +277,10 @@ impl LayoutStats {
 }
 
 /// One recorded expert episode, as datasets store it: o_1 … o_{L+1} in the environment's compact
-/// form, a_1 … a_L, and the evaluation-only labels. The compact form is the grid's (a static
-/// layout of cell codes and the agent's cell per step); an environment with other state adds its
-/// own fields here (docs/environments.md, "Adding an environment").
-#[derive(Clone, Debug, PartialEq, Eq)]
+/// form, a_1 … a_L, and the evaluation-only labels. The compact form is a static layout of cell
+/// codes and the agent's cell per step; the grid's actions are indices, the ant's are vectors
+/// and it adds its physical state per step (docs/environments.md, "Adding an environment").
+#[derive(Clone, Debug, PartialEq)]
 pub struct Trajectory {
     /// Index into the dataset's task list.
     pub task: u16,
@@ -241,8 +288,13 @@ pub struct Trajectory {
     pub cells: Vec<u8>,
     /// The agent's cell before each action and after the last: L + 1 entries.
     pub positions: Vec<u16>,
-    /// Action indices: L entries.
+    /// Action indices of a discrete action space: L entries (empty for continuous actions).
     pub actions: Vec<u8>,
+    /// Action vectors of a continuous action space, step-major: L × dim (empty for discrete).
+    pub controls: Vec<f32>,
+    /// The environment's physical state before each action and after the last, step-major:
+    /// (L + 1) × its state size (the ant's [`ant::body::STATE_DIM`]; empty on the grid).
+    pub states: Vec<f32>,
     /// Ground-truth label of the subgoal each action pursued: L entries. Evaluation only.
     pub subgoals: Vec<u8>,
     /// `switches[t]`: action t is the first of a new subgoal (always false at t = 0). Evaluation only.
@@ -254,13 +306,42 @@ pub struct Trajectory {
 impl Trajectory {
     /// Number of actions L.
     pub fn len(&self) -> usize {
-        self.actions.len()
+        self.positions.len().saturating_sub(1)
     }
 
     /// Whether the trajectory has no actions.
     pub fn is_empty(&self) -> bool {
-        self.actions.is_empty()
+        self.len() == 0
     }
+}
+
+/// Checks the settings of a batch of episodes (what an environment's constructor is given): at
+/// least one task and one slot, no empty task, every colour below `colours`.
+pub fn check_batch(tasks: &[Task], batch: usize, colours: usize) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        !tasks.is_empty(),
+        "a batch of episodes needs at least one task"
+    );
+    anyhow::ensure!(batch > 0, "a batch of episodes needs at least one slot");
+    for task in tasks {
+        anyhow::ensure!(!task.is_empty(), "empty task");
+        if let Some(&c) = task.iter().find(|&&c| c as usize >= colours) {
+            anyhow::bail!(
+                "task {} uses colour {c}, but env.colours = {colours}",
+                tasks::format_task(task),
+            );
+        }
+    }
+    Ok(())
+}
+
+/// One random stream per slot of a batch, so a slot's episodes depend on neither the batch size
+/// nor the other slots.
+pub fn slot_rngs(stream: crate::seed::Stream, seed: u64, batch: usize) -> Vec<ChaCha8Rng> {
+    use rand::SeedableRng;
+    (0..batch)
+        .map(|i| ChaCha8Rng::seed_from_u64(stream.seed(seed, &[i as u64])))
+        .collect()
 }
 
 /// Which episodes an [`Environment`] runs.

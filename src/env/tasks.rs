@@ -57,17 +57,20 @@ pub const ANT_PRETRAIN: [[u8; 3]; 16] = [
 /// The ant post-training task.
 pub const ANT_POST: [u8; 4] = [0, 1, 2, 3];
 
-/// Parses a task list: a name that `named` knows (e.g. `pretrain`, `post`) or comma-separated
-/// colour sequences such as `0-1-2-3,4-5-6-7`; every colour must be below `colours`.
-pub fn parse_tasks(
+/// Parses a task list: `pretrain` (the environment's pretraining table), `post` (its
+/// post-training task) or comma-separated colour sequences such as `0-1-2-3,4-5-6-7`; every
+/// colour must be below `colours`.
+pub fn parse_tasks<const N: usize>(
     spec: &str,
     colours: usize,
-    named: impl Fn(&str) -> Option<Vec<Task>>,
+    pretrain: &[[u8; N]],
+    post: &[u8],
 ) -> Result<Vec<Task>, String> {
     let spec = spec.trim();
-    let tasks: Vec<Task> = match named(spec) {
-        Some(tasks) => tasks,
-        None => spec
+    let tasks: Vec<Task> = match spec {
+        "pretrain" => pretrain.iter().map(|t| t.to_vec()).collect(),
+        "post" => vec![post.to_vec()],
+        _ => spec
             .split(',')
             .map(|t| parse_task(t.trim()))
             .collect::<Result<_, _>>()?,
@@ -174,16 +177,14 @@ mod tests {
 
     #[test]
     fn parse_validates_colours() {
-        let named = |n: &str| (n == "post").then(|| vec![GRID_POST.to_vec()]);
-        assert_eq!(
-            parse_tasks("post", 8, named).unwrap()[0],
-            GRID_POST.to_vec()
-        );
-        let t = parse_tasks("0-1-2-3, 6-7", 8, named).unwrap();
+        let parse = |spec: &str, colours| parse_tasks(spec, colours, &GRID_PRETRAIN, &GRID_POST);
+        assert_eq!(parse("post", 8).unwrap()[0], GRID_POST.to_vec());
+        assert_eq!(parse("pretrain", 8).unwrap().len(), 16);
+        let t = parse("0-1-2-3, 6-7", 8).unwrap();
         assert_eq!(t, vec![vec![0, 1, 2, 3], vec![6, 7]]);
-        let err = parse_tasks("0-1-8", 8, named).unwrap_err();
+        let err = parse("0-1-8", 8).unwrap_err();
         assert!(err.contains("colour 8"), "{err}");
-        assert!(parse_tasks("0-x", 8, named).unwrap_err().contains("`x`"));
-        assert!(parse_tasks("post", 6, named).is_err(), "post uses colour 7");
+        assert!(parse("0-x", 8).unwrap_err().contains("`x`"));
+        assert!(parse("post", 6).is_err(), "post uses colour 7");
     }
 }

@@ -30,7 +30,9 @@ crate::section! {
         /// Episodes per task in D*.
         #[range = at_least(1)]
         pub star_episodes_per_task: usize,
-        /// ε of D: probability that the expert's action is replaced by a random non-terminating one.
+        /// ε of D: on the grid, the probability that the expert's action is replaced by a random
+        /// non-terminating one; on the ant, the standard deviation of Gaussian noise on its
+        /// controls.
         #[range = half_open(0.0, 1.0)]
         pub epsilon: f64,
         /// Seed of all draws (layouts, tie-breaking, ε-actions).

@@ -17,6 +17,7 @@ pub mod probe;
 pub mod rl;
 
 use crate::config::{self, ConfigError, Preset, Section};
+use crate::env::{EnvConfig, EnvKind, ObsEncoding};
 use crate::job::JobContext;
 use crate::seed::Stream;
 use anyhow::Result;
@@ -198,9 +199,38 @@ pipeline! {
 }
 
 impl Config {
-    /// A preset with `key=value` overrides applied in order, validated.
-    pub fn resolve(preset: Preset, overrides: &[String]) -> Result<Config, ConfigError> {
+    /// A built-in preset for environment `env`. The grid's presets are [`Config::preset`]; the
+    /// ant's replace the `env` section by [`EnvConfig::ant`], take `base.obs = paper` (the ant has
+    /// no map to centre), read `data.epsilon` as its expert's control noise (0.1: D is the
+    /// noisy set, D* the clean one) and size its datasets for the ant's slower steps
+    /// (docs/presets.md).
+    pub fn preset_for(preset: Preset, env: EnvKind) -> Config {
         let mut config = Config::preset(preset);
+        if env == EnvKind::Ant {
+            config.env = EnvConfig::ant(preset);
+            config.base.obs = ObsEncoding::Paper;
+            config.data.epsilon = 0.1;
+            let (d, dstar) = match preset {
+                Preset::Paper => (
+                    config.data.episodes_per_task,
+                    config.data.star_episodes_per_task,
+                ),
+                Preset::Cpu => (200, 100),
+                Preset::Ci => (32, 16),
+            };
+            config.data.episodes_per_task = d;
+            config.data.star_episodes_per_task = dstar;
+        }
+        config
+    }
+
+    /// A preset with `key=value` overrides applied in order, validated.
+    pub fn resolve(
+        preset: Preset,
+        env: EnvKind,
+        overrides: &[String],
+    ) -> Result<Config, ConfigError> {
+        let mut config = Config::preset_for(preset, env);
         for spec in overrides {
             let (key, value) = spec
                 .split_once('=')

@@ -122,7 +122,7 @@ struct Point {
 
 impl Expansion {
     fn of(spec: &SweepSpec) -> Expansion {
-        let mut base = Config::preset(spec.preset);
+        let mut base = Config::preset_for(spec.preset, spec.env);
         for e in &spec.set {
             base.set_value(&e.key, e.value.clone())
                 .expect("checked when parsing");
@@ -630,7 +630,11 @@ pub fn plan(spec: &SweepSpec, registry: &Registry, only: &[Only]) -> Result<Plan
 /// neither a config key nor a label, or lists the values there are when none match.
 pub fn select(spec: &SweepSpec, all: &Plan, only: &[Only]) -> Result<Plan, SpecError> {
     for o in only {
-        if !is_label(&o.key) && Config::preset(spec.preset).get(&o.key).is_err() {
+        if !is_label(&o.key)
+            && Config::preset_for(spec.preset, spec.env)
+                .get(&o.key)
+                .is_err()
+        {
             return Err(SpecError {
                 file: spec.path.clone(),
                 line: None,

@@ -14,6 +14,7 @@
 //! `sweeps/example.toml` shows every feature of the format once.
 
 use crate::config::Preset;
+use crate::env::EnvKind;
 use crate::stages::Config;
 use serde::Deserialize;
 use std::fmt;
@@ -33,6 +34,8 @@ pub struct SweepSpec {
     pub name: String,
     /// The preset every run starts from.
     pub preset: Preset,
+    /// The environment whose preset values every run starts from (`env = "ant"`; default grid).
+    pub env: EnvKind,
     /// The stages each run must reach (their upstream stages are added); empty means every stage.
     pub stages: Vec<Spanned<String>>,
     /// Fixed overrides applied to every run.
@@ -209,6 +212,7 @@ fn line_of(source: &str, offset: usize) -> usize {
 const TOP_KEYS: &[&str] = &[
     "name",
     "preset",
+    "env",
     "stages",
     "seeds",
     "seed_keys",
@@ -260,10 +264,24 @@ impl SweepSpec {
                 .map_err(|m| loc.error(Some(v.span()), Some("preset"), m))?,
             None => Preset::Cpu,
         };
+        let env = match root.get("env") {
+            Some(v) => match string(&loc, "env", v)?.as_str() {
+                "grid" => EnvKind::Grid,
+                "ant" => EnvKind::Ant,
+                other => {
+                    return Err(loc.error(
+                        Some(v.span()),
+                        Some("env"),
+                        format!("unknown environment `{other}` (expected grid or ant)"),
+                    ));
+                }
+            },
+            None => EnvKind::Grid,
+        };
         let r = Reader {
             loc,
             root,
-            base: Config::preset(preset),
+            base: Config::preset_for(preset, env),
         };
         let seeds = r.seeds()?;
         let spec = SweepSpec {
@@ -271,6 +289,7 @@ impl SweepSpec {
             source: source.clone(),
             name: r.name(path)?,
             preset,
+            env,
             stages: r.stages()?,
             set: r.checked_entries("set")?,
             grid: r.axes("grid")?,

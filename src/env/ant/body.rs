@@ -108,7 +108,50 @@ pub struct AntState {
     pub joint_vels: [f32; JOINTS],
 }
 
+/// Floats of an [`AntState`] laid flat: position, orientation, angles, linear and angular
+/// velocity, hinge velocities (how datasets store states).
+pub const STATE_DIM: usize = 3 + 4 + JOINTS + 3 + 3 + JOINTS;
+
 impl AntState {
+    /// The state laid flat, in [`STATE_DIM`] floats.
+    pub fn to_flat(&self) -> [f32; STATE_DIM] {
+        let mut out = [0.0; STATE_DIM];
+        let parts = self
+            .position
+            .iter()
+            .chain(&self.orientation)
+            .chain(&self.angles)
+            .chain(&self.linvel)
+            .chain(&self.angvel)
+            .chain(&self.joint_vels);
+        for (o, v) in out.iter_mut().zip(parts) {
+            *o = *v;
+        }
+        out
+    }
+
+    /// The state of [`AntState::to_flat`]'s layout.
+    pub fn from_flat(flat: &[f32]) -> AntState {
+        assert_eq!(
+            flat.len(),
+            STATE_DIM,
+            "a flat ant state has {STATE_DIM} floats"
+        );
+        let mut at = 0;
+        let mut take = |n: usize| {
+            at += n;
+            &flat[at - n..at]
+        };
+        AntState {
+            position: take(3).try_into().expect("3"),
+            orientation: take(4).try_into().expect("4"),
+            angles: take(JOINTS).try_into().expect("JOINTS"),
+            linvel: take(3).try_into().expect("3"),
+            angvel: take(3).try_into().expect("3"),
+            joint_vels: take(JOINTS).try_into().expect("JOINTS"),
+        }
+    }
+
     /// The ant standing still at (x, y), height [`REST_HEIGHT`], turned by `yaw` about z, with
     /// every hinge at the point of its range nearest 0.
     pub fn rest(x: f32, y: f32, yaw: f32) -> AntState {

@@ -1,12 +1,12 @@
 //! Many gridworld-pinpad episodes stepped together, as an [`Environment`].
 
 use super::rules::{ACTIONS, Episode, Grid};
-use crate::env::tasks::{self, Task};
+use crate::env::tasks::Task;
 use crate::env::{
     ActionSpace, Actions, EnvConfig, Environment, LayoutStats, ObsEncoding, Status, StepInfo,
 };
 use crate::seed::Stream;
-use rand::{Rng, SeedableRng};
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use std::any::Any;
 use std::sync::Arc;
@@ -43,24 +43,8 @@ impl GridPinpad {
         batch: usize,
         seed: u64,
     ) -> anyhow::Result<Self> {
-        anyhow::ensure!(!tasks.is_empty(), "GridPinpad needs at least one task");
-        anyhow::ensure!(
-            batch > 0,
-            "GridPinpad needs a batch of at least one episode"
-        );
-        for task in &tasks {
-            anyhow::ensure!(!task.is_empty(), "empty task");
-            if let Some(&c) = task.iter().find(|&&c| c as usize >= grid.colours) {
-                anyhow::bail!(
-                    "task {} uses colour {c}, but env.colours = {}",
-                    tasks::format_task(task),
-                    grid.colours
-                );
-            }
-        }
-        let rngs = (0..batch)
-            .map(|i| ChaCha8Rng::seed_from_u64(SLOT.seed(seed, &[i as u64])))
-            .collect();
+        crate::env::check_batch(&tasks, batch, grid.colours)?;
+        let rngs = crate::env::slot_rngs(SLOT, seed, batch);
         let mut env = GridPinpad {
             grid,
             tasks,
@@ -83,7 +67,7 @@ impl GridPinpad {
         let task = self.tasks[rng.random_range(0..self.tasks.len())].clone();
         let layout = self.grid.sample_layout(&task, rng, &mut self.stats)?;
         Ok(match &self.any_of {
-            Some(all) => Episode::any_of(layout, task, all.clone()),
+            Some(all) => Episode::new(layout, task).any_of(all.clone()),
             None => Episode::new(layout, task),
         })
     }
@@ -182,16 +166,7 @@ impl Environment for GridPinpad {
     }
 
     fn subgoal_progress(&self, slot: usize) -> Vec<(u8, bool)> {
-        self.slots[slot]
-            .visited()
-            .chunks(tasks::GRID_SUBGOAL_LEN)
-            .map(|pair| {
-                (
-                    pair[0] / tasks::GRID_SUBGOAL_LEN as u8,
-                    pair.len() == tasks::GRID_SUBGOAL_LEN,
-                )
-            })
-            .collect()
+        self.slots[slot].subgoal_progress()
     }
 
     fn as_any(&self) -> &dyn Any {

@@ -92,6 +92,8 @@ pub fn demonstrate(
         cells,
         positions: vec![episode.agent],
         actions: Vec::new(),
+        controls: Vec::new(),
+        states: Vec::new(),
         subgoals: Vec::new(),
         switches: Vec::new(),
         outcome: Status::Truncated,

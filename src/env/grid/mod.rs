@@ -54,11 +54,7 @@ impl Rules for Grid {
     }
 
     fn tasks(&self, spec: &str) -> Result<Vec<Task>, String> {
-        tasks::parse_tasks(spec, self.colours, |name| match name {
-            "pretrain" => Some(GRID_PRETRAIN.iter().map(|t| t.to_vec()).collect()),
-            "post" => Some(vec![GRID_POST.to_vec()]),
-            _ => None,
-        })
+        tasks::parse_tasks(spec, self.colours, &GRID_PRETRAIN, &GRID_POST)
     }
 
     fn post_task(&self) -> Task {

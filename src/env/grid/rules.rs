@@ -263,7 +263,9 @@ pub struct Episode {
     /// Steps taken.
     pub t: usize,
     pub status: Status,
-    /// Subgoal labels of the task's chunks (pairs on the grid).
+    /// Colours per abstract subgoal (pairs on the grid, single colours on the ant).
+    subgoal_len: usize,
+    /// Subgoal labels of the task's chunks.
     labels: Vec<u8>,
     /// Task-agnostic mode: any of these tasks is accepted, and `task` follows whichever one the
     /// colours visited so far agree with.
@@ -271,9 +273,14 @@ pub struct Episode {
 }
 
 impl Episode {
-    /// A fresh episode on `layout`.
+    /// A fresh episode on `layout` whose subgoals are the grid's colour pairs.
     pub fn new(layout: Layout, task: Task) -> Episode {
-        let labels = tasks::subgoal_labels(&task, tasks::GRID_SUBGOAL_LEN);
+        Episode::with_subgoal_len(layout, task, tasks::GRID_SUBGOAL_LEN)
+    }
+
+    /// A fresh episode on `layout` whose subgoals are chunks of `subgoal_len` colours.
+    pub fn with_subgoal_len(layout: Layout, task: Task, subgoal_len: usize) -> Episode {
+        let labels = tasks::subgoal_labels(&task, subgoal_len);
         Episode {
             agent: layout.start,
             layout,
@@ -281,6 +288,7 @@ impl Episode {
             progress: 0,
             t: 0,
             status: Status::Running,
+            subgoal_len,
             labels,
             candidates: None,
         }
@@ -289,14 +297,14 @@ impl Episode {
     /// A fresh episode that succeeds when the visited colours complete *any* of `candidates`, and
     /// ends at the first colour that no candidate continues with. A model never told its task is
     /// measured this way (the layout is solvable for `task`, which must be one of them).
-    pub fn any_of(layout: Layout, task: Task, candidates: Arc<[Task]>) -> Episode {
+    pub fn any_of(self, candidates: Arc<[Task]>) -> Episode {
         assert!(
-            candidates.contains(&task),
+            candidates.contains(&self.task),
             "the layout's task must be a candidate"
         );
         Episode {
             candidates: Some(candidates),
-            ..Episode::new(layout, task)
+            ..self
         }
     }
 
@@ -319,7 +327,7 @@ impl Episode {
         });
         match next {
             Some(task) => {
-                self.labels = tasks::subgoal_labels(&task, tasks::GRID_SUBGOAL_LEN);
+                self.labels = tasks::subgoal_labels(&task, self.subgoal_len);
                 self.task = task;
                 true
             }
@@ -334,12 +342,21 @@ impl Episode {
 
     /// Index of the abstract subgoal being pursued.
     pub fn subgoal_index(&self) -> usize {
-        (self.progress / tasks::GRID_SUBGOAL_LEN).min(self.labels.len() - 1)
+        (self.progress / self.subgoal_len).min(self.labels.len() - 1)
     }
 
     /// Ground-truth label of the subgoal being pursued (the colour pair: 0-1 → 0, …, 6-7 → 3).
     pub fn subgoal(&self) -> u8 {
         self.labels[self.subgoal_index()]
+    }
+
+    /// The subgoals started so far, in order, each with whether it was completed.
+    pub fn subgoal_progress(&self) -> Vec<(u8, bool)> {
+        let len = self.subgoal_len;
+        self.visited()
+            .chunks(len)
+            .map(|chunk| (chunk[0] / len as u8, chunk.len() == len))
+            .collect()
     }
 
     /// Whether the episode has ended.
@@ -350,10 +367,16 @@ impl Episode {
     /// Applies one action under the rules above.
     pub fn step(&mut self, grid: &Grid, action: usize) -> StepInfo {
         assert!(action < ACTIONS, "action {action} out of range 0..4");
+        let next = grid.destination(&self.layout, self.agent, action);
+        self.move_to(grid, next)
+    }
+
+    /// One step after which the agent is in cell `next` (its own cell or any other that is not
+    /// a wall): the visit rule, the step count and truncation at T. The grid reaches `next` by
+    /// one move; the ant by walking, so it may also arrive diagonally.
+    pub fn move_to(&mut self, grid: &Grid, next: u16) -> StepInfo {
         assert!(!self.done(), "stepping an episode that has ended");
         let subgoal_index = self.subgoal_index();
-        let subgoal = self.labels[subgoal_index];
-        let next = grid.destination(&self.layout, self.agent, action);
         let mut reward = 0.0;
         // A colour counts only when entered from a different cell.
         let entered = (next != self.agent)
@@ -371,6 +394,20 @@ impl Episode {
             }
         }
         self.agent = next;
+        self.finish_step(grid, subgoal_index, reward)
+    }
+
+    /// One step that ends the episode for a reason of the environment's own (`kind`, one of its
+    /// failure kinds: the ant entering a wall, leaving the arena or falling over).
+    pub fn fail(&mut self, grid: &Grid, kind: &'static str) -> StepInfo {
+        assert!(!self.done(), "stepping an episode that has ended");
+        let subgoal_index = self.subgoal_index();
+        self.status = Status::Failed(kind);
+        self.finish_step(grid, subgoal_index, 0.0)
+    }
+
+    /// Counts the step, truncates at T, and reports it (`subgoal_index`: the subgoal before it).
+    fn finish_step(&mut self, grid: &Grid, subgoal_index: usize, reward: f32) -> StepInfo {
         self.t += 1;
         if self.status == Status::Running && self.t >= grid.max_steps {
             self.status = Status::Truncated;
@@ -380,7 +417,7 @@ impl Episode {
             done: self.done(),
             success: self.status == Status::Success,
             truncated: self.status == Status::Truncated,
-            subgoal,
+            subgoal: self.labels[subgoal_index],
             subgoal_completed: self.subgoal_index() != subgoal_index
                 || self.status == Status::Success,
         }

@@ -230,6 +230,18 @@ impl Stage for BaseStage {
         STREAMS
     }
 
+    fn check(&self, config: &Config) -> Result<(), ConfigError> {
+        if config.env.kind == crate::env::EnvKind::Ant && config.base.obs == ObsEncoding::Egocentric
+        {
+            return Err(ConfigError::invalid(
+                "base.obs",
+                "`egocentric` centres the grid's map on the agent; ant-pinpad has no such map: \
+                 set base.obs = \"paper\" (`--env ant` does)",
+            ));
+        }
+        Ok(())
+    }
+
     fn memory(&self, config: &Config) -> Option<crate::stages::Memory> {
         Some(crate::stages::Memory::transformer(
             "base.batch",
