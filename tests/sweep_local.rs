@@ -432,3 +432,26 @@ fn a_job_heading_a_longer_chain_starts_before_a_leaf_beside_it() {
         .collect();
     assert_eq!(started, [ids[1], ids[0], ids[2]], "plan order: {ids:?}");
 }
+
+/// A spec saved by an older build, whose config lacked a section this build has, is written
+/// afresh when its job is queued again, instead of failing the job when its worker reads it.
+#[test]
+fn a_spec_an_older_build_saved_is_rewritten_when_its_job_is_queued() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("exec.log");
+    let (_, registry, p) = planned(&format!("preset = \"ci\"\n[selftest]\nlog = {log:?}\n"));
+    let store = Store::open(&dir.path().join("store")).unwrap();
+    let job = p.spec(0, &registry).unwrap();
+    store.save_spec(&job).unwrap();
+    let path = dir.path().join(format!("store/tmp/spec/{}.json", job.id));
+    let mut old: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    old["config"].as_object_mut().unwrap().remove("compile");
+    std::fs::write(&path, old.to_string()).unwrap();
+    assert!(
+        store.load_job(&job.id).is_err(),
+        "the old spec does not parse"
+    );
+    store.save_spec(&job).unwrap();
+    assert_eq!(store.load_job(&job.id).unwrap().unwrap().id, job.id);
+}

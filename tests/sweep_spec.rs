@@ -165,6 +165,26 @@ fn malformed_files_and_structure_errors_name_the_line() {
 
     let e = err("preset = \"laptop\"\n");
     assert_eq!((e.line, e.key.as_deref()), (Some(1), Some("preset")));
+
+    let e = err("name = \"x\"\nenv = \"mujoco\"\n");
+    assert_eq!((e.line, e.key.as_deref()), (Some(2), Some("env")));
+    assert!(e.to_string().contains("grid or ant"), "{e}");
+}
+
+#[test]
+fn env_ant_starts_every_run_from_the_ants_preset_values() {
+    let spec =
+        parse("env = \"ant\"\nstages = [\"data\"]\n[grid]\nenv.cell = [1.5, 2.0]\n").unwrap();
+    let runs = expand(&spec).unwrap();
+    assert_eq!(runs.len(), 2);
+    for (_, c) in &runs {
+        assert_eq!(c.env.kind, tempo::env::EnvKind::Ant);
+        assert_eq!(
+            (c.env.grid, c.env.colours, c.env.walls, c.env.max_steps),
+            (4, 4, 1, 500)
+        );
+    }
+    assert_eq!(runs[1].1.env.cell, 2.0);
 }
 
 #[test]

@@ -374,12 +374,15 @@ impl Store {
 
     /// Saves the description of a job about to be handed to a worker as `tmp/spec/ID.json`,
     /// which is what `tempo worker` executes. Content-addressed: an existing spec of this id is
-    /// this spec, so a later plan of the same store never changes a queued job's.
+    /// this spec, so a later plan of the same store never changes a queued job's. The one
+    /// exception is a spec that this build cannot read (saved by an older build, whose config
+    /// lacked a section this one has): it describes the same job, so it is written afresh
+    /// rather than failing the job.
     pub fn save_spec(&self, spec: &JobSpec) -> Result<()> {
         let specs = self.root.join("tmp/spec");
         fs::create_dir_all(&specs)?;
         let path = specs.join(format!("{}.json", spec.id));
-        if !path.exists() {
+        if !path.exists() || self.load_job(&spec.id).is_err() {
             write_atomic(&path, serde_json::to_string(spec)?.as_bytes())?;
         }
         Ok(())
