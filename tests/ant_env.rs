@@ -306,3 +306,30 @@ fn the_ant_refuses_the_egocentric_encoding_naming_the_key() {
     let err = c.validate().unwrap_err().to_string();
     assert!(err.contains("base.obs"), "{err}");
 }
+
+/// A batch of recorded ant trajectories carries their controls as the targets and as the
+/// previous-action inputs, and their states' observations, so the base model trains on them.
+#[test]
+fn a_batch_of_ant_trajectories_holds_their_controls() {
+    use tempo::data::batch::{ActionTargets, InputSpec, SeqBatch};
+    let c = ant_config();
+    let d = tempo::stages::data::generate(&c, Kind::DStar).unwrap();
+    let spec = InputSpec::new(c.env.rules(), ObsEncoding::Paper, true);
+    assert_eq!(spec.dim(), 41 + JOINTS);
+    let b = SeqBatch::new(&d, &[0, 1], &spec);
+    let ActionTargets::Vectors { dim, values } = &b.actions else {
+        panic!("continuous targets");
+    };
+    assert_eq!(*dim, JOINTS);
+    let t = &d.trajectories[1];
+    let (at, s) = (b.steps + 1, 1); // sequence 1, step 1
+    assert_eq!(
+        values[at * JOINTS..(at + 1) * JOINTS],
+        t.controls[s * JOINTS..(s + 1) * JOINTS]
+    );
+    let input = &b.inputs[at * spec.dim()..(at + 1) * spec.dim()];
+    assert_eq!(input[41..], t.controls[(s - 1) * JOINTS..s * JOINTS]);
+    let mut o = vec![0.0; 41];
+    c.env.rules().write_obs(t, s, ObsEncoding::Paper, &mut o);
+    assert_eq!(input[..41], o[..]);
+}

@@ -9,7 +9,7 @@
 //! observation alone being the paper's notation p(a_t | o_{1:t}).
 
 use super::Dataset;
-use crate::env::{Actions, Environment, ObsEncoding, Rules, Trajectory};
+use crate::env::{ActionSpace, Actions, Environment, ObsEncoding, Rules, Trajectory};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -58,7 +58,12 @@ impl InputSpec {
         if self.prev_action {
             a.fill(0.0);
             if s > 0 {
-                a[t.actions[s - 1] as usize] = 1.0;
+                match self.rules.action_space() {
+                    ActionSpace::Discrete(_) => a[t.actions[s - 1] as usize] = 1.0,
+                    ActionSpace::Continuous(n) => {
+                        a.copy_from_slice(&t.controls[(s - 1) * n..s * n]);
+                    }
+                }
             }
         }
     }
@@ -140,7 +145,12 @@ impl SeqBatch {
         let trajs: Vec<&Trajectory> = indices.iter().map(|&i| &data.trajectories[i]).collect();
         let steps = trajs.iter().map(|t| t.len()).max().unwrap_or(0);
         let (b, d) = (trajs.len(), spec.dim());
+        let space = spec.rules.action_space();
         let mut actions = vec![0; b * steps];
+        let mut vectors = match space {
+            ActionSpace::Continuous(n) => vec![0.0; b * steps * n],
+            ActionSpace::Discrete(_) => Vec::new(),
+        };
         let mut out = SeqBatch {
             batch: b,
             steps,
@@ -156,14 +166,24 @@ impl SeqBatch {
             for s in 0..t.len() {
                 let at = i * steps + s;
                 spec.write_recorded(t, s, &mut out.inputs[at * d..(at + 1) * d]);
-                actions[at] = t.actions[s] as usize;
+                match space {
+                    ActionSpace::Discrete(_) => actions[at] = t.actions[s] as usize,
+                    ActionSpace::Continuous(n) => vectors[at * n..(at + 1) * n]
+                        .copy_from_slice(&t.controls[s * n..(s + 1) * n]),
+                }
                 out.mask[at] = 1.0;
                 out.next_obs[at] = spec.rules.next_obs_class(t, s);
                 out.subgoals[at] = t.subgoals[s];
                 out.switches[at] = t.switches[s];
             }
         }
-        out.actions = ActionTargets::Classes(actions);
+        out.actions = match space {
+            ActionSpace::Discrete(_) => ActionTargets::Classes(actions),
+            ActionSpace::Continuous(dim) => ActionTargets::Vectors {
+                dim,
+                values: vectors,
+            },
+        };
         out
     }
 
