@@ -411,7 +411,7 @@ impl Ant {
     }
 
     /// One physics step with hinge torques `torque` (joint order, N·m).
-    pub fn physics_step(&mut self, torque: &[f32; JOINTS]) {
+    fn physics_step(&mut self, torque: &[f32; JOINTS]) {
         self.world.bodies[self.torso].reset_torques(false);
         for h in self.child {
             self.world.bodies[h].reset_torques(false);
