@@ -349,8 +349,11 @@ fn task_agnostic_episodes_accept_any_candidate_and_end_on_the_rest() {
     let candidates: std::sync::Arc<[Vec<u8>]> = vec![vec![1, 0], vec![2, 3]].into();
     // Starting into colour 2 follows the second candidate, though the layout's task is the first.
     let mut ep = Episode::new(layout.clone(), vec![1, 0]).any_of(candidates.clone());
-    ep.step(&grid, RIGHT);
+    let info = ep.step(&grid, RIGHT);
     assert_eq!((ep.visited(), ep.status), (&[2u8][..], Status::Running));
+    // The step is labelled with the subgoal pursued before it (the layout's task's first pair);
+    // the next step with the candidate's.
+    assert_eq!((info.subgoal, ep.subgoal()), (0, 1));
     ep.step(&grid, LEFT);
     let info = ep.step(&grid, DOWN);
     assert!(

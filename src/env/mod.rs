@@ -1,6 +1,6 @@
-//! Environments: the interface the pipeline is written against, and its implementations (today
-//! [`grid`], gridworld-pinpad; docs/environments.md describes both the paper's rules and how to
-//! add an environment).
+//! Environments: the interface the pipeline is written against, and its implementations
+//! ([`grid`], gridworld-pinpad, and [`ant`], ant-pinpad; docs/environments.md describes both the
+//! paper's rules and how to add an environment).
 //!
 //! Two traits split an environment in the way the pipeline uses it:
 //! * [`Rules`]: what is known without running anything — observation size, action space, the
@@ -384,7 +384,8 @@ pub trait Rules: Send + Sync + std::fmt::Debug {
     fn subgoal_labels(&self, task: &[u8]) -> Vec<u8>;
     /// A batch of episodes.
     fn make(&self, episodes: &Episodes) -> anyhow::Result<Box<dyn Environment>>;
-    /// The environment's expert as a policy (ε: the probability of a random safe action).
+    /// The environment's expert as a policy (ε: its suboptimality; on the grid the probability
+    /// of a random safe action, on the ant the standard deviation of noise on its controls).
     fn expert(&self, epsilon: f64, seed: u64) -> Box<dyn Policy>;
     /// One expert episode of `task` (the dataset's task `task_index`) on a fresh initial state,
     /// every draw from `rng`, rejected layouts counted in `stats`.

@@ -377,6 +377,8 @@ impl Episode {
     pub fn move_to(&mut self, grid: &Grid, next: u16) -> StepInfo {
         assert!(!self.done(), "stepping an episode that has ended");
         let subgoal_index = self.subgoal_index();
+        // Read before a task-agnostic episode's labels can follow another candidate task.
+        let subgoal = self.labels[subgoal_index];
         let mut reward = 0.0;
         // A colour counts only when entered from a different cell.
         let entered = (next != self.agent)
@@ -394,7 +396,7 @@ impl Episode {
             }
         }
         self.agent = next;
-        self.finish_step(grid, subgoal_index, reward)
+        self.finish_step(grid, subgoal_index, subgoal, reward)
     }
 
     /// One step that ends the episode for a reason of the environment's own (`kind`, one of its
@@ -402,12 +404,20 @@ impl Episode {
     pub fn fail(&mut self, grid: &Grid, kind: &'static str) -> StepInfo {
         assert!(!self.done(), "stepping an episode that has ended");
         let subgoal_index = self.subgoal_index();
+        let subgoal = self.labels[subgoal_index];
         self.status = Status::Failed(kind);
-        self.finish_step(grid, subgoal_index, 0.0)
+        self.finish_step(grid, subgoal_index, subgoal, 0.0)
     }
 
-    /// Counts the step, truncates at T, and reports it (`subgoal_index`: the subgoal before it).
-    fn finish_step(&mut self, grid: &Grid, subgoal_index: usize, reward: f32) -> StepInfo {
+    /// Counts the step, truncates at T, and reports it (`subgoal_index` and `subgoal`: the
+    /// subgoal pursued before it).
+    fn finish_step(
+        &mut self,
+        grid: &Grid,
+        subgoal_index: usize,
+        subgoal: u8,
+        reward: f32,
+    ) -> StepInfo {
         self.t += 1;
         if self.status == Status::Running && self.t >= grid.max_steps {
             self.status = Status::Truncated;
@@ -417,7 +427,7 @@ impl Episode {
             done: self.done(),
             success: self.status == Status::Success,
             truncated: self.status == Status::Truncated,
-            subgoal: self.labels[subgoal_index],
+            subgoal,
             subgoal_completed: self.subgoal_index() != subgoal_index
                 || self.status == Status::Success,
         }
