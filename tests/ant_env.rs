@@ -16,7 +16,7 @@ use tempo::env::{
 use tempo::stages::Config;
 
 fn arena() -> Arena {
-    Arena::new(&EnvConfig::ant(Preset::Cpu))
+    Arena::new(&EnvConfig::ant())
 }
 
 /// A 4×4 layout (row-major): colours 0–3 in cells 0, 3, 12, 15 (the corners), the wall in 5.
@@ -133,7 +133,7 @@ fn a_colour_is_visited_on_entry_from_another_cell_only() {
 
 #[test]
 fn episodes_are_truncated_after_t_control_steps() {
-    let mut cfg = EnvConfig::ant(Preset::Cpu);
+    let mut cfg = EnvConfig::ant();
     cfg.max_steps = 7;
     let a = Arena::new(&cfg);
     let mut ep = AntEpisode::new(&a, layout(&a, 6), vec![0, 1], &at_cell(&a, 6));
@@ -157,7 +157,7 @@ fn the_observation_has_the_documented_layout() {
     s.linvel = [2.0, -3.0, 0.0];
     s.joint_vels[0] = -10.0;
     let mut o = vec![0.0; 41];
-    obs::write(&a, &l, &s, &mut o);
+    obs::write(&a, &l.cells, &s, &mut o);
     // Proprioception with symlog: z, quaternion, angles, velocities.
     assert_eq!(o[0], symlog(s.position[2]));
     assert_eq!(o[1], symlog(1.0));
@@ -263,6 +263,14 @@ fn an_ant_dataset_round_trips_through_mcap() {
         assert_eq!(t.states.len(), (t.len() + 1) * STATE_DIM);
         assert_eq!(t.controls.len(), t.len() * JOINTS);
     }
+    // A layout without its wall (or with a colour twice) is refused.
+    let mut bad = d.trajectories[0].clone();
+    let wall = 1 + 4;
+    bad.cells
+        .iter_mut()
+        .filter(|c| **c == wall)
+        .for_each(|c| *c = 0);
+    assert!(rules.check(&bad).unwrap_err().contains("wall"));
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("D.mcap");
     write_mcap(&path, &d, c.data.trace_episodes).unwrap();

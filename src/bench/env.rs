@@ -4,9 +4,10 @@
 //! ant --mujoco`).
 
 use crate::data::Kind;
-use crate::env::{Actions, Episodes, ObsEncoding, Policy};
+use crate::env::{Actions, Episodes, ObsEncoding, Policy, Rules};
 use crate::eval::RandomPolicy;
 use crate::stages::Config;
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Prints env and data-generation throughput for `config`: batched env steps per second with
@@ -31,7 +32,7 @@ pub fn run(
             .num_threads(threads)
             .build()?;
         for name in ["random", "expert"] {
-            let rate = pool.install(|| env_rate(config, &tasks, name, batch, steps))?;
+            let rate = pool.install(|| env_rate(config, &rules, &tasks, name, batch, steps))?;
             if name == "random" && threads == 1 {
                 per_core = Some(rate);
             }
@@ -80,12 +81,12 @@ pub fn run(
 /// Batched env steps per second with `policy` ("random" or "expert") actions.
 fn env_rate(
     config: &Config,
+    rules: &Arc<dyn Rules>,
     tasks: &[crate::env::Task],
     policy: &str,
     batch: usize,
     steps: usize,
 ) -> anyhow::Result<f64> {
-    let rules = config.env.rules();
     let mut env = rules.make(&Episodes {
         tasks: tasks.to_vec(),
         batch,

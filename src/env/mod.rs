@@ -36,6 +36,14 @@ pub enum EnvKind {
     Ant,
 }
 
+impl std::str::FromStr for EnvKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        <EnvKind as clap::ValueEnum>::from_str(s, false)
+            .map_err(|_| format!("unknown environment `{s}` (expected grid or ant)"))
+    }
+}
+
 crate::section! {
     /// The environment section of a configuration: which environment, and its rules
     /// (gridworld-pinpad's by default, App. A.1.2; [`EnvConfig::ant`] gives ant-pinpad's).
@@ -110,8 +118,8 @@ impl Section for EnvConfig {
 }
 
 impl EnvConfig {
-    /// Ant-pinpad's settings in `preset`: the paper's rules (App. A.2.2) in every preset.
-    pub fn ant(_preset: Preset) -> EnvConfig {
+    /// Ant-pinpad's settings: the paper's rules (App. A.2.2), in every preset.
+    pub fn ant() -> EnvConfig {
         EnvConfig {
             kind: EnvKind::Ant,
             grid: 4,        // App. A.2.2: G = 4

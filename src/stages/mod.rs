@@ -207,7 +207,7 @@ impl Config {
     pub fn preset_for(preset: Preset, env: EnvKind) -> Config {
         let mut config = Config::preset(preset);
         if env == EnvKind::Ant {
-            config.env = EnvConfig::ant(preset);
+            config.env = EnvConfig::ant();
             config.base.obs = ObsEncoding::Paper;
             config.data.epsilon = 0.1;
             let (d, dstar) = match preset {

@@ -265,17 +265,9 @@ impl SweepSpec {
             None => Preset::Cpu,
         };
         let env = match root.get("env") {
-            Some(v) => match string(&loc, "env", v)?.as_str() {
-                "grid" => EnvKind::Grid,
-                "ant" => EnvKind::Ant,
-                other => {
-                    return Err(loc.error(
-                        Some(v.span()),
-                        Some("env"),
-                        format!("unknown environment `{other}` (expected grid or ant)"),
-                    ));
-                }
-            },
+            Some(v) => string(&loc, "env", v)?
+                .parse::<EnvKind>()
+                .map_err(|m| loc.error(Some(v.span()), Some("env"), m))?,
             None => EnvKind::Grid,
         };
         let r = Reader {

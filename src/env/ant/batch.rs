@@ -141,7 +141,7 @@ impl Environment for AntPinpad {
         let episode = &self.slots[slot];
         super::obs::write(
             &self.arena,
-            &episode.episode.layout,
+            &episode.episode.layout.cells,
             &episode.ant.state(),
             out,
         );

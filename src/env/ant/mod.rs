@@ -151,7 +151,7 @@ impl Rules for Arena {
     fn write_obs(&self, t: &Trajectory, step: usize, encoding: ObsEncoding, out: &mut [f32]) {
         Arena::check_encoding(encoding);
         let state = AntState::from_flat(&t.states[step * STATE_DIM..(step + 1) * STATE_DIM]);
-        obs::write(self, &self.layout_of(t), &state, out);
+        obs::write(self, &t.cells, &state, out);
     }
 
     fn next_obs_class(&self, t: &Trajectory, step: usize) -> usize {
@@ -163,8 +163,9 @@ impl Rules for Arena {
         if t.cells.len() != self.grid.cells() || t.cells.iter().any(|&c| c as usize >= codes) {
             return Err("cell codes do not fit the arena".into());
         }
-        if (0..self.grid.colours as u8).any(|c| !t.cells.contains(&(c + 1))) {
-            return Err("a colour is missing from the layout".into());
+        let codes = (self.grid.colours + self.grid.walls) as u8;
+        if (1..=codes).any(|code| t.cells.iter().filter(|&&c| c == code).count() != 1) {
+            return Err("a colour or wall is missing from the layout, or placed twice".into());
         }
         let len = t.len();
         if t.positions.is_empty() || t.positions.iter().any(|&p| p as usize >= self.grid.cells()) {

@@ -20,7 +20,6 @@
 
 use super::body::{AntState, JOINTS};
 use super::pinpad::Arena;
-use crate::env::grid::Layout;
 
 /// Entries of the proprioception: z, quaternion, angles, linear and angular velocity, hinge
 /// velocities.
@@ -36,8 +35,9 @@ pub fn obs_dim(arena: &Arena) -> usize {
     PROPRIO + 2 + 2 * (arena.grid.colours + arena.grid.walls) + 2
 }
 
-/// Writes the observation of `state` on `layout` into `out` (length [`obs_dim`]).
-pub fn write(arena: &Arena, layout: &Layout, state: &AntState, out: &mut [f32]) {
+/// Writes the observation of `state` on the layout of cell codes `cells` (row-major, every
+/// colour and wall present once) into `out` (length [`obs_dim`]).
+pub fn write(arena: &Arena, cells: &[u8], state: &AntState, out: &mut [f32]) {
     assert_eq!(out.len(), obs_dim(arena), "observation buffer size");
     let proprio = std::iter::once(state.position[2])
         .chain(state.orientation)
@@ -57,20 +57,12 @@ pub fn write(arena: &Arena, layout: &Layout, state: &AntState, out: &mut [f32]) 
     };
     put(x / half);
     put(y / half);
-    let walls = layout
-        .cells
-        .iter()
-        .enumerate()
-        .filter(|&(_, &code)| arena.grid.is_wall(code))
-        .map(|(cell, &code)| (code, cell as u16));
-    let mut walls: Vec<(u8, u16)> = walls.collect();
-    walls.sort_unstable();
-    for cell in layout
-        .colour_cells
-        .iter()
-        .copied()
-        .chain(walls.iter().map(|w| w.1))
-    {
+    // Colours, then walls, in the order of their codes 1 … O + W.
+    for code in 1..=(arena.grid.colours + arena.grid.walls) as u8 {
+        let cell = cells
+            .iter()
+            .position(|&c| c == code)
+            .expect("every colour and wall is in the layout") as u16;
         let [cx, cy] = arena.centre(cell);
         put((cx - x) / side);
         put((cy - y) / side);
