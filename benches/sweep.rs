@@ -7,14 +7,14 @@
 //!    small pipeline (data → base → probe, control, four metacontrollers).
 //! 4. The thread budget on the README's main job (sweeps/quick.toml): its wall time with the
 //!    budget against `--jobs 1` (one job at a time on every core) and against the fixed split
-//!    (`cores / jobs` threads per job, what tempo did before the budget), interleaved.
-//!
+//!    (`cores / jobs` threads per job, what tempo did before the budget), and the budget with one
+//!    tape per training step (no data-parallel shards), interleaved.
 //! 5. Planning at scale: 10⁴, 10⁵ and 10⁶ runs of the whole pipeline at the ci preset (every run
 //!    its own metacontroller and RL job: 2 × 10⁶ + 4 jobs at the top), each planned and saved
 //!    into a store, with the peak memory of each (goal: 10⁶ runs in ≤ 10 s and ≤ 1 GB).
 //!
 //! `cargo bench --bench sweep -- [planning] [speedup] [budget] [scale] [--reps N]` runs the named
-//! parts (default: all, `--reps 1`; the budget part takes ≈ 12 minutes per rep on 2 cores, the
+//! parts (default: all, `--reps 1`; the budget part takes ≈ 15 minutes per rep on 2 cores, the
 //! scale part ≈ 20 s).
 
 use std::path::Path;
@@ -290,28 +290,41 @@ fn timed(p: &Plan, registry: &Registry, opts: &LocalOptions) -> anyhow::Result<f
     Ok(secs)
 }
 
-/// The quick sweep three ways, interleaved `reps` times: the thread budget (`tempo run`'s
-/// default), one job at a time on every core, and the fixed split of `cores / jobs` threads.
+/// The quick sweep four ways, interleaved `reps` times: the thread budget (`tempo run`'s
+/// default), one job at a time on every core, the fixed split of `cores / jobs` threads, and the
+/// budget with one tape per training step (`base.shards = meta.shards = 1`, the step before the
+/// sharded one; other numbers, so only its time compares).
 fn budget(cores: usize, reps: usize) -> anyhow::Result<()> {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("sweeps/quick.toml");
     let spec = SweepSpec::load(&path)?;
     let registry = Registry::standard();
     let p = plan(&spec, &registry, &[])?;
-    let ways: [(&str, LocalOptions); 3] = [
-        ("thread budget (default)", quiet(cores, cores)),
-        ("--jobs 1", quiet(1, cores)),
+    let one_tape = SweepSpec::parse(
+        &path,
+        format!("{}\n[set]\nbase.shards = 1\nmeta.shards = 1\n", spec.source),
+    )?;
+    let one_tape = plan(&one_tape, &registry, &[])?;
+    let ways: [(&str, &Plan, LocalOptions); 4] = [
+        ("thread budget (default)", &p, quiet(cores, cores)),
+        ("--jobs 1", &p, quiet(1, cores)),
         (
             "fixed split (cores / jobs = 1 thread per job)",
+            &p,
             LocalOptions {
                 threads_per_job: Some(1),
                 ..quiet(cores, cores)
             },
         ),
+        (
+            "thread budget, one tape per step",
+            &one_tape,
+            quiet(cores, cores),
+        ),
     ];
     let mut seconds = vec![Vec::new(); ways.len()];
     for rep in 0..reps {
-        for (w, (name, opts)) in ways.iter().enumerate() {
-            let secs = timed(&p, &registry, opts)?;
+        for (w, (name, p, opts)) in ways.iter().enumerate() {
+            let secs = timed(p, &registry, opts)?;
             println!("  rep {}: {name}: {secs:.1} s", rep + 1);
             seconds[w].push(secs);
         }
@@ -327,7 +340,7 @@ fn budget(cores: usize, reps: usize) -> anyhow::Result<()> {
         p.jobs.len()
     );
     let budgeted = median(&seconds[0]);
-    for (w, (name, _)) in ways.iter().enumerate() {
+    for (w, (name, _, _)) in ways.iter().enumerate() {
         let m = median(&seconds[w]);
         println!(
             "  {name}: {m:.1} s; the budget takes {:.2}× this time",

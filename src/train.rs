@@ -15,8 +15,9 @@
 //! resumed fit ends with the same weights as one that was never interrupted.
 
 use crate::job::JobContext;
-use crate::tensor::{AdamW, ParamStore, Tape, Var, clip_grad_norm, io};
+use crate::tensor::{AdamW, Grads, ParamStore, Tape, Var, clip_grad_norm, io};
 use anyhow::{Context, Result, bail};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::Path;
@@ -36,7 +37,7 @@ pub trait Trainable {
 /// A stage's half of a fit.
 pub trait Objective<M: Trainable> {
     /// What one optimiser step consumes.
-    type Batch;
+    type Batch: Sync;
 
     /// The batch of step `step` (0-based), drawn with the model as it is now (an on-policy
     /// objective collects episodes with it). It draws every random number the step uses; an error
@@ -59,6 +60,15 @@ pub trait Objective<M: Trainable> {
     /// logged as they are at each log step.
     fn progress(&self) -> Scalars {
         vec![]
+    }
+
+    /// `batch` cut into at most `n` shards, each with its weight in the loss: the weights sum to
+    /// 1 and the batch's loss is the weighted sum of its shards' losses (a mean over sequences or
+    /// steps splits so; a loss with batch-wide statistics does not). The loop then takes each
+    /// shard's gradient on its own tape, in parallel, and sums them in shard order
+    /// ([`Schedule::shards`]). `None` (the default): the objective's loss does not split.
+    fn shard(&self, _batch: &Self::Batch, _n: usize) -> Option<Vec<(Self::Batch, f32)>> {
+        None
     }
 
     /// The scalar loss of `batch` on the tape, and the numbers to log for it.
@@ -86,6 +96,10 @@ pub enum LrDecay {
 pub struct Schedule {
     /// Names the fit in the progress bar and in errors (`base`, `control l=2`).
     pub label: String,
+    /// Shards of each batch ([`Objective::shard`]), their gradients taken in parallel: a fixed
+    /// number, not the thread count, so the numbers do not depend on the threads a job is given
+    /// (docs/architecture.md, "Threads"). 1: one tape per step.
+    pub shards: usize,
     /// Optimiser steps.
     pub steps: usize,
     /// AdamW learning rate (the peak, with a warm-up or a decay).
@@ -114,6 +128,7 @@ impl Schedule {
     pub fn new(label: impl Into<String>, steps: usize, lr: f64, weight_decay: f64) -> Schedule {
         Schedule {
             label: label.into(),
+            shards: 1,
             steps,
             lr,
             warmup: 0,
@@ -208,7 +223,7 @@ impl From<f32> for Bits {
 }
 
 /// Fits `model` to `objective` under `schedule`; with a `dir`, logs, checkpoints and resumes there.
-pub fn fit<M: Trainable + Send, O: Objective<M> + Send>(
+pub fn fit<M: Trainable + Send + Sync, O: Objective<M> + Send + Sync>(
     model: &mut M,
     objective: &mut O,
     schedule: &Schedule,
@@ -262,20 +277,16 @@ pub fn fit<M: Trainable + Send, O: Objective<M> + Send>(
         // The step runs in a pool of the job's current thread grant (which may have grown).
         let (parts, norm) = job.in_pool(|| -> Result<_> {
             let batch = objective.batch(model, state.step)?;
-            let (mut grads, parts) = {
-                let mut t = Tape::new(model.store());
-                let (loss, parts) = objective.loss(model, &mut t, &batch, state.step);
-                let value = t.value(loss)[0];
-                if !value.is_finite() {
-                    bail!(
-                        "{} training diverged: the loss is {value} at step {}; {}",
-                        s.label,
-                        state.step,
-                        s.diverged_hint
-                    );
-                }
-                (t.backward(loss)?, parts)
-            };
+            let step = state.step;
+            let (value, mut grads, parts) =
+                step_gradient(model, &*objective, &batch, s.shards, step)?;
+            if !value.is_finite() {
+                bail!(
+                    "{} training diverged: the loss is {value} at step {step}; {}",
+                    s.label,
+                    s.diverged_hint
+                );
+            }
             // At an infinite bound clipping only measures the norm.
             let norm = clip_grad_norm(&mut grads, max_norm);
             if !norm.is_finite() {
@@ -327,6 +338,69 @@ pub fn fit<M: Trainable + Send, O: Objective<M> + Send>(
             .map(|(n, v)| (n.clone(), v.get()))
             .collect(),
     })
+}
+
+/// The loss value, the gradients and the logged numbers of step `step`'s `batch`, in `shards`
+/// shards when the objective splits it ([`Objective::shard`]; 1: one tape). No gradients when
+/// the loss is not finite.
+pub fn step_gradient<M: Trainable + Sync, O: Objective<M> + Sync>(
+    model: &M,
+    objective: &O,
+    batch: &O::Batch,
+    shards: usize,
+    step: usize,
+) -> Result<(f32, Grads, Scalars)> {
+    match (shards > 1)
+        .then(|| objective.shard(batch, shards))
+        .flatten()
+    {
+        None => gradient(model, objective, batch, None, step),
+        Some(each) => {
+            let each: Vec<_> = each
+                .par_iter()
+                .map(|(b, w)| gradient(model, objective, b, Some(*w), step))
+                .collect::<Result<_>>()?;
+            Ok(sum_shards(each))
+        }
+    }
+}
+
+/// The loss value, the gradients and the logged numbers of `batch`, the loss scaled by the
+/// shard's `weight` when it is one of several.
+fn gradient<M: Trainable, O: Objective<M>>(
+    model: &M,
+    objective: &O,
+    batch: &O::Batch,
+    weight: Option<f32>,
+    step: usize,
+) -> Result<(f32, Grads, Scalars)> {
+    let mut t = Tape::new(model.store());
+    let (mut loss, mut parts) = objective.loss(model, &mut t, batch, step);
+    if let Some(w) = weight {
+        loss = t.scale(loss, w);
+        parts.iter_mut().for_each(|(_, v)| *v *= w);
+    }
+    let value = t.value(loss)[0];
+    if !value.is_finite() {
+        // Not differentiated: the caller reports the divergence.
+        return Ok((value, Grads::default(), parts));
+    }
+    Ok((value, t.backward(loss)?, parts))
+}
+
+/// The sum of the shards' weighted losses, gradients and numbers, in shard order (so the same for
+/// any thread count).
+fn sum_shards(each: Vec<(f32, Grads, Scalars)>) -> (f32, Grads, Scalars) {
+    let mut each = each.into_iter();
+    let (mut value, mut grads, mut parts) = each.next().expect("at least one shard");
+    for (v, g, p) in each {
+        value += v;
+        grads.add(g);
+        for ((_, a), (_, b)) in parts.iter_mut().zip(p) {
+            *a += b;
+        }
+    }
+    (value, grads, parts)
 }
 
 /// The error of a fit stopped on request (Ctrl-C, SIGTERM); the sweep keeps the job's folder

@@ -7,10 +7,11 @@ use rand_chacha::ChaCha8Rng;
 use tempo::Config;
 use tempo::config::Preset;
 use tempo::data::Kind;
-use tempo::data::batch::SeqBatch;
+use tempo::data::batch::{Minibatches, SeqBatch};
 use tempo::env::ObsEncoding;
 use tempo::job::JobContext;
 use tempo::stages::base::BaseModel;
+use tempo::stages::base::train::{Imitation, plain};
 use tempo::tensor::Tape;
 
 fn config() -> Config {
@@ -419,6 +420,10 @@ fn a_grant_raised_mid_training_changes_no_bit() {
     use std::sync::Arc;
     use std::sync::atomic::{AtomicUsize, Ordering};
     let cfg = config();
+    assert!(
+        cfg.base.shards > 1,
+        "the grant changes how a step's shards are spread"
+    );
     let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();
     let one = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
@@ -448,4 +453,28 @@ fn a_grant_raised_mid_training_changes_no_bit() {
     assert_eq!(changes.len(), 1, "{changes:?}");
     assert_eq!(changes[0].1, 2);
     assert_eq!(w(&a), w(&b));
+}
+
+/// The base model's loss is a mean over real steps, so a step cut into shards weighs each by its
+/// share of them and takes the whole batch's gradient.
+#[test]
+fn a_sharded_step_takes_the_whole_batch_gradient() {
+    let cfg = config();
+    let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();
+    let model = BaseModel::new(&cfg.env, &cfg.base).unwrap();
+    let idx: Vec<usize> = (0..7).collect();
+    let batch = SeqBatch::new(&d, &idx, &model.input);
+    let lengths = batch.lengths();
+    assert!(lengths.iter().any(|&l| l != lengths[0]), "{lengths:?}");
+    // Consecutive sequences, every one in exactly one shard, with the shares summing to 1.
+    let shards = batch.shards(3);
+    let rows: Vec<SeqBatch> = shards.iter().map(|(r, _)| batch.rows(r.clone())).collect();
+    let joined = |f: fn(&SeqBatch) -> &[f32]| rows.iter().flat_map(f).copied().collect::<Vec<_>>();
+    assert_eq!(joined(|b| &b.inputs), batch.inputs);
+    assert_eq!(joined(|b| &b.mask), batch.mask);
+    let share: f32 = shards.iter().map(|(_, w)| w).sum();
+    assert!((share - 1.0).abs() < 1e-6, "{shards:?}");
+    let batches = Minibatches::new(&d, model.input.clone(), idx, 7, 0);
+    let objective = Imitation::new(batches, plain, vec![]);
+    common::assert_shards_take_the_batch_gradient(&model, &objective, &batch, 7);
 }

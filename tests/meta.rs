@@ -11,9 +11,10 @@ use tempo::data::{Dataset, Kind};
 use tempo::job::JobContext;
 use tempo::stages::base::BaseModel;
 use tempo::stages::meta::model::{Noise, integrate};
-use tempo::stages::meta::train::{MetaModel, MetaParts, train};
+use tempo::stages::meta::train::{MetaModel, MetaParts, SelfSupervised, train};
 use tempo::stages::meta::{BaseMode, Embedder};
 use tempo::tensor::Tape;
+use tempo::train::Objective;
 
 fn config() -> Config {
     common::tiny_meta()
@@ -605,4 +606,21 @@ fn metacontroller_training_resumes_from_its_checkpoint_exactly() {
     fit(4, resumed.path());
     let b = fit(6, resumed.path());
     assert_eq!(a, b);
+}
+
+/// Eq. 3 is a mean over real steps (NLL and KL alike), so a step cut into shards, each with its
+/// rows of the batch and of the noise, takes the whole batch's gradient.
+#[test]
+fn a_sharded_step_takes_the_whole_batch_gradient() {
+    let mut c = config();
+    c.meta.kl_warmup = 0; // α from step 0: the KL's gradient is part of the check
+    c.meta.kl_weight = 0.5;
+    c.meta.batch = 7;
+    let (d, model, _) = setup(&c);
+    let all = (0..d.trajectories.len()).collect();
+    let mut objective = SelfSupervised::new(&c, &model, &d, all);
+    let batch = objective.batch(&model, 0).unwrap();
+    let lengths = batch.0.lengths();
+    assert!(lengths.iter().any(|&l| l != lengths[0]), "{lengths:?}");
+    common::assert_shards_take_the_batch_gradient(&model, &objective, &batch, 7);
 }

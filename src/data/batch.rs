@@ -13,6 +13,7 @@ use crate::env::{ActionSpace, Actions, Environment, ObsEncoding, Rules, Trajecto
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
+use std::ops::Range;
 use std::sync::Arc;
 
 /// What goes into the model at each step.
@@ -198,6 +199,48 @@ impl SeqBatch {
     /// Number of real (unpadded) steps.
     pub fn real_steps(&self) -> usize {
         self.mask.iter().filter(|&&m| m > 0.0).count()
+    }
+
+    /// The sequences `rows` (at the same padded length).
+    pub fn rows(&self, rows: Range<usize>) -> SeqBatch {
+        let (t, d) = (self.steps, self.input_dim);
+        let cut = |per: usize| rows.start * t * per..rows.end * t * per;
+        SeqBatch {
+            batch: rows.len(),
+            steps: t,
+            input_dim: d,
+            inputs: self.inputs[cut(d)].to_vec(),
+            actions: match &self.actions {
+                ActionTargets::Classes(a) => ActionTargets::Classes(a[cut(1)].to_vec()),
+                ActionTargets::Vectors { dim, values } => ActionTargets::Vectors {
+                    dim: *dim,
+                    values: values[cut(*dim)].to_vec(),
+                },
+            },
+            mask: self.mask[cut(1)].to_vec(),
+            next_obs: self.next_obs[cut(1)].to_vec(),
+            subgoals: self.subgoals[cut(1)].to_vec(),
+            switches: self.switches[cut(1)].to_vec(),
+        }
+    }
+
+    /// The batch cut into `n` runs of consecutive sequences (fewer when it has fewer sequences),
+    /// each with its share of the real steps: a loss averaged over real steps is the
+    /// share-weighted sum of the shards' losses (how [`crate::train`] shards a step).
+    pub fn shards(&self, n: usize) -> Vec<(Range<usize>, f32)> {
+        let n = n.clamp(1, self.batch.max(1));
+        let total = self.real_steps().max(1) as f32;
+        (0..n)
+            .map(|i| {
+                let rows = i * self.batch / n..(i + 1) * self.batch / n;
+                let t = self.steps;
+                let real = self.mask[rows.start * t..rows.end * t]
+                    .iter()
+                    .filter(|&&m| m > 0.0)
+                    .count();
+                (rows, real as f32 / total)
+            })
+            .collect()
     }
 }
 

@@ -423,7 +423,7 @@ pub trait Rules: Send + Sync + std::fmt::Debug {
 
 /// A batch of episodes stepped in lockstep. Each slot runs its own episode; an ended slot stays
 /// ended (and reports `done`) until it is reset.
-pub trait Environment: Send {
+pub trait Environment: Send + Sync {
     /// Number of slots.
     fn batch(&self) -> usize;
     /// Length of one slot's observation.

@@ -272,6 +272,21 @@ impl Grads {
             .filter_map(|(i, g)| g.as_deref().map(|g| (ParamId(i), g)))
     }
 
+    /// Adds `other` (another backward pass over the same parameters) into these gradients: a
+    /// parameter either pass left without one keeps the other's.
+    pub fn add(&mut self, other: Grads) {
+        if self.by_param.len() < other.by_param.len() {
+            self.by_param.resize_with(other.by_param.len(), || None);
+        }
+        for (mine, theirs) in self.by_param.iter_mut().zip(other.by_param) {
+            match (mine.as_deref_mut(), theirs) {
+                (Some(a), Some(b)) => a.iter_mut().zip(b.iter()).for_each(|(a, b)| *a += b),
+                (None, theirs) => *mine = theirs,
+                (Some(_), None) => {}
+            }
+        }
+    }
+
     /// Every computed gradient, mutably.
     pub fn iter_mut(&mut self) -> impl Iterator<Item = (ParamId, &mut [f32])> {
         self.by_param

@@ -3,6 +3,7 @@
 use tempo::Config;
 use tempo::config::Preset;
 use tempo::tensor::ParamStore;
+use tempo::train::{Objective, Trainable, step_gradient};
 
 /// Asserts that every parameter not named `prefix…` is bit-identical in `before` and `after`, and
 /// returns how many `prefix…` parameters changed.
@@ -46,4 +47,40 @@ pub fn tiny_meta() -> Config {
     c.meta.n_h = 6;
     c.meta.n_s = 5;
     c
+}
+
+/// Asserts that a training step of `batch` (of `sequences` sequences of unequal lengths) in 2, 3
+/// and `sequences` shards, each on its own tape, takes one tape's loss, numbers and gradients up
+/// to rounding: the shards' weights must be their shares of the loss's normaliser.
+#[allow(dead_code)]
+pub fn assert_shards_take_the_batch_gradient<M, O>(
+    model: &M,
+    objective: &O,
+    batch: &O::Batch,
+    sequences: usize,
+) where
+    M: Trainable + Sync,
+    O: Objective<M> + Sync,
+{
+    let (value, grads, parts) = step_gradient(model, objective, batch, 1, 0).unwrap();
+    let close = |a: f32, b: f32, scale: f32| (a - b).abs() <= 1e-5 * scale.max(1e-3);
+    for n in [2, 3, sequences] {
+        let (v, g, p) = step_gradient(model, objective, batch, n, 0).unwrap();
+        assert!(
+            close(v, value, value.abs()),
+            "{n} shards: loss {v} vs {value}"
+        );
+        for ((name, a), (_, b)) in p.iter().zip(&parts) {
+            assert!(close(*a, *b, b.abs()), "{n} shards: {name} {a} vs {b}");
+        }
+        assert_eq!(g.iter().count(), grads.iter().count());
+        for ((id, a), (_, b)) in g.iter().zip(grads.iter()) {
+            let scale = b.iter().fold(0f32, |m, x| m.max(x.abs()));
+            let worst = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+            assert!(
+                worst <= 1e-4 * scale.max(1e-6),
+                "{n} shards: parameter {id:?} off by {worst} (largest {scale})"
+            );
+        }
+    }
 }

@@ -75,6 +75,11 @@ crate::section! {
         /// down towards 0 at the last step).
         #[since = LrDecay::Constant]
         pub lr_decay: LrDecay,
+        /// Shards of each batch, their gradients taken in parallel and summed in order: a fixed
+        /// count, so the numbers are the same on any number of threads (1: one tape per step).
+        #[range = ints(1, 64)]
+        #[since = 1]
+        pub shards: usize,
         /// AdamW decoupled weight decay.
         #[range = closed(0.0, 100.0)]
         pub weight_decay: f64,
@@ -120,6 +125,7 @@ impl Section for BaseConfig {
             lr: 3e-4,                // Table A4: AdamW, constant
             lr_warmup: 0,            // Table A4: constant
             lr_decay: LrDecay::Constant,
+            shards: 2,          // tempo's own: two cores' worth of data parallelism
             weight_decay: 0.03, // Table A4
             grad_clip: 0.0,     // not in the paper
             val_fraction: 0.02, // tempo's own: held-out D for validation NLL

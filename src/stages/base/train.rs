@@ -80,6 +80,11 @@ impl<F: Forward> Objective<BaseModel> for Imitation<'_, F> {
         self.batches.skip();
     }
 
+    fn shard(&self, batch: &SeqBatch, n: usize) -> Option<Vec<(SeqBatch, f32)>> {
+        let shards = batch.shards(n).into_iter();
+        Some(shards.map(|(rows, w)| (batch.rows(rows), w)).collect())
+    }
+
     fn loss(&self, model: &BaseModel, t: &mut Tape, batch: &SeqBatch, _: usize) -> (Var, Scalars) {
         let logits = (self.forward)(model, t, batch);
         let (loss, parts) = model.loss(t, logits, batch);
@@ -132,6 +137,7 @@ pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Res
     );
     let mut objective = Imitation::new(batches, plain, val);
     let schedule = Schedule {
+        shards: cfg.shards,
         grad_clip: cfg.grad_clip,
         log_every: cfg.eval_every,
         patience: cfg.patience,

@@ -112,6 +112,11 @@ crate::section! {
         /// AdamW learning rate (constant).
         #[range = open(0.0, 1.0)]
         pub lr: f64,
+        /// Shards of each batch, their gradients taken in parallel and summed in order: a fixed
+        /// count, so the numbers are the same on any number of threads (1: one tape per step).
+        #[range = ints(1, 64)]
+        #[since = 1]
+        pub shards: usize,
         /// AdamW decoupled weight decay.
         #[range = closed(0.0, 100.0)]
         pub weight_decay: f64,
@@ -153,6 +158,7 @@ impl Section for MetaConfig {
             steps: 64_000,           // Table A9
             batch: 512,              // Table A9
             lr: 1e-3,                // Table A9
+            shards: 2,               // tempo's own: two cores' worth of data parallelism
             weight_decay: 0.03,      // Table A9
             val_fraction: 0.1,       // tempo's own: held-out D* for the metrics
             tolerance: 2,            // tempo's own: boundary matching within ±2 steps

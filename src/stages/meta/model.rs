@@ -134,6 +134,15 @@ impl Noise {
         Noise { eps, logistic }
     }
 
+    /// The noise of the sequences `rows` of a batch `t` steps long.
+    pub fn rows(&self, rows: std::ops::Range<usize>, t: usize) -> Noise {
+        let n_z = self.eps.len() / (self.logistic.len().max(1));
+        Noise {
+            eps: self.eps[rows.start * t * n_z..rows.end * t * n_z].to_vec(),
+            logistic: self.logistic[rows.start * t..rows.end * t].to_vec(),
+        }
+    }
+
     /// No noise: z̃ = μ and a deterministic switch (for evaluation).
     pub fn none(b: usize, t: usize, n_z: usize) -> Noise {
         Noise {

@@ -111,10 +111,33 @@ impl Trainable for MetaModel {
 }
 
 /// Eq. 3 on minibatches of D*'s training trajectories, with fresh noise every step.
-struct SelfSupervised<'a> {
+pub struct SelfSupervised<'a> {
     batches: Minibatches<'a>,
     noise: ChaCha8Rng,
     cfg: &'a MetaConfig,
+}
+
+impl<'a> SelfSupervised<'a> {
+    /// Minibatches of `data`'s trajectories `train` for `model`, seeded by `meta.seed`.
+    pub fn new(
+        config: &'a Config,
+        model: &MetaModel,
+        data: &'a Dataset,
+        train: Vec<usize>,
+    ) -> SelfSupervised<'a> {
+        let c = &config.meta;
+        SelfSupervised {
+            batches: Minibatches::new(
+                data,
+                model.base.input.clone(),
+                train,
+                c.batch,
+                super::BATCHES.seed(c.seed, &[]),
+            ),
+            noise: ChaCha8Rng::seed_from_u64(super::NOISE.seed(c.seed, &[])),
+            cfg: c,
+        }
+    }
 }
 
 impl Objective<MetaModel> for SelfSupervised<'_> {
@@ -131,6 +154,14 @@ impl Objective<MetaModel> for SelfSupervised<'_> {
         let c = self.cfg;
         let (b, steps) = self.batches.skip();
         Noise::draw(b, steps, c.n_z, c.gumbel, &mut self.noise);
+    }
+
+    fn shard(&self, (batch, noise): &Self::Batch, n: usize) -> Option<Vec<(Self::Batch, f32)>> {
+        let shards = batch.shards(n).into_iter();
+        let cut = |rows: std::ops::Range<usize>| {
+            (batch.rows(rows.clone()), noise.rows(rows, batch.steps))
+        };
+        Some(shards.map(|(rows, w)| (cut(rows), w)).collect())
     }
 
     fn loss(
@@ -160,18 +191,9 @@ pub fn train(
     job: &JobContext,
 ) -> Result<MetaParts> {
     let c = &config.meta;
-    let mut objective = SelfSupervised {
-        batches: Minibatches::new(
-            data,
-            model.base.input.clone(),
-            train,
-            c.batch,
-            super::BATCHES.seed(c.seed, &[]),
-        ),
-        noise: ChaCha8Rng::seed_from_u64(super::NOISE.seed(c.seed, &[])),
-        cfg: c,
-    };
+    let mut objective = SelfSupervised::new(config, model, data, train);
     let schedule = Schedule {
+        shards: c.shards,
         log_every: LOG_EVERY,
         diverged_hint: "lower meta.lr",
         ..Schedule::new("meta", c.steps, c.lr, c.weight_decay)
