@@ -98,7 +98,7 @@ pub struct Schedule {
     pub label: String,
     /// Shards of each batch ([`Objective::shard`]), their gradients taken in parallel: a fixed
     /// number, not the thread count, so the numbers do not depend on the threads a job is given
-    /// (docs/architecture.md, "Threads"). 1: one tape per step.
+    /// (docs/architecture.md, "Shards"). 1: one tape per step.
     pub shards: usize,
     /// Optimiser steps.
     pub steps: usize,
