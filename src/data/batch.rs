@@ -229,15 +229,12 @@ impl SeqBatch {
     /// share-weighted sum of the shards' losses (how [`crate::train`] shards a step).
     pub fn shards(&self, n: usize) -> Vec<(Range<usize>, f32)> {
         let n = n.clamp(1, self.batch.max(1));
-        let total = self.real_steps().max(1) as f32;
+        let lengths = self.lengths();
+        let total = lengths.iter().sum::<usize>().max(1) as f32;
         (0..n)
             .map(|i| {
                 let rows = i * self.batch / n..(i + 1) * self.batch / n;
-                let t = self.steps;
-                let real = self.mask[rows.start * t..rows.end * t]
-                    .iter()
-                    .filter(|&&m| m > 0.0)
-                    .count();
+                let real: usize = lengths[rows.clone()].iter().sum();
                 (rows, real as f32 / total)
             })
             .collect()
