@@ -466,14 +466,6 @@ fn a_sharded_step_takes_the_whole_batch_gradient() {
     let batch = SeqBatch::new(&d, &idx, &model.input);
     let lengths = batch.lengths();
     assert!(lengths.iter().any(|&l| l != lengths[0]), "{lengths:?}");
-    // Consecutive sequences, every one in exactly one shard, with the shares summing to 1.
-    let shards = batch.shards(3);
-    let rows: Vec<SeqBatch> = shards.iter().map(|(r, _)| batch.rows(r.clone())).collect();
-    let joined = |f: fn(&SeqBatch) -> &[f32]| rows.iter().flat_map(f).copied().collect::<Vec<_>>();
-    assert_eq!(joined(|b| &b.inputs), batch.inputs);
-    assert_eq!(joined(|b| &b.mask), batch.mask);
-    let share: f32 = shards.iter().map(|(_, w)| w).sum();
-    assert!((share - 1.0).abs() < 1e-6, "{shards:?}");
     let batches = Minibatches::new(&d, model.input.clone(), idx, 7, 0);
     let objective = Imitation::new(batches, plain, vec![]);
     common::assert_shards_take_the_batch_gradient(&model, &objective, &batch, 7);

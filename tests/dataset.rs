@@ -298,3 +298,118 @@ fn batches_pad_mask_and_feed_the_previous_action() {
     let mut b2 = Sampler::new(train, 9);
     assert_eq!(a.next_indices(100), b2.next_indices(100));
 }
+
+/// The cut of sorted lengths into shards is the most balanced one and, of those, the one with the
+/// least padding: checked against every cut of small random inputs.
+#[test]
+fn shard_cuts_are_the_most_balanced_then_the_least_padded() {
+    use rand::{Rng, SeedableRng};
+    use tempo::data::batch::balanced_cuts;
+    let cost = |lengths: &[usize], cuts: &[usize]| {
+        let runs: Vec<usize> = cuts
+            .windows(2)
+            .map(|w| (w[1] - w[0]) * lengths[w[1] - 1])
+            .collect();
+        (*runs.iter().max().unwrap(), runs.iter().sum::<usize>())
+    };
+    // Every cut of `len` items into `n` non-empty runs.
+    fn all_cuts(
+        len: usize,
+        n: usize,
+        from: usize,
+        prefix: &mut Vec<usize>,
+        out: &mut Vec<Vec<usize>>,
+    ) {
+        if n == 1 {
+            prefix.push(len);
+            out.push(prefix.clone());
+            prefix.pop();
+            return;
+        }
+        for c in from + 1..=len - (n - 1) {
+            prefix.push(c);
+            all_cuts(len, n - 1, c, prefix, out);
+            prefix.pop();
+        }
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    for _ in 0..200 {
+        let len = rng.random_range(1..=9);
+        let mut lengths: Vec<usize> = (0..len).map(|_| rng.random_range(1..=40)).collect();
+        lengths.sort();
+        let n = rng.random_range(1..=len);
+        let cuts = balanced_cuts(&lengths, n);
+        assert_eq!(
+            (cuts[0], cuts[n], cuts.len()),
+            (0, len, n + 1),
+            "{lengths:?} {n}: {cuts:?}"
+        );
+        assert!(cuts.windows(2).all(|w| w[0] < w[1]), "empty run: {cuts:?}");
+        let mut every = vec![];
+        all_cuts(len, n, 0, &mut vec![0], &mut every);
+        let best = every.iter().map(|c| cost(&lengths, c)).min().unwrap();
+        assert_eq!(
+            cost(&lengths, &cuts),
+            best,
+            "{lengths:?} into {n}: {cuts:?}"
+        );
+    }
+    // More shards than items: one item each.
+    assert_eq!(balanced_cuts(&[3, 5], 4), vec![0, 1, 2]);
+}
+
+/// A shard is its sequences at their own padded length: the same real steps as the batch's rows,
+/// padding only up to its longest sequence; every sequence is in exactly one shard.
+#[test]
+fn shards_keep_every_real_step_and_drop_the_batch_padding() {
+    use tempo::data::batch::{InputSpec, SeqBatch};
+    let cfg = small();
+    let d = tempo::stages::data::generate(&cfg, Kind::D).unwrap();
+    let spec = InputSpec::new(cfg.env.rules(), ObsEncoding::Egocentric, true);
+    let idx: Vec<usize> = (0..20).collect();
+    let b = SeqBatch::new(&d, &idx, &spec);
+    let lengths = b.lengths();
+    for n in [1, 2, 3, 20] {
+        let shards = b.shards(n);
+        assert_eq!(shards.len(), n);
+        let mut seen: Vec<usize> = shards.iter().flat_map(|(r, _)| r.clone()).collect();
+        seen.sort();
+        assert_eq!(seen, idx, "{n} shards");
+        let share: f32 = shards.iter().map(|(_, w)| w).sum();
+        assert!((share - 1.0).abs() < 1e-6, "{shards:?}");
+        let padded: usize = shards
+            .iter()
+            .map(|(r, _)| b.gather(r))
+            .map(|s| s.batch * s.steps)
+            .sum();
+        assert!(padded <= b.batch * b.steps);
+        for (rows, w) in &shards {
+            let s = b.gather(rows);
+            assert_eq!(s.steps, rows.iter().map(|&r| lengths[r]).max().unwrap());
+            assert_eq!(*w, s.real_steps() as f32 / b.real_steps() as f32);
+            let (k, dim) = (s.steps, b.input_dim);
+            for (i, &r) in rows.iter().enumerate() {
+                let mine = i * k * dim..(i + 1) * k * dim;
+                let theirs = r * b.steps * dim..(r * b.steps + k) * dim;
+                assert_eq!(s.inputs[mine], b.inputs[theirs]);
+                assert_eq!(
+                    s.mask[i * k..(i + 1) * k],
+                    b.mask[r * b.steps..r * b.steps + k]
+                );
+                assert_eq!(
+                    s.subgoals[i * k..(i + 1) * k],
+                    b.subgoals[r * b.steps..r * b.steps + k]
+                );
+            }
+        }
+    }
+    assert!(
+        b.shards(4)
+            .iter()
+            .map(|(r, _)| b.gather(r))
+            .map(|s| s.batch * s.steps)
+            .sum::<usize>()
+            < b.batch * b.steps,
+        "lengths {lengths:?}: sorted shards drop padding"
+    );
+}

@@ -13,7 +13,6 @@ use crate::env::{ActionSpace, Actions, Environment, ObsEncoding, Rules, Trajecto
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
-use std::ops::Range;
 use std::sync::Arc;
 
 /// What goes into the model at each step.
@@ -201,44 +200,115 @@ impl SeqBatch {
         self.mask.iter().filter(|&&m| m > 0.0).count()
     }
 
-    /// The sequences `rows` (at the same padded length).
-    pub fn rows(&self, rows: Range<usize>) -> SeqBatch {
-        let (t, d) = (self.steps, self.input_dim);
-        let cut = |per: usize| rows.start * t * per..rows.end * t * per;
+    /// The sequences `rows` of the batch, in that order, padded to the longest of them (a row's
+    /// real steps are a prefix of it, so dropping the batch's extra padding changes no real step).
+    pub fn gather(&self, rows: &[usize]) -> SeqBatch {
+        let lengths = self.lengths();
+        let steps = rows.iter().map(|&r| lengths[r]).max().unwrap_or(0);
+        let (from, d) = (self.steps, self.input_dim);
         SeqBatch {
             batch: rows.len(),
-            steps: t,
+            steps,
             input_dim: d,
-            inputs: self.inputs[cut(d)].to_vec(),
+            inputs: pick_rows(&self.inputs, rows, from, steps, d),
             actions: match &self.actions {
-                ActionTargets::Classes(a) => ActionTargets::Classes(a[cut(1)].to_vec()),
+                ActionTargets::Classes(a) => {
+                    ActionTargets::Classes(pick_rows(a, rows, from, steps, 1))
+                }
                 ActionTargets::Vectors { dim, values } => ActionTargets::Vectors {
                     dim: *dim,
-                    values: values[cut(*dim)].to_vec(),
+                    values: pick_rows(values, rows, from, steps, *dim),
                 },
             },
-            mask: self.mask[cut(1)].to_vec(),
-            next_obs: self.next_obs[cut(1)].to_vec(),
-            subgoals: self.subgoals[cut(1)].to_vec(),
-            switches: self.switches[cut(1)].to_vec(),
+            mask: pick_rows(&self.mask, rows, from, steps, 1),
+            next_obs: pick_rows(&self.next_obs, rows, from, steps, 1),
+            subgoals: pick_rows(&self.subgoals, rows, from, steps, 1),
+            switches: pick_rows(&self.switches, rows, from, steps, 1),
         }
     }
 
-    /// The batch cut into `n` runs of consecutive sequences (fewer when it has fewer sequences),
-    /// each with its share of the real steps: a loss averaged over real steps is the
-    /// share-weighted sum of the shards' losses (how [`crate::train`] shards a step).
-    pub fn shards(&self, n: usize) -> Vec<(Range<usize>, f32)> {
-        let n = n.clamp(1, self.batch.max(1));
+    /// The batch cut into `n` shards (fewer when it has fewer sequences), each a set of sequences
+    /// with its share of the real steps: a loss averaged over real steps is the share-weighted sum
+    /// of the shards' losses (how [`crate::train`] shards a step). Each shard is padded only to its
+    /// own longest sequence ([`SeqBatch::gather`]), so the shards are runs of the sequences sorted
+    /// by length, cut where the largest shard's padded steps are fewest ([`balanced_cuts`]): the
+    /// shards' work is even across threads and the padding the batch computed is mostly gone.
+    pub fn shards(&self, n: usize) -> Vec<(Vec<usize>, f32)> {
         let lengths = self.lengths();
         let total = lengths.iter().sum::<usize>().max(1) as f32;
-        (0..n)
-            .map(|i| {
-                let rows = i * self.batch / n..(i + 1) * self.batch / n;
-                let real: usize = lengths[rows.clone()].iter().sum();
+        let mut order: Vec<usize> = (0..self.batch).collect();
+        order.sort_by_key(|&r| lengths[r]);
+        let sorted: Vec<usize> = order.iter().map(|&r| lengths[r]).collect();
+        let cuts = balanced_cuts(&sorted, n.clamp(1, self.batch.max(1)));
+        cuts.windows(2)
+            .map(|w| {
+                let rows = order[w[0]..w[1]].to_vec();
+                let real: usize = rows.iter().map(|&r| lengths[r]).sum();
                 (rows, real as f32 / total)
             })
             .collect()
     }
+}
+
+/// Rows `rows` of a `[batch, from, per]` array, each cut (or zero-padded) to `to` steps.
+pub fn pick_rows<T: Copy + Default>(
+    values: &[T],
+    rows: &[usize],
+    from: usize,
+    to: usize,
+    per: usize,
+) -> Vec<T> {
+    let keep = from.min(to) * per;
+    let mut out = vec![T::default(); rows.len() * to * per];
+    for (dst, &r) in out.chunks_mut((to * per).max(1)).zip(rows) {
+        dst[..keep].copy_from_slice(&values[r * from * per..r * from * per + keep]);
+    }
+    out
+}
+
+/// Cut points `0 = c_0 < c_1 < … < c_n = len` of ascending `lengths` into `n` runs, a run
+/// `c_{k−1}..c_k` costing its padded steps (c_k − c_{k−1}) · lengths[c_k − 1]: the cut whose
+/// costliest run is cheapest (threads finish together), and of those the one with the fewest
+/// padded steps in all. Two exact dynamic programs over the prefixes, O(n · len²).
+pub fn balanced_cuts(lengths: &[usize], n: usize) -> Vec<usize> {
+    let len = lengths.len();
+    let n = n.clamp(1, len.max(1));
+    if len == 0 {
+        return vec![0, 0];
+    }
+    let cost = |a: usize, b: usize| (b - a) * lengths[b - 1];
+    // best[k][i]: the least value of the first i lengths in k runs, by `join` (which combines a
+    // prefix's value with the next run's cost), and from[k][i] the start of its last run.
+    let solve = |join: &dyn Fn(usize, usize) -> usize, cap: usize| {
+        let none = usize::MAX;
+        let mut best = vec![vec![none; len + 1]; n + 1];
+        let mut from = vec![vec![0; len + 1]; n + 1];
+        best[0][0] = 0;
+        for k in 1..=n {
+            for i in k..=len {
+                for j in k - 1..i {
+                    let c = cost(j, i);
+                    if best[k - 1][j] == none || c > cap {
+                        continue;
+                    }
+                    let v = join(best[k - 1][j], c);
+                    if v < best[k][i] {
+                        best[k][i] = v;
+                        from[k][i] = j;
+                    }
+                }
+            }
+        }
+        (best[n][len], from)
+    };
+    let (largest, _) = solve(&|prefix, c| prefix.max(c), usize::MAX);
+    let (_, from) = solve(&|prefix, c| prefix + c, largest);
+    let mut cuts = vec![len];
+    for k in (1..=n).rev() {
+        cuts.push(from[k][cuts[cuts.len() - 1]]);
+    }
+    cuts.reverse();
+    cuts
 }
 
 /// Endless seeded minibatches of whole trajectories of a dataset (what every objective trains on).

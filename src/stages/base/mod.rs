@@ -125,7 +125,7 @@ impl Section for BaseConfig {
             lr: 3e-4,                // Table A4: AdamW, constant
             lr_warmup: 0,            // Table A4: constant
             lr_decay: LrDecay::Constant,
-            shards: 2,          // tempo's own: two cores' worth of data parallelism
+            shards: 4,          // tempo's own: docs/presets.md, "Shards"
             weight_decay: 0.03, // Table A4
             grad_clip: 0.0,     // not in the paper
             val_fraction: 0.02, // tempo's own: held-out D for validation NLL

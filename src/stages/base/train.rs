@@ -82,7 +82,7 @@ impl<F: Forward> Objective<BaseModel> for Imitation<'_, F> {
 
     fn shard(&self, batch: &SeqBatch, n: usize) -> Option<Vec<(SeqBatch, f32)>> {
         let shards = batch.shards(n).into_iter();
-        Some(shards.map(|(rows, w)| (batch.rows(rows), w)).collect())
+        Some(shards.map(|(rows, w)| (batch.gather(&rows), w)).collect())
     }
 
     fn loss(&self, model: &BaseModel, t: &mut Tape, batch: &SeqBatch, _: usize) -> (Var, Scalars) {

@@ -158,7 +158,7 @@ impl Section for MetaConfig {
             steps: 64_000,           // Table A9
             batch: 512,              // Table A9
             lr: 1e-3,                // Table A9
-            shards: 2,               // tempo's own: two cores' worth of data parallelism
+            shards: 4,               // tempo's own: docs/presets.md, "Shards"
             weight_decay: 0.03,      // Table A9
             val_fraction: 0.1,       // tempo's own: held-out D* for the metrics
             tolerance: 2,            // tempo's own: boundary matching within ±2 steps

@@ -23,6 +23,7 @@
 //!   the `up` head starts at zero, so training starts at the unmodified base model.
 
 use super::{Embedder, MetaConfig};
+use crate::data::batch::pick_rows;
 use crate::nn::{Gru, Linear, Mlp};
 use crate::tensor::{Init, ParamError, ParamStore, Tape, Var};
 use rand::Rng;
@@ -134,12 +135,13 @@ impl Noise {
         Noise { eps, logistic }
     }
 
-    /// The noise of the sequences `rows` of a batch `t` steps long.
-    pub fn rows(&self, rows: std::ops::Range<usize>, t: usize) -> Noise {
+    /// The noise of the sequences `rows` of a batch `from` steps long, cut to their first `to`
+    /// steps (what [`crate::data::batch::SeqBatch::gather`] does to the batch).
+    pub fn gather(&self, rows: &[usize], from: usize, to: usize) -> Noise {
         let n_z = self.eps.len() / (self.logistic.len().max(1));
         Noise {
-            eps: self.eps[rows.start * t * n_z..rows.end * t * n_z].to_vec(),
-            logistic: self.logistic[rows.start * t..rows.end * t].to_vec(),
+            eps: pick_rows(&self.eps, rows, from, to, n_z),
+            logistic: pick_rows(&self.logistic, rows, from, to, 1),
         }
     }
 

@@ -157,11 +157,18 @@ impl Objective<MetaModel> for SelfSupervised<'_> {
     }
 
     fn shard(&self, (batch, noise): &Self::Batch, n: usize) -> Option<Vec<(Self::Batch, f32)>> {
-        let shards = batch.shards(n).into_iter();
-        let cut = |rows: std::ops::Range<usize>| {
-            (batch.rows(rows.clone()), noise.rows(rows, batch.steps))
+        let cut = |rows: Vec<usize>| {
+            let part = batch.gather(&rows);
+            let noise = noise.gather(&rows, batch.steps, part.steps);
+            (part, noise)
         };
-        Some(shards.map(|(rows, w)| (cut(rows), w)).collect())
+        Some(
+            batch
+                .shards(n)
+                .into_iter()
+                .map(|(rows, w)| (cut(rows), w))
+                .collect(),
+        )
     }
 
     fn loss(
