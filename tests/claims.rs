@@ -1,5 +1,5 @@
 //! The CI regression of the paper's claims: `sweeps/ci.toml` run from scratch by the real
-//! binary (2,607 s on 2 cores in a clean-clone CI run), then every claim that holds at the `ci` preset must
+//! binary (2,047 s on 2 cores in a clean-clone CI run on 2026-12-21), then every claim that holds at the `ci` preset must
 //! PASS (docs/analysis.md, "The claims"). The others are measured and printed but not asserted:
 //! at this scale internal RL does not solve the 12-colour task (C4, C6's start; the cpu preset
 //! says the same, results/rl-cpu/REPORT.md), β is not quasi-binary, the mid-depth controller
