@@ -3,7 +3,7 @@
 //! holds at the `ci` preset must PASS (docs/analysis.md, "The claims"). The others are measured
 //! and printed but not asserted: at this scale internal RL does not solve the 12-colour task
 //! (C4, C6's start; the cpu preset says the same, results/rl-cpu/REPORT.md), β is not
-//! quasi-binary, the mid-depth controller completes the first unseen transition only 2–3× as
+//! quasi-binary, the mid-depth controller completes the first unseen transition only ≈ 3× as
 //! often as the uncontrolled base (C2), and co-training is measured at one α only (C5). results/ci/REPORT.md holds the whole table.
 
 use std::process::Command;
