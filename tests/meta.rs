@@ -609,18 +609,34 @@ fn metacontroller_training_resumes_from_its_checkpoint_exactly() {
 }
 
 /// Eq. 3 is a mean over real steps (NLL and KL alike), so a step cut into shards, each with its
-/// rows of the batch and of the noise, takes the whole batch's gradient.
+/// rows of the batch and of the noise and padded only to its own longest sequence, takes the
+/// whole batch's gradient: under every embedder (each pools real steps only), the Gumbel switch
+/// (its logistic noise cut with the rows) and forced switching, with U ≠ 0 so that the switch,
+/// the encoder and the embedder are in the NLL's gradient.
 #[test]
 fn a_sharded_step_takes_the_whole_batch_gradient() {
-    let mut c = config();
-    c.meta.kl_warmup = 0; // α from step 0: the KL's gradient is part of the check
-    c.meta.kl_weight = 0.5;
-    c.meta.batch = 7;
-    let (d, model, _) = setup(&c);
-    let all = (0..d.trajectories.len()).collect();
-    let mut objective = SelfSupervised::new(&c, &model, &d, all);
-    let batch = objective.batch(&model, 0).unwrap();
-    let lengths = batch.0.lengths();
-    assert!(lengths.iter().any(|&l| l != lengths[0]), "{lengths:?}");
-    common::assert_shards_take_the_batch_gradient(&model, &objective, &batch, 7);
+    let mut configs = embedders();
+    let (mut gumbel, mut forced) = (config(), config());
+    gumbel.meta.gumbel = true;
+    forced.meta.forced_switch = true;
+    configs.extend([gumbel, forced]);
+    for mut c in configs {
+        let m = &c.meta;
+        // Printed with the failure's output.
+        println!(
+            "{:?}, gumbel {}, forced {}",
+            m.embedder, m.gumbel, m.forced_switch
+        );
+        c.meta.kl_warmup = 0; // α from step 0: the KL's gradient is part of the check
+        c.meta.kl_weight = 0.5;
+        c.meta.batch = 7;
+        let (d, mut model, _) = setup(&c);
+        perturb_up(&mut model, 3);
+        let all = (0..d.trajectories.len()).collect();
+        let mut objective = SelfSupervised::new(&c, &model, &d, all);
+        let batch = objective.batch(&model, 0).unwrap();
+        let lengths = batch.0.lengths();
+        assert!(lengths.iter().any(|&l| l != lengths[0]), "{lengths:?}");
+        common::assert_shards_take_the_batch_gradient(&model, &objective, &batch, 7);
+    }
 }

@@ -201,10 +201,11 @@ impl SeqBatch {
     }
 
     /// The sequences `rows` of the batch, in that order, padded to the longest of them (a row's
-    /// real steps are a prefix of it, so dropping the batch's extra padding changes no real step).
+    /// real steps are a prefix of it, so dropping the batch's extra padding changes no real step),
+    /// and to one step at least: a shard of empty sequences is one masked step, not a shape of 0.
     pub fn gather(&self, rows: &[usize]) -> SeqBatch {
         let lengths = self.lengths();
-        let steps = rows.iter().map(|&r| lengths[r]).max().unwrap_or(0);
+        let steps = rows.iter().map(|&r| lengths[r]).max().unwrap_or(0).max(1);
         let (from, d) = (self.steps, self.input_dim);
         SeqBatch {
             batch: rows.len(),
