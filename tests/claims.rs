@@ -4,7 +4,8 @@
 //! and printed but not asserted: at this scale internal RL does not solve the 12-colour task
 //! (C4, C6's start; the cpu preset says the same, results/rl-cpu/REPORT.md), β is not
 //! quasi-binary, the mid-depth controller completes the first unseen transition only ≈ 3× as
-//! often as the uncontrolled base (C2), and co-training is measured at one α only (C5). results/ci/REPORT.md holds the whole table.
+//! often as the uncontrolled base (C2), and co-training is measured at one α only (C5).
+//! results/ci/REPORT.md holds the whole table.
 
 use std::process::Command;
 use tempo::analysis::claims::{Verdict, check, markdown};

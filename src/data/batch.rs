@@ -189,10 +189,13 @@ impl SeqBatch {
 
     /// The real steps of each sequence (a prefix of its row).
     pub fn lengths(&self) -> Vec<usize> {
-        self.mask
-            .chunks(self.steps.max(1))
-            .map(|row| row.iter().filter(|&&m| m > 0.0).count())
-            .collect()
+        (0..self.batch).map(|r| self.length(r)).collect()
+    }
+
+    /// The real steps of sequence `r`.
+    fn length(&self, r: usize) -> usize {
+        let row = &self.mask[r * self.steps..(r + 1) * self.steps];
+        row.iter().filter(|&&m| m > 0.0).count()
     }
 
     /// Number of real (unpadded) steps.
@@ -204,8 +207,12 @@ impl SeqBatch {
     /// real steps are a prefix of it, so dropping the batch's extra padding changes no real step),
     /// and to one step at least: a shard of empty sequences is one masked step, not a shape of 0.
     pub fn gather(&self, rows: &[usize]) -> SeqBatch {
-        let lengths = self.lengths();
-        let steps = rows.iter().map(|&r| lengths[r]).max().unwrap_or(0).max(1);
+        let steps = rows
+            .iter()
+            .map(|&r| self.length(r))
+            .max()
+            .unwrap_or(0)
+            .max(1);
         let (from, d) = (self.steps, self.input_dim);
         SeqBatch {
             batch: rows.len(),
@@ -240,7 +247,7 @@ impl SeqBatch {
         let mut order: Vec<usize> = (0..self.batch).collect();
         order.sort_by_key(|&r| lengths[r]);
         let sorted: Vec<usize> = order.iter().map(|&r| lengths[r]).collect();
-        let cuts = balanced_cuts(&sorted, n.clamp(1, self.batch.max(1)));
+        let cuts = balanced_cuts(&sorted, n);
         cuts.windows(2)
             .map(|w| {
                 let rows = order[w[0]..w[1]].to_vec();
@@ -273,10 +280,10 @@ pub fn pick_rows<T: Copy + Default>(
 /// padded steps in all. Two exact dynamic programs over the prefixes, O(n · len²).
 pub fn balanced_cuts(lengths: &[usize], n: usize) -> Vec<usize> {
     let len = lengths.len();
-    let n = n.clamp(1, len.max(1));
     if len == 0 {
         return vec![0, 0];
     }
+    let n = n.clamp(1, len);
     let cost = |a: usize, b: usize| (b - a) * lengths[b - 1];
     // best[k][i]: the least value of the first i lengths in k runs, by `join` (which combines a
     // prefix's value with the next run's cost), and from[k][i] the start of its last run.
