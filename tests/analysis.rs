@@ -490,6 +490,72 @@ fn a_swept_layer_gets_a_frontier_per_layer_and_the_claims_read_l_over_2() {
 }
 
 #[test]
+fn a_swept_layer_gets_a_by_layer_table_and_figure_and_c4_reads_l_over_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = "name = \"layers\"\npreset = \"ci\"\nstages = [\"probe\", \"meta\", \"rl\"]\n\
+                seeds = [0, 1, 2]\nseed_keys = [\"meta.seed\", \"rl.seed\"]\n[grid]\n\
+                meta.kl_weight = [0.1, 0.17]\nmeta.layer = [0, 2, 4]\n";
+    // Mid-depth (L/2 = 2) is best for alignment and for internal RL; pooled over layers, C4's
+    // median would be the last layer's 0.1 and fail.
+    let sweep = store(dir.path(), text, |job| {
+        let mut s = paper_like(job)?;
+        let l = job.config.meta.layer;
+        match job.stage.as_str() {
+            "meta" => s["metrics"]["f1"] = json!(if l == 2 { 0.99 } else { 0.3 + 0.1 * l as f64 }),
+            "rl" => {
+                let last = [0.0, 0.8, 0.1][l / 2];
+                s["curve"]["last"] = json!(last);
+                s["curve"]["points"][2][1] = json!(last);
+            }
+            _ => {}
+        }
+        Some(s)
+    });
+    let checks = check(&sweep);
+    let c4 = checks
+        .iter()
+        .find(|c| c.claim.starts_with("internal RL solves"))
+        .unwrap();
+    assert_eq!(c4.verdict, Verdict::Pass, "{c4:?}");
+    assert!(c4.measured.contains("n = 6"), "{c4:?}");
+    let w = write(&sweep, Spread::Iqr).unwrap();
+    assert!(w.skipped.is_empty(), "{:?}", w.skipped);
+    let md = std::fs::read_to_string(&w.path).unwrap();
+    assert!(md.contains("## By controlled layer"), "{md}");
+    assert!(
+        md.contains("| α = 0.17, layer 2 | 0,1,2 | 0.990 [0.990, 0.990] |"),
+        "{md}"
+    );
+    assert!(
+        md.contains(
+            "Best by median boundary F1: α = 0.1: layer 2 (0.990); α = 0.17: layer 2 (0.990)."
+        ),
+        "{md}"
+    );
+    assert!(
+        md.contains("Best by median internal-RL success: α = 0.1: layer 2 (0.800)"),
+        "{md}"
+    );
+    let csv = std::fs::read_to_string(sweep.root.join("tables/layers.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 6, "{csv}");
+    let svg = std::fs::read_to_string(sweep.root.join("figures/layers.svg")).unwrap();
+    let doc = roxmltree::Document::parse(&svg).unwrap();
+    let texts: Vec<&str> = doc.descendants().filter_map(|n| n.text()).collect();
+    for e in [
+        "boundary F1 of β",
+        "rate: KL",
+        "distortion: action NLL",
+        "internal RL: final success",
+        "subgoal probe",
+        "α = 0.1",
+        "α = 0.17",
+        "chance",
+    ] {
+        assert!(texts.iter().any(|t| t.contains(e)), "layers.svg lacks {e}");
+    }
+}
+
+#[test]
 fn odd_summaries_are_not_measured_rather_than_a_panic_or_a_pass() {
     let dir = tempfile::tempdir().unwrap();
     let sweep = store(dir.path(), SWEEP, |job| {

@@ -82,6 +82,59 @@ fn perturb_up(model: &mut MetaModel, seed: u64) {
     }
 }
 
+/// `meta.layer` picks the residual the metacontroller reads and writes (docs/architecture.md,
+/// "Controlled layer"). At every layer l = 0 … L: e_0 … e_{l−1} are the unmodified model's bit
+/// for bit, e_l is the metacontroller's output on the unmodified e_l, and every stream above
+/// it changes.
+#[test]
+fn the_metacontroller_reads_and_writes_exactly_its_layer() {
+    let mut c = config();
+    c.base.layers = 3;
+    let d = tempo::stages::data::generate(&c, Kind::DStar).unwrap();
+    let base = BaseModel::new(&c.env, &c.base).unwrap();
+    let rows = [0, 1, 2];
+    let batch = SeqBatch::new(&d, &rows, &base.input);
+    let last: Vec<usize> = rows.iter().map(|&i| d.trajectories[i].len() - 1).collect();
+    let noise = Noise::none(batch.batch, batch.steps, c.meta.n_z);
+    // Entries whose bits differ (a count, not the vectors, in a failure message).
+    let differ = |t: &Tape, a, b| {
+        let (a, b) = (t.value(a), t.value(b));
+        a.iter()
+            .zip(b)
+            .filter(|(x, y)| x.to_bits() != y.to_bits())
+            .count()
+    };
+    for layer in 0..=c.base.layers {
+        c.meta.layer = layer;
+        let mut model = MetaModel::new(&c, base.clone()).unwrap();
+        perturb_up(&mut model, 5);
+        let mut t = Tape::new(&model.base.store);
+        let (controlled, _) = model.residuals(&mut t, &batch, &noise);
+        let x = model.base.inputs(&mut t, &batch);
+        let plain = model.base.residuals(&mut t, x);
+        assert_eq!(controlled.len(), c.base.layers + 1);
+        for l in 0..layer {
+            let n = differ(&t, controlled[l], plain[l]);
+            assert_eq!(n, 0, "meta at {layer}: {n} entries of e_{l} changed");
+        }
+        let write = model
+            .meta
+            .forward(&mut t, plain[layer], &last, &noise)
+            .e_hat;
+        let n = differ(&t, controlled[layer], write);
+        assert_eq!(
+            n, 0,
+            "meta at {layer}: e_{layer} is not its output on e_{layer} ({n})"
+        );
+        for l in layer..=c.base.layers {
+            assert!(
+                differ(&t, controlled[l], plain[l]) > 0,
+                "meta at {layer}: e_{l} unchanged"
+            );
+        }
+    }
+}
+
 #[test]
 fn a_closed_switch_holds_the_first_code_and_an_open_one_takes_each_proposal() {
     let c = config();

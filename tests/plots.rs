@@ -6,7 +6,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 
 use tempo::analysis::plot::{
-    Band, PlotError, RdFamily, RdPoint, Trace, bands, beta_traces, rate_distortion,
+    Band, Panel, PlotError, RdFamily, RdPoint, Trace, bands, beta_traces, panels, rate_distortion,
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -462,6 +462,70 @@ fn beta_traces_stack_one_panel_per_trace() {
     );
 }
 
+/// The by-layer figure's shape: three α over layers 0 … 4, a metric per panel.
+fn layer_panels() -> Vec<Panel> {
+    let layers: Vec<f64> = (0..=4).map(f64::from).collect();
+    let alphas = |level: f64| -> Vec<Band> {
+        ["α = 0.1", "α = 0.17", "α = 0.3"]
+            .iter()
+            .enumerate()
+            .map(|(i, a)| band(a, layers.clone(), level * (0.6 + 0.2 * i as f64)))
+            .collect()
+    };
+    vec![
+        Panel {
+            title: "F1".into(),
+            y_label: "F1".into(),
+            series: alphas(1.0),
+            y_range: Some((0.0, 1.0)),
+            reference: None,
+        },
+        Panel {
+            title: "rate".into(),
+            y_label: "rate (nats/step)".into(),
+            series: alphas(3.0),
+            y_range: None,
+            reference: None,
+        },
+        Panel {
+            title: "probe accuracy".into(),
+            y_label: "accuracy".into(),
+            series: vec![band("probe", layers.clone(), 0.7)],
+            y_range: Some((0.0, 1.0)),
+            reference: Some(("chance".into(), 0.25)),
+        },
+    ]
+}
+
+#[test]
+fn panels_stack_one_panel_per_metric_with_a_colour_per_series() {
+    let p = layer_panels();
+    let s = parse(&panels("By layer", "controlled layer", &p).expect("drawn"));
+    s.assert_texts(&[
+        "By layer",
+        "F1",
+        "rate (nats/step)",
+        "probe accuracy",
+        "controlled layer",
+        "α = 0.17",
+        "probe",
+        "chance",
+    ]);
+    // One median line of 5 points per series: 3 + 3 + 1, panels top to bottom.
+    let lines: Vec<_> = s.polylines.iter().filter(|l| l.points.len() == 5).collect();
+    assert_eq!(lines.len(), 7, "{:?}", s.polylines.len());
+    let top = |l: &Shape| l.points.iter().map(|p| p.1).fold(f64::MAX, f64::min);
+    let bottom = |l: &Shape| l.points.iter().map(|p| p.1).fold(f64::MIN, f64::max);
+    assert!(bottom(lines[2]) < top(lines[3]) && bottom(lines[5]) < top(lines[6]));
+    // A series keeps its colour in every panel.
+    for i in 0..3 {
+        assert_eq!(lines[i].colour, lines[i + 3].colour, "series {i}");
+    }
+    assert!(s.height > 480.0 && s.width == 720.0);
+    let one = parse(&panels("By layer", "layer", &p[..1]).expect("drawn"));
+    assert!(s.height > one.height, "height grows with panels");
+}
+
 // ---------------------------------------------------------------------------------------------
 // Bad input.
 
@@ -487,6 +551,10 @@ fn empty_input_is_an_error() {
     )));
     assert!(empty(beta_traces("t", &[])));
     assert!(empty(beta_traces("t", &[trace("a", 0, vec![])])));
+    assert!(empty(panels("t", "x", &[])));
+    let mut p = layer_panels();
+    p[1].series.clear();
+    assert!(empty(panels("t", "x", &p)));
 }
 
 #[test]
@@ -565,6 +633,12 @@ fn malformed_data_is_an_error() {
     let mut t = trace("a", 10, vec![]);
     t.beta[0] = 1.5;
     assert!(invalid(beta_traces("t", &[t])));
+    let mut p = layer_panels();
+    p[2].series[0].lo.pop();
+    assert!(invalid(panels("t", "x", &p)));
+    let mut p = layer_panels();
+    p[0].y_range = Some((1.0, 1.0));
+    assert!(invalid(panels("t", "x", &p)));
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -615,6 +689,14 @@ fn sample_figures() {
                 true,
                 Some((0.0, 1.0)),
                 Some(("chance", 0.25)),
+            ),
+        ),
+        (
+            "panels.svg",
+            panels(
+                "Metacontroller by controlled layer",
+                "controlled layer (0 = embedding)",
+                &layer_panels(),
             ),
         ),
         (

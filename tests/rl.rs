@@ -140,10 +140,19 @@ impl Intervention for ByHand<'_> {
     }
 }
 
+/// At every controlled layer 0 … L: internal RL observes e_l and steers there.
 #[test]
 fn internal_env_equals_a_rollout_by_hand_with_a_fixed_code_schedule() {
-    let c = config();
-    let m = steered(&c);
+    let mut c = config();
+    for layer in 0..=c.base.layers {
+        c.meta.layer = layer;
+        internal_env_equals_a_rollout_by_hand(&c);
+    }
+}
+
+fn internal_env_equals_a_rollout_by_hand(c: &Config) {
+    let m = steered(c);
+    let layer = c.meta.layer;
     let (b, thr, seed) = (24, 0.5, 11);
     let tasks = m.base.input.rules.tasks(ONE_SUBGOAL).unwrap();
     // By hand: the base model's own rollout with the algorithm inside its intervention.
@@ -192,11 +201,14 @@ fn internal_env_equals_a_rollout_by_hand_with_a_fixed_code_schedule() {
             }
         }
         for e in env.step(&codes).to_vec() {
-            assert!(e.raw_steps >= 1, "an abstract step took no raw step: {e:?}");
+            assert!(
+                e.raw_steps >= 1,
+                "layer {layer}: an abstract step took no raw step: {e:?}"
+            );
             if !e.done {
                 assert!(
                     env.beta()[e.slot] >= thr,
-                    "an abstract step ended without a switch: {e:?}"
+                    "layer {layer}: an abstract step ended without a switch: {e:?}"
                 );
             }
             spans[e.slot].push(e);
@@ -205,17 +217,23 @@ fn internal_env_equals_a_rollout_by_hand_with_a_fixed_code_schedule() {
     let mut truncated = 0;
     for i in 0..b {
         let raw: Vec<usize> = spans[i].iter().map(|e| e.raw_steps).collect();
-        assert_eq!(raw, hand.spans[i], "episode {i}: abstract step lengths");
+        assert_eq!(
+            raw, hand.spans[i],
+            "layer {layer}, episode {i}: abstract step lengths"
+        );
         assert_eq!(seen[i].len(), hand.decisions[i].len());
         for (x, y) in seen[i].iter().zip(&hand.decisions[i]) {
             for (a, b) in x.iter().zip(y) {
-                assert!((a - b).abs() <= 1e-5, "episode {i}: e {a} vs {b} by hand");
+                assert!(
+                    (a - b).abs() <= 1e-5,
+                    "layer {layer}, episode {i}: e {a} vs {b} by hand"
+                );
             }
         }
         let last = spans[i].last().unwrap();
         assert!(
             last.done,
-            "episode {i} did not end with its last abstract step"
+            "layer {layer}, episode {i} did not end with its last abstract step"
         );
         assert!(spans[i][..spans[i].len() - 1].iter().all(|e| !e.done));
         assert_eq!(raw.iter().sum::<usize>(), env.inner().steps(i));
@@ -223,7 +241,7 @@ fn internal_env_equals_a_rollout_by_hand_with_a_fixed_code_schedule() {
         let success = env.inner().status(i) == Status::Success;
         assert_eq!(
             reward, success as u8 as f32,
-            "episode {i}: reward accumulated"
+            "layer {layer}, episode {i}: reward accumulated"
         );
         truncated += (env.inner().status(i) == Status::Truncated) as usize;
     }
@@ -443,6 +461,59 @@ fn internal_rl_trains_the_policy_and_nothing_else() {
     );
     assert!(report.centroid_diagnostic.is_some());
     assert_eq!(report.greedy.stats.episodes, c.rl.eval_episodes);
+}
+
+/// Every controlled layer 0 … L of a `ci`-preset base trains: a few metacontroller steps that
+/// move only its own weights, then an internal-RL iteration on it that moves its policy.
+#[test]
+fn every_controlled_layer_trains_at_the_ci_preset() {
+    let mut c = Config::preset(Preset::Ci);
+    c.data.star_episodes_per_task = 2;
+    c.meta.steps = 4;
+    c.meta.batch = 8;
+    c.rl.task = "0".into(); // one colour: an untrained base often finds it first, so A ≠ 0
+    c.rl.batch = 32;
+    c.rl.episodes = 32;
+    c.rl.minibatches = 2;
+    c.rl.rollout_batch = 32;
+    c.rl.eval_episodes = 8;
+    c.rl.search_codes = 0;
+    let d = tempo::stages::data::generate(&c, tempo::data::Kind::DStar).unwrap();
+    let base = BaseModel::new(&c.env, &c.base).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    for layer in 0..=c.base.layers {
+        c.meta.layer = layer;
+        let mut m = MetaModel::new(&c, base.clone()).unwrap();
+        let fresh = m.base.store.clone();
+        let dir = tmp.path().join(format!("meta-{layer}"));
+        let job = JobContext::detached(&dir);
+        let rows = (0..d.trajectories.len()).collect();
+        let parts = tempo::stages::meta::train::train(&c, &mut m, &d, rows, None, &job).unwrap();
+        assert!(
+            parts.nll.is_finite() && parts.kl.is_finite(),
+            "layer {layer}: {parts:?}"
+        );
+        let changed = common::changed_only_under(&fresh, &m.base.store, "meta.");
+        assert!(
+            changed >= 3,
+            "layer {layer}: {changed} metacontroller tensors changed"
+        );
+        meta_job(&c, &m, &dir);
+        let out = tmp.path().join(format!("rl-{layer}"));
+        let report = rl::run(&c, &JobContext::detached(&out).with_upstream("meta", &dir)).unwrap();
+        assert_eq!(report.greedy.stats.episodes, c.rl.eval_episodes);
+        let policy = rl::policy::GaussianPolicy::new(
+            c.base.width,
+            c.meta.n_z,
+            c.rl.policy_hidden,
+            &mut ChaCha8Rng::seed_from_u64(rl::INIT.seed(c.rl.seed, &[])),
+        )
+        .unwrap();
+        let mut trained = policy.clone();
+        tempo::tensor::io::load(&mut trained.store, &out.join(rl::WEIGHTS)).unwrap();
+        let moved = common::changed_only_under(&policy.store, &trained.store, "policy.");
+        assert!(moved >= 3, "layer {layer}: {moved} policy tensors moved");
+    }
 }
 
 #[test]

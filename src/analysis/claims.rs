@@ -594,6 +594,11 @@ pub struct RlRun {
     pub curve: Vec<(f64, f64)>,
     pub initial: f64,
     pub last: f64,
+    /// The steered layer and the α (`meta.kl_weight`, or CompILE's α_z) of the codes' model;
+    /// None for raw-action RL.
+    pub steering: Option<(usize, f64)>,
+    /// The base model's depth L.
+    pub depth: usize,
 }
 
 /// Every finished rl job.
@@ -620,16 +625,40 @@ pub fn rl_runs(sweep: &Sweep) -> Vec<RlRun> {
                 curve,
                 initial: number(s, "curve.initial")?,
                 last: number(s, "curve.last")?,
+                steering: steering(&job.config),
+                depth: job.config.base.layers,
             })
         })
         .collect()
 }
 
+/// The layer and α of the model whose codes an rl job's policy chooses.
+fn steering(config: &crate::Config) -> Option<(usize, f64)> {
+    match RlKind::of(config) {
+        RlKind::Raw => None,
+        RlKind::Internal(Family::Compile) => Some((config.compile.layer, config.compile.kl_z)),
+        RlKind::Internal(_) => Some((config.meta.layer, config.meta.kl_weight)),
+    }
+}
+
 /// The runs C4 and C6 compare: those on the post-training task ([`crate::stages::rl`]'s
-/// `post`), grouped by kind.
+/// `post`), grouped by kind; internal RL only at L/2 (the paper's layer) when the sweep steers
+/// several layers.
 fn post_task_runs(sweep: &Sweep) -> BTreeMap<RlKind, Vec<RlRun>> {
+    let runs: Vec<RlRun> = rl_runs(sweep)
+        .into_iter()
+        .filter(|r| r.task == "post")
+        .collect();
+    let layers: Vec<usize> = runs
+        .iter()
+        .filter_map(|r| r.steering.map(|s| s.0))
+        .collect();
+    let layered = layers.iter().any(|&l| l != layers[0]);
     let mut out: BTreeMap<RlKind, Vec<RlRun>> = BTreeMap::new();
-    for r in rl_runs(sweep).into_iter().filter(|r| r.task == "post") {
+    for r in runs {
+        if layered && r.steering.is_some_and(|(l, _)| l != r.depth / 2) {
+            continue;
+        }
         out.entry(r.kind).or_default().push(r);
     }
     out

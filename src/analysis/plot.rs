@@ -10,6 +10,7 @@
 //! | [`rate_distortion`] | Fig. 7: rate–distortion plane, one family per condition, frontier + points |
 //! | [`bands`]           | Fig. 8 / A5: success vs episodes with IQR bands; Fig. 3/4: by-layer lines  |
 //! | [`beta_traces`]     | Fig. 6: switching-unit β traces under the true subgoal boundaries         |
+//! | [`panels`]          | Figs. 3–4 extended: metacontroller metrics by controlled layer, stacked   |
 //!
 //! Text is laid out with plotters' built-in size estimate (no font is loaded: the SVG names the
 //! generic `sans-serif` family and the viewer picks the face), so the crate needs no system font
@@ -569,55 +570,8 @@ pub fn bands(
     y_range: Option<(f64, f64)>,
     reference: Option<(&str, f64)>,
 ) -> PlotResult {
-    if series.is_empty() {
-        return Err(PlotError::Empty("bands: no series".into()));
-    }
-    for s in series {
-        let n = s.x.len();
-        if n == 0 {
-            return Err(PlotError::Empty(format!("series {:?}: no points", s.name)));
-        }
-        if s.median.len() != n || s.lo.len() != n || s.hi.len() != n {
-            return Err(PlotError::Invalid(format!(
-                "series {:?}: x, median, lo, hi have lengths {}, {}, {}, {}",
-                s.name,
-                n,
-                s.median.len(),
-                s.lo.len(),
-                s.hi.len()
-            )));
-        }
-        finite(
-            &format!("series {:?}", s.name),
-            s.x.iter().chain(&s.median).chain(&s.lo).chain(&s.hi),
-        )?;
-        if log_x && s.x.iter().any(|&x| x < 0.0) {
-            return Err(PlotError::Invalid(format!(
-                "series {:?}: negative x on a log axis",
-                s.name
-            )));
-        }
-    }
-    if let Some((name, r)) = reference {
-        finite(&format!("reference {name:?}"), [&r])?;
-    }
-    let ys = match y_range {
-        Some((lo, hi)) => {
-            finite("y_range", [&lo, &hi])?;
-            if lo >= hi {
-                return Err(PlotError::Invalid(format!("y_range ({lo}, {hi}) is empty")));
-            }
-            Span { lo, hi }
-        }
-        None => Span::of(
-            series
-                .iter()
-                .flat_map(|s| s.median.iter().chain(&s.lo).chain(&s.hi).copied())
-                .chain(reference.map(|r| r.1)),
-        )
-        .expect("series hold points")
-        .padded(0.05),
-    };
+    check_bands("bands", series, log_x)?;
+    let ys = y_span(series, y_range, reference)?;
     let shift = if log_x && series.iter().any(|s| s.x.contains(&0.0)) {
         1.0
     } else {
@@ -647,6 +601,70 @@ pub fn bands(
             draw_bands(&mut chart, series, shift, ys, xs, reference)
         }
     })
+}
+
+/// The errors [`bands`] and [`panels`] share: no series, a series without points, lengths of
+/// `x`/`median`/`lo`/`hi` differing, a non-finite value, negative x with `log_x`.
+fn check_bands(what: &str, series: &[Band], log_x: bool) -> Result<(), PlotError> {
+    if series.is_empty() {
+        return Err(PlotError::Empty(format!("{what}: no series")));
+    }
+    for s in series {
+        let n = s.x.len();
+        if n == 0 {
+            return Err(PlotError::Empty(format!("series {:?}: no points", s.name)));
+        }
+        if s.median.len() != n || s.lo.len() != n || s.hi.len() != n {
+            return Err(PlotError::Invalid(format!(
+                "series {:?}: x, median, lo, hi have lengths {}, {}, {}, {}",
+                s.name,
+                n,
+                s.median.len(),
+                s.lo.len(),
+                s.hi.len()
+            )));
+        }
+        finite(
+            &format!("series {:?}", s.name),
+            s.x.iter().chain(&s.median).chain(&s.lo).chain(&s.hi),
+        )?;
+        if log_x && s.x.iter().any(|&x| x < 0.0) {
+            return Err(PlotError::Invalid(format!(
+                "series {:?}: negative x on a log axis",
+                s.name
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The y span of checked `series`: `y_range` (an error when empty or non-finite), else the
+/// data's and the reference line's, padded by 5%.
+fn y_span(
+    series: &[Band],
+    y_range: Option<(f64, f64)>,
+    reference: Option<(&str, f64)>,
+) -> Result<Span, PlotError> {
+    if let Some((name, r)) = reference {
+        finite(&format!("reference {name:?}"), [&r])?;
+    }
+    match y_range {
+        Some((lo, hi)) => {
+            finite("y_range", [&lo, &hi])?;
+            if lo >= hi {
+                return Err(PlotError::Invalid(format!("y_range ({lo}, {hi}) is empty")));
+            }
+            Ok(Span { lo, hi })
+        }
+        None => Ok(Span::of(
+            series
+                .iter()
+                .flat_map(|s| s.median.iter().chain(&s.lo).chain(&s.hi).copied())
+                .chain(reference.map(|r| r.1)),
+        )
+        .expect("series hold points")
+        .padded(0.05)),
+    }
 }
 
 fn draw_bands<'a, 'b: 'a, X: Axis, Y: Axis>(
@@ -704,6 +722,63 @@ fn draw_bands<'a, 'b: 'a, X: Axis, Y: Axis>(
         names.push(name);
     }
     legend(chart, &lines, &names, Place::Corner)
+}
+
+/// One panel of [`panels`]: a titled y axis with its series.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Panel {
+    pub title: String,
+    pub y_label: String,
+    pub series: Vec<Band>,
+    /// The y axis span as in [`bands`]; `None` fits the data.
+    pub y_range: Option<(f64, f64)>,
+    /// A dashed horizontal line, e.g. `("chance", 0.25)`.
+    pub reference: Option<(String, f64)>,
+}
+
+/// Height of one of [`panels`]' panels in pixels.
+const BAND_PANEL_HEIGHT: u32 = 210;
+
+/// Stacked panels of median lines over interquartile bands sharing one linear x axis (the
+/// by-layer figure: one metric per panel, one series per condition, so a series keeps its
+/// colour from panel to panel). The figure is 720 px wide and 210 px per panel (at least
+/// 480 px); each panel has its own legend, the x axis label sits under the last.
+///
+/// Errors: no panel, and for any panel those of [`bands`] (without a log axis).
+pub fn panels(title: &str, x_label: &str, panels: &[Panel]) -> PlotResult {
+    if panels.is_empty() {
+        return Err(PlotError::Empty("panels: no panel".into()));
+    }
+    let mut spans = Vec::with_capacity(panels.len());
+    for p in panels {
+        check_bands(&format!("panel {:?}", p.title), &p.series, false)?;
+        let reference = p.reference.as_ref().map(|(n, v)| (n.as_str(), *v));
+        spans.push(y_span(&p.series, p.y_range, reference)?);
+    }
+    let xs = Span::of(
+        panels
+            .iter()
+            .flat_map(|p| p.series.iter().flat_map(|s| s.x.iter().copied())),
+    )
+    .expect("panels hold points");
+    let xs = if xs.hi > xs.lo { xs } else { xs.padded(0.05) };
+    let height = (BAND_PANEL_HEIGHT * panels.len() as u32 + 60).max(HEIGHT);
+    render((WIDTH, height), |root| {
+        let body = root.titled(title, (FONT, TITLE_SIZE))?;
+        let areas = body.split_evenly((panels.len(), 1));
+        for (i, ((p, ys), area)) in panels.iter().zip(&spans).zip(&areas).enumerate() {
+            let labels = Labels {
+                caption: Some((&p.title, PANEL_TITLE_SIZE)),
+                x: (i + 1 == panels.len()).then_some(x_label),
+                y: &p.y_label,
+                right: 28,
+            };
+            let mut chart = axes(area, &labels, linear(xs.lo, xs.hi), linear(ys.lo, ys.hi))?;
+            let reference = p.reference.as_ref().map(|(n, v)| (n.as_str(), *v));
+            draw_bands(&mut chart, &p.series, 0.0, *ys, xs, reference)?;
+        }
+        Ok(())
+    })
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -282,6 +282,35 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
         }
     }
 
+    let probe = claims::probe_layers(sweep);
+    if let Some(rows) = layer_rows(&metas, &rls, probe.as_ref().map(|p| &p.0)) {
+        let cols = layer_columns();
+        md += "\n## By controlled layer (Figs. 3–4, Tables A9–A10)\n\nThe frozen-base \
+               metacontroller at each controlled layer (0 = the embedding, L = the last \
+               block's output), per α, over seeds ";
+        md += spread_text(spread);
+        md += "; internal RL's final training success on the post-training task on each; the \
+               probe's held-out accuracy at that layer (every α's row repeats it).\n\n";
+        let table: Vec<table::Row> = rows.iter().map(|r| r.row.clone()).collect();
+        md += &table::markdown(&table, &cols, spread).replace("| condition |", "| α, layer |");
+        md += &layer_reading(&rows);
+        write_atomic(
+            &tables.join("layers.csv"),
+            table::csv(&table, &cols).as_bytes(),
+        )?;
+        figure(
+            &mut md,
+            "layers",
+            "By controlled layer: boundary F1, rate, distortion and internal-RL success per α \
+             (median and IQR over seeds), and the probe's accuracy with chance",
+            plot::panels(
+                "Metacontroller by controlled layer",
+                "controlled layer (0 = embedding)",
+                &layer_panels(&rows, probe.as_ref().map(|p| p.1)),
+            ),
+        );
+    }
+
     let all = Column::every(sweep);
     let rows = table::aggregate(sweep, &all);
     write_atomic(&tables.join("all.csv"), table::csv(&rows, &all).as_bytes())?;
@@ -294,6 +323,179 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
         checks,
         skipped,
     })
+}
+
+/// The by-layer table's columns; [`layer_rows`] fills them in this order.
+fn layer_columns() -> Vec<Column> {
+    [
+        ("F1", "meta", "metrics.f1"),
+        ("switches/traj.", "meta", "metrics.switches_per_trajectory"),
+        ("rate (nats/step)", "meta", "metrics.rate"),
+        ("distortion (nats/step)", "meta", "metrics.distortion"),
+        ("internal RL success", "rl", "curve.last"),
+        ("probe accuracy", "probe", "layers.val_acc"),
+    ]
+    .iter()
+    .map(|(h, stage, p)| Column::new(h, stage, p))
+    .collect()
+}
+
+/// One row of the by-layer table: its α and controlled layer, and the table row.
+struct LayerRow {
+    alpha: f64,
+    layer: usize,
+    row: table::Row,
+}
+
+/// Per (α, controlled layer) of the frozen-base runs, ascending: the [`layer_columns`]
+/// statistics over seeds. None unless those runs control more than one layer.
+fn layer_rows(
+    metas: &[MetaRun],
+    rls: &[RlRun],
+    probe: Option<&BTreeMap<usize, Stat>>,
+) -> Option<Vec<LayerRow>> {
+    let frozen: Vec<&MetaRun> = metas
+        .iter()
+        .filter(|r| r.family == Family::Frozen)
+        .collect();
+    if frozen.iter().all(|r| r.layer == frozen[0].layer) {
+        return None;
+    }
+    let mut keys: Vec<(f64, usize)> = frozen.iter().map(|r| (r.alpha, r.layer)).collect();
+    keys.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    keys.dedup();
+    let rows = keys
+        .into_iter()
+        .map(|(alpha, layer)| {
+            let runs: Vec<&MetaRun> = frozen
+                .iter()
+                .filter(|r| r.alpha == alpha && r.layer == layer)
+                .copied()
+                .collect();
+            let stat =
+                |f: fn(&MetaRun) -> f64| Stat::of(&runs.iter().map(|r| f(r)).collect::<Vec<_>>());
+            let rl: Vec<f64> = rls
+                .iter()
+                .filter(|r| r.kind == RlKind::Internal(Family::Frozen) && r.task == "post")
+                .filter(|r| r.steering == Some((layer, alpha)))
+                .map(|r| r.last)
+                .collect();
+            let mut seeds: Vec<u64> = runs.iter().map(|r| r.seed).collect();
+            seeds.sort();
+            let row = table::Row {
+                condition: format!("α = {alpha}, layer {layer}"),
+                seeds,
+                cells: vec![
+                    stat(|r| r.f1),
+                    stat(|r| r.switches),
+                    stat(|r| r.rate),
+                    stat(|r| r.distortion),
+                    Stat::of(&rl),
+                    probe.and_then(|p| p.get(&layer).copied()),
+                ],
+            };
+            LayerRow { alpha, layer, row }
+        })
+        .collect();
+    Some(rows)
+}
+
+/// The α values of `rows`, ascending.
+fn layer_alphas(rows: &[LayerRow]) -> Vec<f64> {
+    let mut alphas: Vec<f64> = rows.iter().map(|r| r.alpha).collect();
+    alphas.dedup();
+    alphas
+}
+
+/// Which layer is best per α by median F1 and by median internal-RL success (the paper reads
+/// mid-depth as best for both), one sentence per measure; ties list every best layer.
+fn layer_reading(rows: &[LayerRow]) -> String {
+    let mut md = String::new();
+    for (col, what) in [(0, "boundary F1"), (4, "internal-RL success")] {
+        let parts: Vec<String> = layer_alphas(rows)
+            .into_iter()
+            .filter_map(|alpha| {
+                let v: Vec<(usize, f64)> = rows
+                    .iter()
+                    .filter(|r| r.alpha == alpha)
+                    .filter_map(|r| Some((r.layer, r.row.cells[col]?.median)))
+                    .collect();
+                let best = v.iter().map(|x| x.1).reduce(f64::max)?;
+                let at: Vec<String> = v
+                    .iter()
+                    .filter(|x| x.1 == best)
+                    .map(|x| x.0.to_string())
+                    .collect();
+                Some(format!(
+                    "α = {alpha}: layer {} ({})",
+                    at.join(", "),
+                    fmt(best)
+                ))
+            })
+            .collect();
+        if !parts.is_empty() {
+            let _ = writeln!(md, "\nBest by median {what}: {}.", parts.join("; "));
+        }
+    }
+    md
+}
+
+/// The by-layer figure's panels: one per metric with one series per α, then the probe's
+/// accuracy with `chance`; a panel without data is left out.
+fn layer_panels(rows: &[LayerRow], chance: Option<f64>) -> Vec<plot::Panel> {
+    let series = |col: usize| -> Vec<Band> {
+        layer_alphas(rows)
+            .into_iter()
+            .map(|alpha| {
+                let points = rows
+                    .iter()
+                    .filter(|r| r.alpha == alpha)
+                    .filter_map(|r| Some((r.layer as f64, r.row.cells[col]?)));
+                band_of(&format!("α = {alpha}"), points)
+            })
+            .filter(|b| !b.x.is_empty())
+            .collect()
+    };
+    // Every α's rows repeat the probe's numbers: take the first α's.
+    let first = rows.first().map(|r| r.alpha);
+    let probe = band_of(
+        "probe",
+        rows.iter()
+            .filter(|r| Some(r.alpha) == first)
+            .filter_map(|r| Some((r.layer as f64, r.row.cells[5]?))),
+    );
+    let panel = |title: &str, y_label: &str, y_range, series: Vec<Band>, reference| plot::Panel {
+        title: title.into(),
+        y_label: y_label.into(),
+        series,
+        y_range,
+        reference,
+    };
+    let unit = Some((0.0, 1.0));
+    let probe = (!probe.x.is_empty()).then_some(probe);
+    let chance = chance.map(|c| ("chance".to_string(), c));
+    [
+        panel("boundary F1 of β", "F1", unit, series(0), None),
+        panel("rate: KL", "nats/step", None, series(2), None),
+        panel("distortion: action NLL", "nats/step", None, series(3), None),
+        panel(
+            "internal RL: final success on the post-training task",
+            "success rate",
+            unit,
+            series(4),
+            None,
+        ),
+        panel(
+            "subgoal probe",
+            "held-out accuracy",
+            unit,
+            probe.into_iter().collect(),
+            chance,
+        ),
+    ]
+    .into_iter()
+    .filter(|p| !p.series.is_empty())
+    .collect()
 }
 
 fn spread_text(spread: Spread) -> &'static str {

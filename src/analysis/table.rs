@@ -157,6 +157,7 @@ impl Column {
 }
 
 /// One condition's row: its name, the seeds it has, and each column's statistic.
+#[derive(Clone)]
 pub struct Row {
     pub condition: String,
     pub seeds: Vec<u64>,

@@ -106,16 +106,8 @@ impl BaseModel {
         layer: usize,
         intervene: impl FnOnce(&mut Tape, Var) -> Var,
     ) -> Var {
-        assert!(
-            layer <= self.layers(),
-            "layer {layer} of a {}-block model",
-            self.layers()
-        );
-        let e = self.net.embed(t, x);
-        let e = self.net.blocks(t, e, 0, layer);
-        let e = intervene(t, e);
-        let e = self.net.blocks(t, e, layer, self.layers());
-        self.net.head(t, e)
+        let e = self.residuals_with(t, x, layer, intervene);
+        self.net.head(t, *e.last().expect("e_0 at least"))
     }
 
     /// Logits of the unmodified model.
@@ -125,10 +117,35 @@ impl BaseModel {
 
     /// The residual streams e_0 … e_L, each `[B, T, width]`.
     pub fn residuals(&self, t: &mut Tape, x: Var) -> Vec<Var> {
+        self.residuals_with(t, x, 0, |_, e| e)
+    }
+
+    /// The residual streams e_0 … e_L of the model with `intervene` applied at `layer`: e_l is
+    /// the intervention's output, and e_0 … e_{l−1} (and the e_l it reads) are the unmodified
+    /// model's. Layer L is the last block's output, which the final layer norm and the head
+    /// read (docs/architecture.md, "Controlled layer").
+    pub fn residuals_with(
+        &self,
+        t: &mut Tape,
+        x: Var,
+        layer: usize,
+        intervene: impl FnOnce(&mut Tape, Var) -> Var,
+    ) -> Vec<Var> {
+        assert!(
+            layer <= self.layers(),
+            "layer {layer} of a {}-block model",
+            self.layers()
+        );
         let mut e = self.net.embed(t, x);
-        let mut out = vec![e];
-        for l in 0..self.layers() {
-            e = self.net.blocks(t, e, l, l + 1);
+        let mut out = Vec::with_capacity(self.layers() + 1);
+        let mut intervene = Some(intervene);
+        for l in 0..=self.layers() {
+            if l > 0 {
+                e = self.net.blocks(t, e, l - 1, l);
+            }
+            if l == layer {
+                e = intervene.take().expect("one layer")(t, e);
+            }
             out.push(e);
         }
         out

@@ -62,16 +62,29 @@ impl MetaModel {
 
     /// Logits through the controlled model and the metacontroller's outputs.
     pub fn forward(&self, t: &mut Tape, batch: &SeqBatch, noise: &Noise) -> (Var, MetaOutput) {
+        let (e, out) = self.residuals(t, batch, noise);
+        let logits = self.base.net.head(t, *e.last().expect("e_0 at least"));
+        (logits, out)
+    }
+
+    /// The controlled model's residual streams e_0 … e_L (e_l at `meta.layer` is ê_l, the
+    /// metacontroller's write) and the metacontroller's outputs.
+    pub fn residuals(
+        &self,
+        t: &mut Tape,
+        batch: &SeqBatch,
+        noise: &Noise,
+    ) -> (Vec<Var>, MetaOutput) {
         let last: Vec<usize> = batch.lengths().iter().map(|&n| n.max(1) - 1).collect();
         let x = self.base.inputs(t, batch);
         let mut out = None;
-        let logits = self.base.forward_with(t, x, self.meta.cfg.layer, |t, e| {
+        let e = self.base.residuals_with(t, x, self.meta.cfg.layer, |t, e| {
             let o = self.meta.forward(t, e, &last, noise);
             let e_hat = o.e_hat;
             out = Some(o);
             e_hat
         });
-        (logits, out.expect("the intervention ran"))
+        (e, out.expect("the intervention ran"))
     }
 
     /// Eq. 3 per real step: NLL + λ obs NLL + α KL (α = `kl_weight`, which the warm-up varies).
