@@ -494,41 +494,63 @@ fn a_swept_layer_gets_a_by_layer_table_and_figure_and_c4_reads_l_over_2() {
     let dir = tempfile::tempdir().unwrap();
     let text = "name = \"layers\"\npreset = \"ci\"\nstages = [\"probe\", \"meta\", \"rl\"]\n\
                 seeds = [0, 1, 2]\nseed_keys = [\"meta.seed\", \"rl.seed\"]\n[grid]\n\
-                meta.kl_weight = [0.1, 0.17]\nmeta.layer = [0, 2, 4]\n";
-    // Mid-depth (L/2 = 2) is best for alignment and for internal RL; pooled over layers, C4's
-    // median would be the last layer's 0.1 and fail.
+                meta.kl_weight = [0.1, 0.17]\nmeta.layer = [0, 2, 4]\n[ablations.frozen]\n\
+                [ablations.forced]\nmeta.forced_switch = true\n\
+                [ablations.raw]\nrl.method = \"raw\"\n";
+    // Mid-depth (L/2 = 2) at α = 0.1 is best for alignment and for internal RL. Pooled over
+    // layers or over α, C4's median would fail (0.1 and 0.4), and so would C6's start (0).
     let sweep = store(dir.path(), text, |job| {
         let mut s = paper_like(job)?;
-        let l = job.config.meta.layer;
+        let (l, a) = (job.config.meta.layer, job.config.meta.kl_weight);
+        let kind = RlKind::of(&job.config);
         match job.stage.as_str() {
-            "meta" => s["metrics"]["f1"] = json!(if l == 2 { 0.99 } else { 0.3 + 0.1 * l as f64 }),
-            "rl" => {
-                let last = [0.0, 0.8, 0.1][l / 2];
+            "meta" if Family::of(&job.config) == Family::Frozen => {
+                let f1 = match l {
+                    2 if a == 0.1 => 0.99,
+                    2 => 0.98,
+                    _ => 0.3 + 0.1 * l as f64,
+                };
+                s["metrics"]["f1"] = json!(f1);
+            }
+            "rl" if kind == RlKind::Internal(Family::Frozen) => {
+                let last = if a == 0.1 {
+                    [0.0, 0.8, 0.1][l / 2]
+                } else {
+                    [0.0, 0.0, 0.1][l / 2]
+                };
                 s["curve"]["last"] = json!(last);
                 s["curve"]["points"][2][1] = json!(last);
+            }
+            "rl" if kind == RlKind::Internal(Family::Forced) && l != 2 => {
+                s["curve"]["initial"] = json!(0.0);
+                s["curve"]["points"][0][1] = json!(0.0);
             }
             _ => {}
         }
         Some(s)
     });
     let checks = check(&sweep);
-    let c4 = checks
-        .iter()
-        .find(|c| c.claim.starts_with("internal RL solves"))
-        .unwrap();
+    let find = |claim: &str| checks.iter().find(|c| c.claim.starts_with(claim)).unwrap();
+    let c4 = find("internal RL solves");
     assert_eq!(c4.verdict, Verdict::Pass, "{c4:?}");
-    assert!(c4.measured.contains("n = 6"), "{c4:?}");
+    assert!(c4.measured.contains("n = 3 at layer 2, α = 0.1)"), "{c4:?}");
+    let raw = find("raw-action RL does not");
+    assert_eq!(raw.verdict, Verdict::Pass, "{raw:?}");
+    assert!(raw.measured.contains("(n = 3)"), "{raw:?}");
+    let c6 = find("forced switching starts");
+    assert_eq!(c6.verdict, Verdict::Pass, "{c6:?}");
+    assert!(c6.measured.contains("n = 3 at layer 2, α = 0.1)"), "{c6:?}");
     let w = write(&sweep, Spread::Iqr).unwrap();
     assert!(w.skipped.is_empty(), "{:?}", w.skipped);
     let md = std::fs::read_to_string(&w.path).unwrap();
     assert!(md.contains("## By controlled layer"), "{md}");
     assert!(
-        md.contains("| α = 0.17, layer 2 | 0,1,2 | 0.990 [0.990, 0.990] |"),
+        md.contains("| α = 0.1, layer 2 | 0,1,2 | 0.990 [0.990, 0.990] |"),
         "{md}"
     );
     assert!(
         md.contains(
-            "Best by median boundary F1: α = 0.1: layer 2 (0.990); α = 0.17: layer 2 (0.990)."
+            "Best by median boundary F1: α = 0.1: layer 2 (0.990); α = 0.17: layer 2 (0.980)."
         ),
         "{md}"
     );

@@ -118,6 +118,11 @@ fn an_identity_intervention_leaves_the_outputs_unchanged() {
         t.value(y).to_vec()
     };
     let plain = run(None);
+    // The model's forward is the transformer's own, which runs no intervention at all.
+    let mut t = Tape::new(&model.store);
+    let x = model.inputs(&mut t, &batch);
+    let y = model.net.forward(&mut t, x);
+    assert_eq!(t.value(y), &plain[..]);
     for l in 0..=model.layers() {
         assert_eq!(run(Some(l)), plain, "layer {l}");
     }

@@ -464,13 +464,16 @@ fn internal_rl_trains_the_policy_and_nothing_else() {
 }
 
 /// Every controlled layer 0 … L of a `ci`-preset base trains: a few metacontroller steps that
-/// move only its own weights, then an internal-RL iteration on it that moves its policy.
+/// move every one of its tensors (and nothing else), then an internal-RL iteration on it that
+/// moves its policy.
 #[test]
 fn every_controlled_layer_trains_at_the_ci_preset() {
     let mut c = Config::preset(Preset::Ci);
     c.data.star_episodes_per_task = 2;
     c.meta.steps = 4;
     c.meta.batch = 8;
+    // Without weight decay a tensor moves only where the NLL's gradient reaches it.
+    c.meta.weight_decay = 0.0;
     c.rl.task = "0".into(); // one colour: an untrained base often finds it first, so A ≠ 0
     c.rl.batch = 32;
     c.rl.episodes = 32;
@@ -494,10 +497,14 @@ fn every_controlled_layer_trains_at_the_ci_preset() {
             "layer {layer}: {parts:?}"
         );
         let changed = common::changed_only_under(&fresh, &m.base.store, "meta.");
-        assert!(
-            changed >= 3,
-            "layer {layer}: {changed} metacontroller tensors changed"
-        );
+        // The NLL's gradient reaches every part: embedder, history, encoder, switch, decoder.
+        let parts = m
+            .base
+            .store
+            .iter()
+            .filter(|(_, p)| p.name.starts_with("meta."))
+            .count();
+        assert_eq!(changed, parts, "layer {layer}: tensors moved");
         meta_job(&c, &m, &dir);
         let out = tmp.path().join(format!("rl-{layer}"));
         let report = rl::run(&c, &JobContext::detached(&out).with_upstream("meta", &dir)).unwrap();

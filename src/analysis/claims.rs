@@ -485,11 +485,13 @@ fn median<T>(runs: &[T], f: impl Fn(&T) -> f64) -> Stat {
     stat_of(&runs.iter().map(f).collect::<Vec<_>>())
 }
 
-/// The α C3 is checked at: the one internal RL used (the sweep's operating point), else the α
-/// with the best median F1 (an α grid without RL: the paper's reading is that a wide range of
-/// α lands in the aligned region, so the best one stands for it), with the reason.
+/// The α C3 (and C4, C6 where internal RL runs several) is checked at: the one internal RL
+/// used on the frozen base (the sweep's operating point), or of several the one with the best
+/// median F1; else the α with the best median F1 (an α grid without RL: the paper's reading is
+/// that a wide range of α lands in the aligned region, so the best one stands for it); with the
+/// reason.
 fn operating_alpha(sweep: &Sweep, frozen: &[(f64, Vec<&MetaRun>)]) -> Option<(f64, &'static str)> {
-    let rl_alpha = sweep
+    let rl_alphas: Vec<f64> = sweep
         .plan
         .jobs
         .iter()
@@ -497,18 +499,39 @@ fn operating_alpha(sweep: &Sweep, frozen: &[(f64, Vec<&MetaRun>)]) -> Option<(f6
         .map(|j| sweep.plan.job_config(j))
         .filter(|c| RlKind::of(c) == RlKind::Internal(Family::Frozen))
         .map(|c| c.meta.kl_weight)
-        .find(|a| frozen.iter().any(|(x, _)| x == a));
-    if let Some(a) = rl_alpha {
-        return Some((a, "the α internal RL uses"));
-    }
-    frozen
+        .collect();
+    let with_rl: Vec<&(f64, Vec<&MetaRun>)> = frozen
         .iter()
-        .max_by(|a, b| {
-            median(&a.1, |r| r.f1)
-                .median
-                .total_cmp(&median(&b.1, |r| r.f1).median)
-        })
-        .map(|(a, _)| (*a, "the α with the best median F1"))
+        .filter(|(a, _)| rl_alphas.contains(a))
+        .collect();
+    let best = |of: &[&(f64, Vec<&MetaRun>)]| {
+        of.iter()
+            .max_by(|a, b| {
+                median(&a.1, |r| r.f1)
+                    .median
+                    .total_cmp(&median(&b.1, |r| r.f1).median)
+            })
+            .map(|(a, _)| *a)
+    };
+    match with_rl.len() {
+        0 => best(&frozen.iter().collect::<Vec<_>>()).map(|a| (a, "the α with the best median F1")),
+        1 => Some((with_rl[0].0, "the α internal RL uses")),
+        _ => best(&with_rl).map(|a| (a, "of the α internal RL uses, the best median F1")),
+    }
+}
+
+/// The operating α ([`operating_alpha`]) of the frozen runs at L/2 where the layer varies.
+fn operating_alpha_of(sweep: &Sweep) -> Option<f64> {
+    let runs = at_paper_layer(meta_runs(sweep));
+    operating_alpha(sweep, &by_alpha(&runs, Family::Frozen)).map(|(a, _)| a)
+}
+
+/// Whether `values` hold more than one distinct value.
+pub fn varies<T: PartialEq>(mut values: impl Iterator<Item = T>) -> bool {
+    match values.next() {
+        Some(first) => values.any(|v| v != first),
+        None => false,
+    }
 }
 
 fn c3(sweep: &Sweep) -> Vec<Check> {
@@ -642,26 +665,38 @@ fn steering(config: &crate::Config) -> Option<(usize, f64)> {
 }
 
 /// The runs C4 and C6 compare: those on the post-training task ([`crate::stages::rl`]'s
-/// `post`), grouped by kind; internal RL only at L/2 (the paper's layer) when the sweep steers
-/// several layers.
+/// `post`), grouped by kind. Of a kind whose runs steer several layers, those at L/2 (the
+/// paper's layer); of one whose runs use several α, those at the operating α when it has any.
 fn post_task_runs(sweep: &Sweep) -> BTreeMap<RlKind, Vec<RlRun>> {
-    let runs: Vec<RlRun> = rl_runs(sweep)
-        .into_iter()
-        .filter(|r| r.task == "post")
-        .collect();
-    let layers: Vec<usize> = runs
-        .iter()
-        .filter_map(|r| r.steering.map(|s| s.0))
-        .collect();
-    let layered = layers.iter().any(|&l| l != layers[0]);
     let mut out: BTreeMap<RlKind, Vec<RlRun>> = BTreeMap::new();
-    for r in runs {
-        if layered && r.steering.is_some_and(|(l, _)| l != r.depth / 2) {
-            continue;
-        }
+    for r in rl_runs(sweep).into_iter().filter(|r| r.task == "post") {
         out.entry(r.kind).or_default().push(r);
     }
+    let operating = operating_alpha_of(sweep);
+    for runs in out.values_mut() {
+        if varies(runs.iter().filter_map(|r| r.steering.map(|s| s.0))) {
+            runs.retain(|r| r.steering.is_some_and(|(l, _)| l == r.depth / 2));
+        }
+        let alpha = |r: &RlRun| r.steering.map(|s| s.1);
+        if varies(runs.iter().map(alpha))
+            && let Some(a) = operating
+            && runs.iter().any(|r| alpha(r) == Some(a))
+        {
+            runs.retain(|r| alpha(r) == Some(a));
+        }
+    }
+    out.retain(|_, runs| !runs.is_empty());
     out
+}
+
+/// " at layer l, α = a" when every run of `runs` steers the same layer with the same α.
+fn steered_at(runs: &[&RlRun]) -> String {
+    match runs.first().and_then(|r| r.steering) {
+        Some((l, a)) if runs.iter().all(|r| r.steering == Some((l, a))) => {
+            format!(" at layer {l}, α = {a}")
+        }
+        _ => String::new(),
+    }
 }
 
 fn c4(sweep: &Sweep) -> Vec<Check> {
@@ -706,7 +741,8 @@ fn c4(sweep: &Sweep) -> Vec<Check> {
                     absent(sweep, "rl")
                 } else {
                     format!(
-                        "no finished {} run on the post task at this budget",
+                        "no finished {} run on the post task at this budget (at L/2 where the \
+                         layer varies)",
                         kind.name()
                     ) + &dropped(sweep, "rl", rl_runs(sweep).len())
                 };
@@ -714,9 +750,10 @@ fn c4(sweep: &Sweep) -> Vec<Check> {
             }
             let last = median(&same, |r| r.last);
             let measured = format!(
-                "final success {} (n = {}) after {} episodes",
+                "final success {} (n = {}{}) after {} episodes",
                 last.show(Spread::Iqr),
                 same.len(),
+                steered_at(&same),
                 same[0].episodes
             );
             let (threshold, pass) = if i == 0 {
@@ -770,7 +807,7 @@ impl FrontierGroup {
 pub fn frontiers(
     runs: &[MetaRun],
 ) -> Vec<(FrontierGroup, Result<Frontier, frontier::FrontierError>)> {
-    let layered = runs.iter().any(|r| r.layer != runs[0].layer);
+    let layered = varies(runs.iter().map(|r| r.layer));
     let mut groups: Vec<FrontierGroup> = runs
         .iter()
         .map(|r| FrontierGroup {
@@ -796,7 +833,7 @@ pub fn frontiers(
 /// The runs C3 and C5 read: all of them, or those at L/2 (the paper's layer, Tables A9–A10)
 /// when the sweep varies the controlled layer.
 fn at_paper_layer(runs: Vec<MetaRun>) -> Vec<MetaRun> {
-    if runs.iter().all(|r| r.layer == runs[0].layer) {
+    if !varies(runs.iter().map(|r| r.layer)) {
         return runs;
     }
     runs.into_iter()
@@ -964,9 +1001,10 @@ fn c6(sweep: &Sweep) -> Vec<Check> {
             claim: claims[0].into(),
             paper: PAPER,
             measured: format!(
-                "first-iteration success {} (n = {})",
+                "first-iteration success {} (n = {}{})",
                 initial.show(Spread::Iqr),
-                forced.len()
+                forced.len(),
+                steered_at(&forced.iter().collect::<Vec<_>>())
             ),
             threshold: format!("median > {} (chance ≈ 1e-6)", t::FORCED_START),
             verdict: Verdict::of(initial.median > t::FORCED_START),

@@ -306,7 +306,7 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
             plot::panels(
                 "Metacontroller by controlled layer",
                 "controlled layer (0 = embedding)",
-                &layer_panels(&rows, probe.as_ref().map(|p| p.1)),
+                &layer_panels(&rows, probe.as_ref()),
             ),
         );
     }
@@ -325,6 +325,12 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
     })
 }
 
+/// The by-layer table's columns, in [`layer_columns`]' order.
+const F1: usize = 0;
+const RATE: usize = 2;
+const DISTORTION: usize = 3;
+const RL_SUCCESS: usize = 4;
+
 /// The by-layer table's columns; [`layer_rows`] fills them in this order.
 fn layer_columns() -> Vec<Column> {
     [
@@ -333,21 +339,33 @@ fn layer_columns() -> Vec<Column> {
         ("rate (nats/step)", "meta", "metrics.rate"),
         ("distortion (nats/step)", "meta", "metrics.distortion"),
         ("internal RL success", "rl", "curve.last"),
-        ("probe accuracy", "probe", "layers.val_acc"),
+        ("probe accuracy", "probe", "layers[layer].val_acc"),
     ]
     .iter()
     .map(|(h, stage, p)| Column::new(h, stage, p))
     .collect()
 }
 
-/// One row of the by-layer table: its α and controlled layer, and the table row.
+/// One row of the by-layer table: the base's depth L, the α and the controlled layer of its
+/// runs, and the table row.
 struct LayerRow {
+    depth: usize,
     alpha: f64,
     layer: usize,
     row: table::Row,
 }
 
-/// Per (α, controlled layer) of the frozen-base runs, ascending: the [`layer_columns`]
+impl LayerRow {
+    /// The series a row belongs to: its α, and L where the sweep varies the depth.
+    fn series(&self, depths: bool) -> String {
+        match depths {
+            true => format!("L = {}, α = {}", self.depth, self.alpha),
+            false => format!("α = {}", self.alpha),
+        }
+    }
+}
+
+/// Per (L, α, controlled layer) of the frozen-base runs, ascending: the [`layer_columns`]
 /// statistics over seeds. None unless those runs control more than one layer.
 fn layer_rows(
     metas: &[MetaRun],
@@ -358,18 +376,20 @@ fn layer_rows(
         .iter()
         .filter(|r| r.family == Family::Frozen)
         .collect();
-    if frozen.iter().all(|r| r.layer == frozen[0].layer) {
+    if !claims::varies(frozen.iter().map(|r| r.layer)) {
         return None;
     }
-    let mut keys: Vec<(f64, usize)> = frozen.iter().map(|r| (r.alpha, r.layer)).collect();
-    keys.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let depths = claims::varies(frozen.iter().map(|r| r.depth));
+    let mut keys: Vec<(usize, f64, usize)> =
+        frozen.iter().map(|r| (r.depth, r.alpha, r.layer)).collect();
+    keys.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
     keys.dedup();
     let rows = keys
         .into_iter()
-        .map(|(alpha, layer)| {
+        .map(|(depth, alpha, layer)| {
             let runs: Vec<&MetaRun> = frozen
                 .iter()
-                .filter(|r| r.alpha == alpha && r.layer == layer)
+                .filter(|r| (r.depth, r.alpha, r.layer) == (depth, alpha, layer))
                 .copied()
                 .collect();
             let stat =
@@ -377,47 +397,63 @@ fn layer_rows(
             let rl: Vec<f64> = rls
                 .iter()
                 .filter(|r| r.kind == RlKind::Internal(Family::Frozen) && r.task == "post")
-                .filter(|r| r.steering == Some((layer, alpha)))
+                .filter(|r| r.depth == depth && r.steering == Some((layer, alpha)))
                 .map(|r| r.last)
                 .collect();
             let mut seeds: Vec<u64> = runs.iter().map(|r| r.seed).collect();
             seeds.sort();
-            let row = table::Row {
-                condition: format!("α = {alpha}, layer {layer}"),
-                seeds,
-                cells: vec![
-                    stat(|r| r.f1),
-                    stat(|r| r.switches),
-                    stat(|r| r.rate),
-                    stat(|r| r.distortion),
-                    Stat::of(&rl),
-                    probe.and_then(|p| p.get(&layer).copied()),
-                ],
+            let mut r = LayerRow {
+                depth,
+                alpha,
+                layer,
+                row: table::Row {
+                    condition: String::new(),
+                    seeds,
+                    cells: vec![
+                        stat(|r| r.f1),
+                        stat(|r| r.switches),
+                        stat(|r| r.rate),
+                        stat(|r| r.distortion),
+                        Stat::of(&rl),
+                        // One probe job per sweep: its depth is the runs' when it does not vary.
+                        probe
+                            .filter(|_| !depths)
+                            .and_then(|p| p.get(&layer).copied()),
+                    ],
+                },
             };
-            LayerRow { alpha, layer, row }
+            r.row.condition = format!("{}, layer {layer}", r.series(depths));
+            r
         })
         .collect();
     Some(rows)
 }
 
-/// The α values of `rows`, ascending.
-fn layer_alphas(rows: &[LayerRow]) -> Vec<f64> {
-    let mut alphas: Vec<f64> = rows.iter().map(|r| r.alpha).collect();
-    alphas.dedup();
-    alphas
+/// The series of `rows` ([`LayerRow::series`]), in row order.
+fn layer_series(rows: &[LayerRow]) -> Vec<String> {
+    let depths = claims::varies(rows.iter().map(|r| r.depth));
+    let mut out: Vec<String> = Vec::new();
+    for r in rows {
+        let name = r.series(depths);
+        if !out.contains(&name) {
+            out.push(name);
+        }
+    }
+    out
 }
 
-/// Which layer is best per α by median F1 and by median internal-RL success (the paper reads
-/// mid-depth as best for both), one sentence per measure; ties list every best layer.
+/// Which layer is best per series by median F1 and by median internal-RL success (the paper
+/// reads mid-depth as best for both), one sentence per measure; ties list every best layer.
 fn layer_reading(rows: &[LayerRow]) -> String {
+    let depths = claims::varies(rows.iter().map(|r| r.depth));
     let mut md = String::new();
-    for (col, what) in [(0, "boundary F1"), (4, "internal-RL success")] {
-        let parts: Vec<String> = layer_alphas(rows)
+    for (col, what) in [(F1, "boundary F1"), (RL_SUCCESS, "internal-RL success")] {
+        let parts: Vec<String> = layer_series(rows)
             .into_iter()
-            .filter_map(|alpha| {
+            .filter_map(|name| {
                 let v: Vec<(usize, f64)> = rows
                     .iter()
-                    .filter(|r| r.alpha == alpha)
+                    .filter(|r| r.series(depths) == name)
                     .filter_map(|r| Some((r.layer, r.row.cells[col]?.median)))
                     .collect();
                 let best = v.iter().map(|x| x.1).reduce(f64::max)?;
@@ -426,11 +462,7 @@ fn layer_reading(rows: &[LayerRow]) -> String {
                     .filter(|x| x.1 == best)
                     .map(|x| x.0.to_string())
                     .collect();
-                Some(format!(
-                    "α = {alpha}: layer {} ({})",
-                    at.join(", "),
-                    fmt(best)
-                ))
+                Some(format!("{name}: layer {} ({})", at.join(", "), fmt(best)))
             })
             .collect();
         if !parts.is_empty() {
@@ -440,30 +472,26 @@ fn layer_reading(rows: &[LayerRow]) -> String {
     md
 }
 
-/// The by-layer figure's panels: one per metric with one series per α, then the probe's
-/// accuracy with `chance`; a panel without data is left out.
-fn layer_panels(rows: &[LayerRow], chance: Option<f64>) -> Vec<plot::Panel> {
+/// The by-layer figure's panels: one per metric with one series per α (and L), then the probe's
+/// accuracy by layer with chance; a panel without data is left out.
+fn layer_panels(
+    rows: &[LayerRow],
+    probe: Option<&(BTreeMap<usize, Stat>, f64, usize)>,
+) -> Vec<plot::Panel> {
+    let depths = claims::varies(rows.iter().map(|r| r.depth));
     let series = |col: usize| -> Vec<Band> {
-        layer_alphas(rows)
+        layer_series(rows)
             .into_iter()
-            .map(|alpha| {
+            .map(|name| {
                 let points = rows
                     .iter()
-                    .filter(|r| r.alpha == alpha)
+                    .filter(|r| r.series(depths) == name)
                     .filter_map(|r| Some((r.layer as f64, r.row.cells[col]?)));
-                band_of(&format!("α = {alpha}"), points)
+                band_of(&name, points)
             })
             .filter(|b| !b.x.is_empty())
             .collect()
     };
-    // Every α's rows repeat the probe's numbers: take the first α's.
-    let first = rows.first().map(|r| r.alpha);
-    let probe = band_of(
-        "probe",
-        rows.iter()
-            .filter(|r| Some(r.alpha) == first)
-            .filter_map(|r| Some((r.layer as f64, r.row.cells[5]?))),
-    );
     let panel = |title: &str, y_label: &str, y_range, series: Vec<Band>, reference| plot::Panel {
         title: title.into(),
         y_label: y_label.into(),
@@ -472,26 +500,34 @@ fn layer_panels(rows: &[LayerRow], chance: Option<f64>) -> Vec<plot::Panel> {
         reference,
     };
     let unit = Some((0.0, 1.0));
-    let probe = (!probe.x.is_empty()).then_some(probe);
-    let chance = chance.map(|c| ("chance".to_string(), c));
+    let (probe, chance) = match probe.filter(|_| !depths) {
+        Some((layers, chance, _)) => (
+            vec![band_of(
+                "probe",
+                layers.iter().map(|(l, s)| (*l as f64, *s)),
+            )],
+            Some(("chance".to_string(), *chance)),
+        ),
+        None => (vec![], None),
+    };
     [
-        panel("boundary F1 of β", "F1", unit, series(0), None),
-        panel("rate: KL", "nats/step", None, series(2), None),
-        panel("distortion: action NLL", "nats/step", None, series(3), None),
+        panel("boundary F1 of β", "F1", unit, series(F1), None),
+        panel("rate: KL", "nats/step", None, series(RATE), None),
+        panel(
+            "distortion: action NLL",
+            "nats/step",
+            None,
+            series(DISTORTION),
+            None,
+        ),
         panel(
             "internal RL: final success on the post-training task",
             "success rate",
             unit,
-            series(4),
+            series(RL_SUCCESS),
             None,
         ),
-        panel(
-            "subgoal probe",
-            "held-out accuracy",
-            unit,
-            probe.into_iter().collect(),
-            chance,
-        ),
+        panel("subgoal probe", "held-out accuracy", unit, probe, chance),
     ]
     .into_iter()
     .filter(|p| !p.series.is_empty())
