@@ -415,6 +415,21 @@ fn meta_job(c: &Config, m: &MetaModel, dir: &std::path::Path) {
     std::fs::write(dir.join("config.toml"), c.to_toml()).unwrap();
 }
 
+/// How many tensors of the internal-RL policy in the rl job folder `out` differ from the
+/// policy's initialisation (and that only `policy.` tensors are in it).
+fn policy_tensors_moved(c: &Config, out: &std::path::Path) -> usize {
+    let fresh = rl::policy::GaussianPolicy::new(
+        c.base.width,
+        c.meta.n_z,
+        c.rl.policy_hidden,
+        &mut ChaCha8Rng::seed_from_u64(rl::INIT.seed(c.rl.seed, &[])),
+    )
+    .unwrap();
+    let mut trained = fresh.clone();
+    tempo::tensor::io::load(&mut trained.store, &out.join(rl::WEIGHTS)).unwrap();
+    common::changed_only_under(&fresh.store, &trained.store, "policy.")
+}
+
 #[test]
 fn internal_rl_trains_the_policy_and_nothing_else() {
     let mut c = config();
@@ -439,16 +454,7 @@ fn internal_rl_trains_the_policy_and_nothing_else() {
         before
     );
     // The policy moved away from its initialisation (its mean head starts at zero).
-    let fresh = rl::policy::GaussianPolicy::new(
-        c.base.width,
-        c.meta.n_z,
-        c.rl.policy_hidden,
-        &mut ChaCha8Rng::seed_from_u64(rl::INIT.seed(c.rl.seed, &[])),
-    )
-    .unwrap();
-    let mut trained = fresh.clone();
-    tempo::tensor::io::load(&mut trained.store, &out.join(rl::WEIGHTS)).unwrap();
-    let changed = common::changed_only_under(&fresh.store, &trained.store, "policy.");
+    let changed = policy_tensors_moved(&c, &out);
     assert!(changed >= 3, "{changed} policy tensors changed");
     let lines = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 2, "one line per iteration");
@@ -509,16 +515,7 @@ fn every_controlled_layer_trains_at_the_ci_preset() {
         let out = tmp.path().join(format!("rl-{layer}"));
         let report = rl::run(&c, &JobContext::detached(&out).with_upstream("meta", &dir)).unwrap();
         assert_eq!(report.greedy.stats.episodes, c.rl.eval_episodes);
-        let policy = rl::policy::GaussianPolicy::new(
-            c.base.width,
-            c.meta.n_z,
-            c.rl.policy_hidden,
-            &mut ChaCha8Rng::seed_from_u64(rl::INIT.seed(c.rl.seed, &[])),
-        )
-        .unwrap();
-        let mut trained = policy.clone();
-        tempo::tensor::io::load(&mut trained.store, &out.join(rl::WEIGHTS)).unwrap();
-        let moved = common::changed_only_under(&policy.store, &trained.store, "policy.");
+        let moved = policy_tensors_moved(&c, &out);
         assert!(moved >= 3, "layer {layer}: {moved} policy tensors moved");
     }
 }

@@ -346,23 +346,14 @@ fn layer_columns() -> Vec<Column> {
     .collect()
 }
 
-/// One row of the by-layer table: the base's depth L, the α and the controlled layer of its
-/// runs, and the table row.
+/// One row of the by-layer table: the base's depth L, its series (the α, and L where the
+/// sweep varies the depth: one line per series in the figure), its controlled layer and the
+/// table row.
 struct LayerRow {
     depth: usize,
-    alpha: f64,
+    series: String,
     layer: usize,
     row: table::Row,
-}
-
-impl LayerRow {
-    /// The series a row belongs to: its α, and L where the sweep varies the depth.
-    fn series(&self, depths: bool) -> String {
-        match depths {
-            true => format!("L = {}, α = {}", self.depth, self.alpha),
-            false => format!("α = {}", self.alpha),
-        }
-    }
 }
 
 /// Per (L, α, controlled layer) of the frozen-base runs, ascending: the [`layer_columns`]
@@ -402,12 +393,15 @@ fn layer_rows(
                 .collect();
             let mut seeds: Vec<u64> = runs.iter().map(|r| r.seed).collect();
             seeds.sort();
-            let mut r = LayerRow {
+            let series = match depths {
+                true => format!("L = {depth}, α = {alpha}"),
+                false => format!("α = {alpha}"),
+            };
+            LayerRow {
                 depth,
-                alpha,
                 layer,
                 row: table::Row {
-                    condition: String::new(),
+                    condition: format!("{series}, layer {layer}"),
                     seeds,
                     cells: vec![
                         stat(|r| r.f1),
@@ -421,22 +415,19 @@ fn layer_rows(
                             .and_then(|p| p.get(&layer).copied()),
                     ],
                 },
-            };
-            r.row.condition = format!("{}, layer {layer}", r.series(depths));
-            r
+                series,
+            }
         })
         .collect();
     Some(rows)
 }
 
-/// The series of `rows` ([`LayerRow::series`]), in row order.
-fn layer_series(rows: &[LayerRow]) -> Vec<String> {
-    let depths = claims::varies(rows.iter().map(|r| r.depth));
-    let mut out: Vec<String> = Vec::new();
+/// The series of `rows`, in row order.
+fn layer_series(rows: &[LayerRow]) -> Vec<&str> {
+    let mut out: Vec<&str> = Vec::new();
     for r in rows {
-        let name = r.series(depths);
-        if !out.contains(&name) {
-            out.push(name);
+        if !out.contains(&r.series.as_str()) {
+            out.push(&r.series);
         }
     }
     out
@@ -445,7 +436,6 @@ fn layer_series(rows: &[LayerRow]) -> Vec<String> {
 /// Which layer is best per series by median F1 and by median internal-RL success (the paper
 /// reads mid-depth as best for both), one sentence per measure; ties list every best layer.
 fn layer_reading(rows: &[LayerRow]) -> String {
-    let depths = claims::varies(rows.iter().map(|r| r.depth));
     let mut md = String::new();
     for (col, what) in [(F1, "boundary F1"), (RL_SUCCESS, "internal-RL success")] {
         let parts: Vec<String> = layer_series(rows)
@@ -453,7 +443,7 @@ fn layer_reading(rows: &[LayerRow]) -> String {
             .filter_map(|name| {
                 let v: Vec<(usize, f64)> = rows
                     .iter()
-                    .filter(|r| r.series(depths) == name)
+                    .filter(|r| r.series == name)
                     .filter_map(|r| Some((r.layer, r.row.cells[col]?.median)))
                     .collect();
                 let best = v.iter().map(|x| x.1).reduce(f64::max)?;
@@ -485,9 +475,9 @@ fn layer_panels(
             .map(|name| {
                 let points = rows
                     .iter()
-                    .filter(|r| r.series(depths) == name)
+                    .filter(|r| r.series == name)
                     .filter_map(|r| Some((r.layer as f64, r.row.cells[col]?)));
-                band_of(&name, points)
+                band_of(name, points)
             })
             .filter(|b| !b.x.is_empty())
             .collect()
