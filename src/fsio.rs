@@ -66,3 +66,28 @@ pub fn lock_folder(dir: &Path) -> Result<FolderLock> {
     write!(file, "pid {}", std::process::id())?;
     Ok(FolderLock { _file: file })
 }
+
+/// Copies the folder `from` into `to` (which must not exist), files and subfolders alike; a
+/// symbolic link is refused rather than followed, so a copy never reaches outside `from`.
+pub fn copy_tree(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir(to).with_context(|| format!("cannot create {}", to.display()))?;
+    for entry in
+        std::fs::read_dir(from).with_context(|| format!("cannot read {}", from.display()))?
+    {
+        let entry = entry.with_context(|| format!("cannot read {}", from.display()))?;
+        let (src, dst) = (entry.path(), to.join(entry.file_name()));
+        let kind = entry.file_type()?;
+        if kind.is_dir() {
+            copy_tree(&src, &dst)?;
+        } else if kind.is_file() {
+            std::fs::copy(&src, &dst)
+                .with_context(|| format!("cannot copy {} to {}", src.display(), dst.display()))?;
+        } else {
+            bail!(
+                "{} is not a plain file or folder: not copied",
+                src.display()
+            );
+        }
+    }
+    Ok(())
+}

@@ -615,3 +615,95 @@ fn a_double_ctrl_c_still_refreshes_the_index() {
     assert_eq!(index.lines().count(), 4, "{index}");
     assert!(index.contains("alpha-"), "{index}");
 }
+
+#[test]
+fn reuse_copies_another_stores_finished_jobs_and_runs_only_the_rest() {
+    let dir = tempfile::tempdir().unwrap();
+    write_sweep(dir.path(), 2, 0);
+    run(dir.path(), &["run", "s.toml"]);
+    let source = dir.path().join("results/s");
+    let before = done_jobs(&source);
+    assert_eq!(before.len(), 3);
+    // Sweep `t` is `s` with a third seed: alpha and two betas are the same computations.
+    write_sweep(dir.path(), 3, 0);
+    let text = std::fs::read_to_string(dir.path().join("s.toml")).unwrap();
+    std::fs::write(
+        dir.path().join("t.toml"),
+        text.replace("name = \"s\"", "name = \"t\""),
+    )
+    .unwrap();
+    let out = run(dir.path(), &["run", "t.toml", "--reuse", "results/s"]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("reused 3 jobs from results/s (alpha 1, beta 2)"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("ran 1, already done 3"), "{stdout}");
+    let started = counts(dir.path(), "start ");
+    assert_eq!(started.len(), 4, "{started:?}");
+    assert!(
+        started.values().all(|&n| n == 1),
+        "nothing ran twice: {started:?}"
+    );
+    let target = dir.path().join("results/t");
+    let after = done_jobs(&target);
+    assert_eq!(after.len(), 4);
+    for id in &before {
+        let read = |store: &Path, file: &str| {
+            std::fs::read_to_string(store.join("jobs").join(id).join(file)).unwrap()
+        };
+        assert_eq!(read(&source, "out.txt"), read(&target, "out.txt"), "{id}");
+        let copied: serde_json::Value = serde_json::from_str(&read(&target, "job.json")).unwrap();
+        let store = copied["reused_from"]["store"].as_str().unwrap();
+        assert!(store.ends_with("results/s"), "{store}");
+        assert!(
+            !read(&source, "job.json").contains("reused_from"),
+            "the source is only read"
+        );
+    }
+    assert_eq!(done_jobs(&source), before);
+    let log = std::fs::read_to_string(target.join("runs.jsonl")).unwrap();
+    let line: serde_json::Value = serde_json::from_str(log.lines().last().unwrap()).unwrap();
+    assert_eq!(
+        (line["ran"].as_u64(), line["reused"].as_u64()),
+        (Some(1), Some(3))
+    );
+    // Again: nothing left to copy or run.
+    let again = run(dir.path(), &["run", "t.toml", "--reuse", "results/s"]);
+    assert!(String::from_utf8_lossy(&again.stdout).contains("reused 0 jobs from results/s\n"));
+
+    let refused = |args: &[&str], why: &str| {
+        let out = tempo().current_dir(dir.path()).args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(why),
+            "{args:?}: {err}"
+        );
+    };
+    refused(
+        &["run", "t.toml", "--reuse", "results/nowhere"],
+        "not a sweep store",
+    );
+    refused(
+        &["run", "t.toml", "--reuse", "results/t"],
+        "this sweep's own store",
+    );
+    // A source job whose recorded hash is not the plan's is refused, and nothing is copied.
+    let alpha = before.iter().find(|j| j.starts_with("alpha-")).unwrap();
+    let desc = source.join("jobs").join(alpha).join("job.json");
+    let text = std::fs::read_to_string(&desc).unwrap();
+    let hash = serde_json::from_str::<serde_json::Value>(&text).unwrap()["hash"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    std::fs::write(&desc, text.replace(&hash, &"0".repeat(64))).unwrap();
+    std::fs::write(
+        dir.path().join("u.toml"),
+        std::fs::read_to_string(dir.path().join("t.toml"))
+            .unwrap()
+            .replace("name = \"t\"", "name = \"u\""),
+    )
+    .unwrap();
+    refused(&["run", "u.toml", "--reuse", "results/s"], "not reused");
+    assert!(done_jobs(&dir.path().join("results/u")).is_empty());
+}

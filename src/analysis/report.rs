@@ -734,19 +734,21 @@ fn provenance(sweep: &Sweep) -> String {
     if log.is_empty() {
         md += "No invocation log (`runs.jsonl`): the store was made before tempo recorded one.\n";
     } else {
-        md += "| command | commit | started (UTC) | wall | ran | failed |\n|---|---|---|---|---|---|\n";
+        md += "| command | commit | started (UTC) | wall | ran | reused | failed |\n|---|---|---|---|---|---|---|\n";
         let mut total = 0.0;
         for r in &log {
             let s = r["seconds"].as_f64().unwrap_or(0.0);
             total += s;
             let _ = writeln!(
                 md,
-                "| `{}` | {} | {} | {:.0} s | {} | {} |",
+                "| `{}` | {} | {} | {:.0} s | {} | {} | {} |",
                 r["command"].as_str().unwrap_or("?"),
                 r["commit"].as_str().unwrap_or("?"),
                 r["started"].as_str().unwrap_or("?"),
                 s,
                 r["ran"],
+                // Logs written before `--reuse` existed reused nothing.
+                r["reused"].as_u64().unwrap_or(0),
                 r["failed"]
             );
         }
@@ -779,6 +781,8 @@ pub struct Invocation {
     pub seconds: f64,
     pub ran: usize,
     pub failed: usize,
+    /// Jobs copied in from other stores (`--reuse`) rather than run.
+    pub reused: usize,
 }
 
 /// Appends an invocation to the store's `runs.jsonl` (appended, never rewritten): the command
@@ -798,6 +802,7 @@ pub fn record_invocation(root: &Path, inv: &Invocation) -> Result<()> {
         "seconds": inv.seconds,
         "ran": inv.ran,
         "failed": inv.failed,
+        "reused": inv.reused,
     });
     let path = root.join(RUNS_LOG);
     let mut f = std::fs::OpenOptions::new()

@@ -41,11 +41,80 @@ pub struct PlanArgs {
     pub all: bool,
 }
 
+/// Finished jobs to take from other stores instead of computing them again.
+#[derive(clap::Args, Clone, Debug)]
+pub struct ReuseArgs {
+    /// Before running, copy in every job of this plan that the store STORE has finished
+    /// (repeatable; the first store holding a job gives it). A job's id is the hash of its
+    /// stage, config section and upstream jobs, so an equal id is the same computation: e.g.
+    /// `--reuse results/paper-grid` gives sweeps/layers.toml its dataset, base model, probe and
+    /// layer-2 metacontrollers. The other store is only read.
+    #[arg(long, value_name = "STORE")]
+    pub reuse: Vec<PathBuf>,
+}
+
+impl ReuseArgs {
+    /// Copies the plan's jobs that a `--reuse` store has finished and `store` has not (in plan
+    /// order, so upstream before downstream), skipping any that a process is running here; says
+    /// what it took from where and returns how many.
+    fn apply(&self, l: &Loaded, store: &Store) -> Result<usize> {
+        let here = std::fs::canonicalize(store.root()).ok();
+        let mut sources = Vec::new();
+        for path in &self.reuse {
+            if !path.join("jobs").is_dir() {
+                bail!(
+                    "--reuse {}: not a sweep store (no jobs/ folder); name a store such as \
+                     results/paper-grid",
+                    path.display()
+                );
+            }
+            if std::fs::canonicalize(path).ok() == here {
+                bail!("--reuse {}: that is this sweep's own store", path.display());
+            }
+            sources.push((path, Store::at(path), std::collections::BTreeMap::new()));
+        }
+        let mut total = 0;
+        for (j, job) in l.plan.jobs.iter().enumerate() {
+            if store.is_done(&job.id) {
+                continue;
+            }
+            let Some((_, from, counts)) = sources.iter_mut().find(|s| s.1.is_done(&job.id)) else {
+                continue;
+            };
+            let Some(lock) = store.try_lock(&job.id)? else {
+                continue;
+            };
+            let spec = l.plan.spec(j, &l.registry)?;
+            store
+                .reuse(from, &spec, &lock)
+                .with_context(|| format!("cannot reuse job {}", job.id))?;
+            *counts.entry(spec.stage).or_insert(0usize) += 1;
+            total += 1;
+        }
+        for (path, _, counts) in &sources {
+            let n: usize = counts.values().sum();
+            let by_stage: Vec<String> = counts.iter().map(|(s, c)| format!("{s} {c}")).collect();
+            println!(
+                "reused {n} jobs from {}{}",
+                path.display(),
+                if n > 0 {
+                    format!(" ({})", by_stage.join(", "))
+                } else {
+                    String::new()
+                }
+            );
+        }
+        Ok(total)
+    }
+}
+
 /// `tempo run`: run the sweep's unfinished jobs on this machine.
 #[derive(clap::Args, Clone, Debug)]
 pub struct RunArgs {
     #[command(flatten)]
     pub sweep: SweepArgs,
+    #[command(flatten)]
+    pub reuse: ReuseArgs,
     /// Jobs at once, at most [default: one per core]. A job that starts gets the cores free at
     /// that moment, shared with the jobs starting beside it: a lone job gets them all, a wide
     /// level runs one job per core; cores no ready job can use go to the running jobs
@@ -81,6 +150,8 @@ pub struct StatusArgs {
 pub struct SubmitArgs {
     #[command(flatten)]
     pub sweep: SweepArgs,
+    #[command(flatten)]
+    pub reuse: ReuseArgs,
     /// Extra attempts inside each array task.
     #[arg(long, default_value_t = 0)]
     pub retries: usize,
@@ -215,6 +286,8 @@ impl RunArgs {
         let l = load(&self.sweep, true)?;
         let store = Store::open(&l.store_path)?;
         l.save(&store)?;
+        let (started, commit) = (std::time::SystemTime::now(), commit());
+        let reused = self.reuse.apply(&l, &store)?;
         let indexed = store.clone();
         let stop = stop_flag_then(move || {
             if let Ok(plan) = indexed.load_plan() {
@@ -243,7 +316,6 @@ impl RunArgs {
             retries: self.retries,
             report,
         };
-        let (started, commit) = (std::time::SystemTime::now(), commit());
         let s = run_local(&l.plan, &store, &l.registry, &opts, &stop)?;
         for w in store.write_index(l.remembered())? {
             eprintln!("warning: {w}: the job is done but its index columns are blank");
@@ -254,6 +326,7 @@ impl RunArgs {
             seconds: s.seconds,
             ran: s.ran.len(),
             failed: s.failed.len(),
+            reused,
         };
         record_invocation(store.root(), &invocation)?;
         println!(
@@ -359,13 +432,14 @@ impl SubmitArgs {
         let l = load(&self.sweep, true)?;
         let store = Store::open(&l.store_path)?;
         l.save(&store)?;
+        let (started, commit) = (std::time::SystemTime::now(), commit());
+        let clock = std::time::Instant::now();
+        let reused = self.reuse.apply(&l, &store)?;
         let opts = SubmitOptions {
             retries: self.retries,
             dry_run: self.dry_run,
             tempo: std::env::current_exe().context("cannot locate the tempo binary")?,
         };
-        let (started, commit) = (std::time::SystemTime::now(), commit());
-        let clock = std::time::Instant::now();
         let submission = submit(&l.plan, &store, &l.registry, &l.spec.slurm, &opts)?;
         if submission.arrays.is_empty() {
             println!("nothing to submit: all {} jobs are done", l.plan.jobs.len());
@@ -394,6 +468,7 @@ impl SubmitArgs {
                 seconds: clock.elapsed().as_secs_f64(),
                 ran: submission.arrays.iter().map(|a| a.jobs.len()).sum(),
                 failed: states.iter().filter(|s| s.label() == "failed").count(),
+                reused,
             };
             record_invocation(store.root(), &invocation)?;
             print!("{}", status_text(store.root())?);

@@ -12,6 +12,7 @@
 //!                                stopped on request, marked `.stopped`)
 //! results/NAME/tmp/locks/ID.lock held while a process runs job ID
 //! results/NAME/tmp/failed/ID/    the last failed attempt of job ID: error.txt, log.txt
+//! results/NAME/tmp/reuse/        jobs being copied in from another store (`tempo run --reuse`)
 //! results/NAME/tmp/spec/ID.json  what job ID is (stage, config, upstream): what a worker runs,
 //!                                written when the job is handed to one
 //! results/NAME/tmp/slurm/        sbatch scripts, their job lists and task logs
@@ -266,6 +267,65 @@ impl Store {
             .with_context(|| format!("cannot move {} to {}", work.display(), dest.display()))?;
         fs::remove_dir_all(self.failed_dir(id)).ok();
         Ok(())
+    }
+
+    /// Copies job `job`, finished in the store `from`, into this one instead of running it
+    /// (`tempo run --reuse`). Equal ids mean equal stage, stage version, config section and
+    /// upstream ids; the full hash in the source's job.json is compared as well, so a
+    /// 64-bit id collision or a hand-edited folder is refused. The copy is made in `tmp/reuse/`
+    /// and renamed into `jobs/` whole, like a job that ran; its job.json gains `reused_from`
+    /// (the source store and when), and the source is only read.
+    pub fn reuse(&self, from: &Store, job: &JobSpec, lock: &JobLock) -> Result<()> {
+        let src = from.job_dir(&job.id);
+        let desc_path = src.join("job.json");
+        let text = fs::read_to_string(&desc_path)
+            .with_context(|| format!("cannot read {}", desc_path.display()))?;
+        let mut desc: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a job description", desc_path.display()))?;
+        let recorded = (desc["stage"].as_str(), desc["hash"].as_str());
+        anyhow::ensure!(
+            recorded == (Some(job.stage.as_str()), Some(job.hash.as_str())),
+            "{} records stage {:?} and hash {:?}, but this plan's job {} is stage {} with hash {}: \
+             not reused",
+            desc_path.display(),
+            recorded.0.unwrap_or("?"),
+            recorded.1.unwrap_or("?"),
+            job.id,
+            job.stage,
+            job.hash
+        );
+        let staging = self.root.join("tmp/reuse");
+        fs::create_dir_all(&staging)
+            .with_context(|| format!("cannot create {}", staging.display()))?;
+        // Copies of this job left by a killed process: the caller holds its lock, so no live one.
+        for e in fs::read_dir(&staging)?.flatten() {
+            if e.file_name()
+                .to_string_lossy()
+                .starts_with(&format!("{}.", job.id))
+            {
+                fs::remove_dir_all(e.path()).ok();
+            }
+        }
+        let copy = staging.join(format!("{}.{}", job.id, std::process::id()));
+        let copied = crate::fsio::copy_tree(&src, &copy).and_then(|()| {
+            let source = fs::canonicalize(from.root()).unwrap_or_else(|_| from.root().into());
+            let now = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0.0, |d| d.as_secs_f64());
+            desc["reused_from"] = serde_json::json!({
+                "store": source.display().to_string(),
+                "unix": now,
+            });
+            write_atomic(
+                &copy.join("job.json"),
+                serde_json::to_string_pretty(&desc)?.as_bytes(),
+            )?;
+            self.commit(&job.id, &copy, lock)
+        });
+        if copied.is_err() {
+            fs::remove_dir_all(&copy).ok();
+        }
+        copied
     }
 
     /// Keeps a failed attempt's folder (log, partial artifacts) with its error.
