@@ -946,26 +946,28 @@ fn c5(sweep: &Sweep) -> Vec<Check> {
             "no co-trained metacontroller at α > 0".into(),
         ));
     } else {
-        let collapsed: Vec<String> = cotrain
+        let switches: Vec<(f64, f64)> = cotrain
             .iter()
-            .filter(|(_, rs)| median(rs, |r| r.switches).median <= t::COLLAPSED_SWITCHES)
-            .map(|(a, _)| fmt(*a))
+            .map(|(a, rs)| (*a, median(rs, |r| r.switches).median))
             .collect();
-        let share = collapsed.len() as f64 / cotrain.len() as f64;
+        let collapsed = switches
+            .iter()
+            .filter(|(_, s)| *s <= t::COLLAPSED_SWITCHES)
+            .count();
+        let share = collapsed as f64 / cotrain.len() as f64;
+        let by_alpha: Vec<String> = switches
+            .iter()
+            .map(|(a, s)| format!("{}: {s:.2}", fmt(*a)))
+            .collect();
         out.push(Check {
             id: "C5",
             claim: claims[2].into(),
             paper: PAPER,
             measured: format!(
-                "collapsed (median ≤ {} switches/trajectory) at α = {} : {} of {} α > 0",
+                "{collapsed} of {} α > 0 collapsed to ≤ {} switches/trajectory (median by α, {})",
+                cotrain.len(),
                 t::COLLAPSED_SWITCHES,
-                if collapsed.is_empty() {
-                    "none".into()
-                } else {
-                    collapsed.join(", ")
-                },
-                collapsed.len(),
-                cotrain.len()
+                by_alpha.join(", ")
             ),
             threshold: format!("> {} of α", t::COLLAPSED_MOST),
             verdict: Verdict::of(share > t::COLLAPSED_MOST),
