@@ -632,6 +632,12 @@ fn reuse_copies_another_stores_finished_jobs_and_runs_only_the_rest() {
         text.replace("name = \"s\"", "name = \"t\""),
     )
     .unwrap();
+    let planned = run(dir.path(), &["plan", "t.toml", "--reuse", "results/s"]);
+    let planned = String::from_utf8_lossy(&planned.stdout);
+    assert!(
+        planned.contains("4 jobs, 0 done, 3 to copy from --reuse, 1 to run"),
+        "{planned}"
+    );
     let out = run(dir.path(), &["run", "t.toml", "--reuse", "results/s"]);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(

@@ -39,13 +39,15 @@ pub struct PlanArgs {
     /// Print every run, not just the first 50.
     #[arg(long)]
     pub all: bool,
+    #[command(flatten)]
+    pub reuse: ReuseArgs,
 }
 
 /// Finished jobs to take from other stores instead of computing them again.
 #[derive(clap::Args, Clone, Debug)]
 pub struct ReuseArgs {
     /// Before running, copy in every job of this plan that the store STORE has finished
-    /// (repeatable; the first store holding a job gives it). A job's id is the hash of its
+    /// (repeatable; the first store holding a job gives it; `tempo plan` counts them). A job's id is the hash of its
     /// stage, config section and upstream jobs, so an equal id is the same computation: e.g.
     /// `--reuse results/paper-grid` gives sweeps/layers.toml its dataset, base model, probe and
     /// layer-2 metacontrollers. The other store is only read.
@@ -54,11 +56,9 @@ pub struct ReuseArgs {
 }
 
 impl ReuseArgs {
-    /// Copies the plan's jobs that a `--reuse` store has finished and `store` has not (in plan
-    /// order, so upstream before downstream), skipping any that a process is running here; says
-    /// what it took from where and returns how many.
-    fn apply(&self, l: &Loaded, store: &Store) -> Result<usize> {
-        let here = std::fs::canonicalize(store.root()).ok();
+    /// The `--reuse` stores, each checked to be a store other than the one at `own`.
+    fn sources(&self, own: &Path) -> Result<Vec<(&Path, Store)>> {
+        let here = std::fs::canonicalize(own).ok();
         let mut sources = Vec::new();
         for path in &self.reuse {
             if !path.join("jobs").is_dir() {
@@ -68,11 +68,23 @@ impl ReuseArgs {
                     path.display()
                 );
             }
-            if std::fs::canonicalize(path).ok() == here {
+            if here.is_some() && std::fs::canonicalize(path).ok() == here {
                 bail!("--reuse {}: that is this sweep's own store", path.display());
             }
-            sources.push((path, Store::at(path), std::collections::BTreeMap::new()));
+            sources.push((path.as_path(), Store::at(path)));
         }
+        Ok(sources)
+    }
+
+    /// Copies the plan's jobs that a `--reuse` store has finished and `store` has not (in plan
+    /// order, so upstream before downstream), skipping any that a process is running here; says
+    /// what it took from where and returns how many.
+    fn apply(&self, l: &Loaded, store: &Store) -> Result<usize> {
+        let mut sources: Vec<_> = self
+            .sources(store.root())?
+            .into_iter()
+            .map(|(path, from)| (path, from, std::collections::BTreeMap::new()))
+            .collect();
         let mut total = 0;
         for (j, job) in l.plan.jobs.iter().enumerate() {
             if store.is_done(&job.id) {
@@ -243,6 +255,18 @@ impl PlanArgs {
         // Read-only: the store is only looked at, never created.
         let finished = Store::at(&l.store_path).done_ids();
         let done = |id: &str| finished.contains(id);
+        let sources: Vec<_> = self
+            .reuse
+            .sources(&l.store_path)?
+            .into_iter()
+            .map(|(_, s)| s.done_ids())
+            .collect();
+        let reusable = l
+            .plan
+            .jobs
+            .iter()
+            .filter(|j| !done(&j.id) && sources.iter().any(|s| s.contains(&j.id)))
+            .count();
         println!(
             "sweep {} (preset {}): {} runs, store {}",
             l.spec.name,
@@ -270,11 +294,16 @@ impl PlanArgs {
             println!("{stage:<10} {n:>7} {d:>7}");
         }
         let total_done: usize = counts.iter().map(|c| c.2).sum();
+        let from = if self.reuse.reuse.is_empty() {
+            String::new()
+        } else {
+            format!(", {reusable} to copy from --reuse")
+        };
         println!(
-            "{} jobs, {} done, {} to run",
+            "{} jobs, {} done{from}, {} to run",
             l.plan.jobs.len(),
             total_done,
-            l.plan.jobs.len() - total_done
+            l.plan.jobs.len() - total_done - reusable
         );
         Ok(())
     }
