@@ -96,6 +96,10 @@ impl ReuseArgs {
             let Some(lock) = store.try_lock(&job.id)? else {
                 continue;
             };
+            // Another process may have finished it between the look and the lock.
+            if store.is_done(&job.id) {
+                continue;
+            }
             let spec = l.plan.spec(j, &l.registry)?;
             store
                 .reuse(from, &spec, &lock)
