@@ -47,10 +47,10 @@ pub struct PlanArgs {
 #[derive(clap::Args, Clone, Debug)]
 pub struct ReuseArgs {
     /// Before running, copy in every job of this plan that the store STORE has finished
-    /// (repeatable; the first store holding a job gives it; `tempo plan` counts them). A job's id is the hash of its
-    /// stage, config section and upstream jobs, so an equal id is the same computation: e.g.
-    /// `--reuse results/paper-grid` gives sweeps/layers.toml its dataset, base model, probe and
-    /// layer-2 metacontrollers. The other store is only read.
+    /// (repeatable; the first store holding a job gives it; `tempo plan` counts them). A job's
+    /// id is the hash of its stage, config section and upstream jobs, so an equal id is the same
+    /// computation: e.g. `--reuse results/paper-grid` gives sweeps/layers.toml its dataset, base
+    /// model, probe and layer-2 metacontrollers. The other store is only read.
     #[arg(long, value_name = "STORE")]
     pub reuse: Vec<PathBuf>,
 }

@@ -51,6 +51,17 @@ fn resumable(dir: &Path) -> bool {
             .unwrap_or(false)
 }
 
+/// The folders `ID.PID` of job `id` in `dir`: one per process that worked on it there.
+fn attempts_of(dir: &Path, id: &str) -> Result<Vec<PathBuf>> {
+    let prefix = format!("{id}.");
+    Ok(fs::read_dir(dir)
+        .with_context(|| format!("cannot read {}", dir.display()))?
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .collect())
+}
+
 /// A sweep's result folder.
 #[derive(Clone, Debug)]
 pub struct Store {
@@ -223,17 +234,8 @@ impl Store {
     /// newest, if several) under this process's name, so the stage resumes there; every other
     /// stale folder is removed. The caller holds the job's lock, so no live process owns them.
     pub fn work_dir(&self, id: &str, _lock: &JobLock) -> Result<PathBuf> {
-        let work = self.root.join("tmp/work");
         let dir = self.work_dir_of(id, std::process::id());
-        let stale: Vec<PathBuf> = fs::read_dir(&work)?
-            .flatten()
-            .filter(|e| {
-                e.file_name()
-                    .to_string_lossy()
-                    .starts_with(&format!("{id}."))
-            })
-            .map(|e| e.path())
-            .collect();
+        let stale = attempts_of(&self.root.join("tmp/work"), id)?;
         let keep = stale
             .iter()
             .filter(|p| resumable(p))
@@ -298,13 +300,8 @@ impl Store {
         fs::create_dir_all(&staging)
             .with_context(|| format!("cannot create {}", staging.display()))?;
         // Copies of this job left by a killed process: the caller holds its lock, so no live one.
-        for e in fs::read_dir(&staging)?.flatten() {
-            if e.file_name()
-                .to_string_lossy()
-                .starts_with(&format!("{}.", job.id))
-            {
-                fs::remove_dir_all(e.path()).ok();
-            }
+        for stale in attempts_of(&staging, &job.id)? {
+            fs::remove_dir_all(stale).ok();
         }
         let copy = staging.join(format!("{}.{}", job.id, std::process::id()));
         let copied = crate::fsio::copy_tree(&src, &copy).and_then(|()| {
