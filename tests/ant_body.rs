@@ -5,12 +5,23 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::f32::consts::PI;
+use tempo::env::EnvConfig;
+use tempo::env::ant::Arena;
 use tempo::env::ant::body::{
-    ACTUATOR_JOINT, Ant, AntState, CAPSULE_RADIUS, DENSITY, JOINTS, LEG_DIRS, Solver, TORSO_RADIUS,
-    joint_axis, joint_range,
+    ACTUATOR_JOINT, Ant, AntState, CAPSULE_RADIUS, DENSITY, JOINTS, JointLimits, LEG_DIRS, Solver,
+    TORSO_RADIUS, joint_axis, joint_range,
 };
 
-const SOLVER: Solver = Solver { iterations: 4 };
+/// `--env ant`'s solver: one iteration, speculative limits.
+const SOLVER: Solver = Solver {
+    iterations: 1,
+    limits: JointLimits::Speculative,
+};
+/// rapier's own limits, at the fewest iterations that keep them within 2°.
+const RAPIER_LIMITS: Solver = Solver {
+    iterations: 4,
+    limits: JointLimits::Rapier,
+};
 
 fn capsule_mass(length: f32) -> f32 {
     let r = CAPSULE_RADIUS;
@@ -132,13 +143,13 @@ fn overshoot(ant: &Ant) -> f32 {
         .fold(0.0, f32::max)
 }
 
-#[test]
-fn joint_limits_hold_under_saturated_torque() {
+/// The largest excursion past any range under every actuator at +1, at −1, and bang-bang
+/// switching every few steps, from the rest pose (some hinges start at a bound), degrees.
+fn saturated_excursion(solver: Solver) -> f32 {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let mut worst = 0f32;
-    // Every actuator at +1, at −1, and bang-bang switching every few steps.
     for pattern in 0..4 {
-        let mut ant = Ant::new(&AntState::rest(0.0, 0.0, 0.0), SOLVER);
+        let mut ant = Ant::new(&AntState::rest(0.0, 0.0, 0.0), solver);
         let mut c = [0.0f32; JOINTS];
         for t in 0..200 {
             if t % 7 == 0 {
@@ -160,7 +171,38 @@ fn joint_limits_hold_under_saturated_torque() {
             worst = worst.max(overshoot(&ant));
         }
     }
-    assert!(worst < 2.0, "a joint left its range by {worst:.2}°");
+    worst
+}
+
+#[test]
+fn joint_limits_hold_under_saturated_torque() {
+    assert_eq!(
+        Arena::new(&EnvConfig::ant()).solver,
+        SOLVER,
+        "--env ant's solver is the one tested here"
+    );
+    for solver in [SOLVER, RAPIER_LIMITS] {
+        let worst = saturated_excursion(solver);
+        assert!(
+            worst < 2.0,
+            "{solver:?}: a joint left its range by {worst:.2}°"
+        );
+    }
+}
+
+#[test]
+fn a_speculative_limit_stops_a_hinge_rapiers_lets_through_at_one_iteration() {
+    // Why `--env ant` uses speculative limits: rapier's engage once a hinge has crossed, so at
+    // the same single iteration they let it a physics step's travel past.
+    let rapier = saturated_excursion(Solver {
+        iterations: 1,
+        limits: JointLimits::Rapier,
+    });
+    let speculative = saturated_excursion(SOLVER);
+    assert!(
+        rapier > 2.0 && speculative < 0.5 * rapier,
+        "rapier's limits {rapier:.2}°, speculative {speculative:.2}°"
+    );
 }
 
 #[test]
@@ -195,10 +237,8 @@ fn random_controls_never_explode() {
             worst = worst.max(overshoot(&ant));
         }
     }
-    // A limit engages once its joint has crossed it (rapier's multibody limits), so one physics
-    // substep at the joint's speed can carry it past: a few degrees at worst, never more.
     assert!(
-        worst < 5.0,
+        worst < 2.0,
         "a joint left its range by {worst:.2}° under random controls"
     );
 }

@@ -24,6 +24,7 @@ use serde::{Deserialize, Serialize};
 use std::any::Any;
 use std::sync::Arc;
 
+pub use ant::JointLimits;
 pub use tasks::Task;
 
 /// Which environment a configuration runs.
@@ -69,11 +70,15 @@ crate::section! {
         #[range = open(0.0, 100.0)]
         #[since = ANT_CELL]
         pub cell: f64,
-        /// Ant only: rapier's solver iterations per physics step (4 keeps the joint limits
-        /// within 2°; 1 is about 3× faster).
+        /// Ant only: rapier's solver iterations per physics step (`--env ant`: 1; 4 is 2.6×
+        /// slower, and what rapier's own joint limits need to stay within 2°).
         #[range = ints(1, 64)]
         #[since = 4]
         pub solver_iterations: usize,
+        /// Ant only: `speculative` (`--env ant`: impulses that stop a hinge at its bound
+        /// before it crosses) or `rapier` (rapier's limits, which engage once crossed).
+        #[since = JointLimits::Rapier]
+        pub joint_limits: JointLimits,
     }
 }
 
@@ -90,8 +95,10 @@ impl Section for EnvConfig {
             colours: 8,     // App. A.1.2: O = 8
             walls: 4,       // App. A.1.2: W = 4
             max_steps: 100, // App. A.1.2: T = 100
+            // The ant's keys at their `since` values (the grid reads none of them).
             cell: ANT_CELL,
             solver_iterations: 4,
+            joint_limits: JointLimits::Rapier,
         };
         match preset {
             Preset::Paper | Preset::Cpu => paper,
@@ -127,7 +134,8 @@ impl EnvConfig {
             walls: 1,       // App. A.2.2: W = 1
             max_steps: 500, // App. A.2.2: T = 500
             cell: ANT_CELL,
-            solver_iterations: 4,
+            solver_iterations: 1,
+            joint_limits: JointLimits::Speculative,
         }
     }
 

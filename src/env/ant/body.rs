@@ -19,13 +19,17 @@
 //! under 150 N·m on bodies of 40–70 g.) A motor torque is applied at every physics step as equal
 //! and opposite torques about the hinge's world-space axis on the two bodies it joins; projected
 //! through the multibody's Jacobian that is exactly a generalised force on that hinge and on no
-//! other degree of freedom.
+//! other degree of freedom. The hinges' ranges are held by speculative impulses before each
+//! physics step ([`JointLimits::Speculative`]), which keep them within 0.5° at one solver
+//! iteration, where rapier's own limits need four.
 //!
 //! Joint angles and velocities are in MuJoCo's `qpos` order (hip 1, ankle 1, …, hip 4, ankle 4);
 //! [`ACTUATOR_JOINT`] maps an actuator to its joint. docs/environments.md ("Ant-pinpad")
 //! describes the model and what differs from MuJoCo's soft contacts.
 
+use rapier3d::math::DVector;
 use rapier3d::prelude::*;
+use serde::{Deserialize, Serialize};
 
 /// Hinges (and actuators).
 pub const JOINTS: usize = 8;
@@ -87,8 +91,22 @@ pub fn joint_axis(j: usize) -> Vector {
 /// Solver settings of the simulation (the model itself is fixed).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Solver {
-    /// rapier's velocity-solver iterations per physics step (its default is 4).
+    /// rapier's solver iterations (substeps) per physics step (its default is 4).
     pub iterations: usize,
+    /// How the hinges' ranges are held.
+    pub limits: JointLimits,
+}
+
+/// How the hinges' ranges are held (docs/environments.md, "Joint limits").
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum JointLimits {
+    /// Impulses before each physics step that land a hinge about to cross a bound on it
+    /// ([`Ant`]'s `limit_lookahead`): within 0.5° at one solver iteration.
+    Speculative,
+    /// rapier's multibody limits, which engage once a hinge has crossed: 5° past at one
+    /// iteration, four iterations to stay within 2°.
+    Rapier,
 }
 
 /// A full state in MuJoCo's generalised coordinates.
@@ -185,6 +203,27 @@ pub struct Ant {
     multibody: MultibodyIndex,
     links: [usize; JOINTS],
     dofs: [usize; JOINTS],
+    limits: JointLimits,
+    /// Whether rapier has factored the augmented mass (at the first step).
+    factored: bool,
+    scratch: LimitScratch,
+}
+
+/// A hinge the next step would carry past a bound, and its impulse so far.
+struct Active {
+    dof: usize,
+    /// The velocity that lands it on the bound in one step, rad/s.
+    velocity: f32,
+    upper: bool,
+    impulse: f32,
+}
+
+/// Buffers of [`Ant::limit_lookahead`], kept between steps.
+struct LimitScratch {
+    predicted: DVector,
+    /// Column `k` of A⁻¹ at the k-th active hinge's degree of freedom.
+    columns: Vec<DVector>,
+    active: Vec<Active>,
 }
 
 /// Floor colliders are in group 1, the ant's in group 2: the ant touches the floor only, never
@@ -204,8 +243,8 @@ impl Ant {
         let floor_groups = InteractionGroups::new(FLOOR, BODY, InteractionTestMode::And);
         let body_groups = InteractionGroups::new(BODY, FLOOR, InteractionTestMode::And);
         world.insert(
-            RigidBodyBuilder::fixed().translation(Vector::new(0.0, 0.0, -0.5)),
-            ColliderBuilder::cuboid(1000.0, 1000.0, 0.5)
+            RigidBodyBuilder::fixed(),
+            ColliderBuilder::halfspace(rapier3d::na::Unit::new_unchecked(Vector::Z))
                 .friction(FRICTION)
                 .collision_groups(floor_groups),
         );
@@ -239,12 +278,13 @@ impl Ant {
                 .enumerate()
                 .map(|(i, (a, b, p))| (2 * leg + i, (a, b, p)))
             {
-                let [lo, hi] = joint_range(j);
-                let joint = RevoluteJointBuilder::new(joint_axis(j))
+                let mut joint = RevoluteJointBuilder::new(joint_axis(j))
                     .local_anchor1(anchor)
                     .local_anchor2(Vector::ZERO)
-                    .limits([lo, hi])
                     .contacts_enabled(false);
+                if solver.limits == JointLimits::Rapier {
+                    joint = joint.limits(joint_range(j));
+                }
                 world
                     .insert_multibody_joint(from, to, joint)
                     .expect("the ant's joints form a tree");
@@ -263,6 +303,7 @@ impl Ant {
             .get_multibody(multibody)
             .expect("the ant's multibody");
         let dofs = links.map(|l| mb.link(l).expect("a leg link").assembly_id());
+        let ndofs = mb.ndofs();
         let mut ant = Ant {
             world,
             torso,
@@ -272,6 +313,13 @@ impl Ant {
             multibody,
             links,
             dofs,
+            limits: solver.limits,
+            factored: false,
+            scratch: LimitScratch {
+                predicted: DVector::zeros(ndofs),
+                columns: vec![DVector::zeros(ndofs); JOINTS],
+                active: Vec::with_capacity(JOINTS),
+            },
         };
         ant.configure_multibody();
         ant.set_state(state);
@@ -421,6 +469,92 @@ impl Ant {
             self.world.bodies[self.child[j]].add_torque(t * axis, true);
             self.world.bodies[self.parent[j]].add_torque(-t * axis, true);
         }
+        // Before rapier's first step there is no factored mass matrix: that one step runs without
+        // limits (a fresh ant starts within its ranges, or is pushed back at the next step).
+        if self.limits == JointLimits::Speculative && self.factored {
+            self.limit_lookahead(torque);
+        }
         self.world.step();
+        self.factored = true;
+    }
+
+    /// The joint limits: the generalised impulse, applied before the step, that stops every
+    /// hinge the step would carry past its range at the range's end.
+    ///
+    /// rapier's own multibody limits engage only once a hinge has crossed its bound, so one
+    /// physics step at the hinge's speed ω carries it ω·dt past (5° at one solver iteration, and
+    /// four iterations, 2.6× the cost, to get under 2°). These limits are speculative instead, as
+    /// speculative contacts are: the step's velocity is predicted as v⁺ = v + dt·A⁻¹(τ − D v),
+    /// with A the multibody's augmented mass (mass matrix + armature + dt·damping, as rapier
+    /// factored it at the previous step), τ the hinge torques and D the hinge damping (gravity,
+    /// contacts and Coriolis terms are small beside 150 N·m and are left out). For the hinges
+    /// whose predicted angle q + dt·v⁺ leaves [lo, hi], projected Gauss–Seidel finds impulses λ
+    /// on those degrees of freedom that land each on its bound, λ ≤ 0 at an upper bound and ≥ 0
+    /// at a lower one (a limit only pushes), and v ← v + A⁻¹λ moves every coupled degree of
+    /// freedom as that impulse would. A hinge already past its bound (an initial state, or what
+    /// the prediction left out) is brought back to it within the step. docs/environments.md,
+    /// "Joint limits", has the measured excursions.
+    fn limit_lookahead(&mut self, torque: &[f32; JOINTS]) {
+        /// Gauss–Seidel sweeps over the active hinges (they couple only through the torso).
+        const SWEEPS: usize = 4;
+        let angles = self.angles();
+        let dofs = self.dofs;
+        let scratch = &mut self.scratch;
+        let mb = self
+            .world
+            .multibody_joints
+            .get_multibody_mut(self.multibody)
+            .expect("the ant's multibody");
+        let lu = mb.inv_augmented_mass();
+        let v = mb.generalized_velocity();
+        let predicted = &mut scratch.predicted;
+        predicted.fill(0.0);
+        for (j, &d) in dofs.iter().enumerate() {
+            predicted[d] = DT * (torque[j] - DAMPING * v[d]);
+        }
+        lu.solve_mut(predicted);
+        *predicted += v;
+        scratch.active.clear();
+        for (j, &d) in dofs.iter().enumerate() {
+            let [lo, hi] = joint_range(j);
+            let next = angles[j] + DT * predicted[d];
+            let (bound, upper) = if next > hi {
+                (hi, true)
+            } else if next < lo {
+                (lo, false)
+            } else {
+                continue;
+            };
+            let column = &mut scratch.columns[scratch.active.len()];
+            column.fill(0.0);
+            column[d] = 1.0;
+            lu.solve_mut(column);
+            scratch.active.push(Active {
+                dof: d,
+                velocity: (bound - angles[j]) / DT,
+                upper,
+                impulse: 0.0,
+            });
+        }
+        if scratch.active.is_empty() {
+            return;
+        }
+        for _ in 0..SWEEPS {
+            for (a, column) in scratch.active.iter_mut().zip(&scratch.columns) {
+                let wanted = a.impulse + (a.velocity - predicted[a.dof]) / column[a.dof];
+                let wanted = if a.upper {
+                    wanted.min(0.0)
+                } else {
+                    wanted.max(0.0)
+                };
+                predicted.axpy(wanted - a.impulse, column, 1.0);
+                a.impulse = wanted;
+            }
+        }
+        // rapier's step starts from the generalised velocities (the bodies' own are derived).
+        let mut v = mb.generalized_velocity_mut();
+        for (a, column) in scratch.active.iter().zip(&scratch.columns) {
+            v.axpy(a.impulse, column, 1.0);
+        }
     }
 }

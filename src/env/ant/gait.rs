@@ -37,13 +37,14 @@ pub struct Gait {
 }
 
 impl Default for Gait {
-    /// Chosen by a search on this machine (docs/environments.md): the pinpad expert's success
-    /// on 1.75 m cells was highest at 2.5 Hz and a hip swing of 0.5 rad.
+    /// Chosen by searches on this machine (docs/environments.md, "The expert"): the pinpad
+    /// expert on 1.75 m cells did best at 2.5 Hz, and under `--env ant`'s physics with these
+    /// swing and bend angles both noise-free and with the controls' noise of D.
     fn default() -> Gait {
         Gait {
-            hip: 0.5,
+            hip: 0.45,
             stance: 0.8,
-            lift: 0.55,
+            lift: 0.6,
             frequency: 2.5,
             kp: 1.0,
             kd: 0.05,

@@ -13,7 +13,7 @@ pub mod obs;
 pub mod pinpad;
 
 pub use batch::{AntPinpad, ExpertPolicy};
-pub use body::{Ant, AntState, STATE_DIM, Solver};
+pub use body::{Ant, AntState, JointLimits, STATE_DIM, Solver};
 pub use pinpad::{AntEpisode, Arena};
 
 use crate::env::grid::{Layout, render};

@@ -47,6 +47,7 @@ impl Arena {
             cell: cfg.cell as f32,
             solver: Solver {
                 iterations: cfg.solver_iterations,
+                limits: cfg.joint_limits,
             },
         }
     }
