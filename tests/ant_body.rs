@@ -17,11 +17,6 @@ const SOLVER: Solver = Solver {
     iterations: 1,
     limits: JointLimits::Speculative,
 };
-/// rapier's own limits, at the fewest iterations that keep them within 2°.
-const RAPIER_LIMITS: Solver = Solver {
-    iterations: 4,
-    limits: JointLimits::Rapier,
-};
 
 fn capsule_mass(length: f32) -> f32 {
     let r = CAPSULE_RADIUS;
@@ -181,28 +176,44 @@ fn joint_limits_hold_under_saturated_torque() {
         SOLVER,
         "--env ant's solver is the one tested here"
     );
-    for solver in [SOLVER, RAPIER_LIMITS] {
-        let worst = saturated_excursion(solver);
-        assert!(
-            worst < 2.0,
-            "{solver:?}: a joint left its range by {worst:.2}°"
-        );
+    let worst = saturated_excursion(SOLVER);
+    assert!(worst < 1.0, "a joint left its range by {worst:.2}°");
+}
+
+#[test]
+fn a_saturated_hinge_comes_to_rest_on_its_bound() {
+    // Limits that stopped a hinge short of its bound would pass every excursion test.
+    for sign in [1.0f32, -1.0] {
+        let mut ant = Ant::new(&AntState::rest(0.0, 0.0, 0.0), SOLVER);
+        for _ in 0..20 {
+            ant.step(&[sign; JOINTS]);
+        }
+        for (j, a) in ant.angles().into_iter().enumerate() {
+            let [lo, hi] = joint_range(j);
+            let bound = if sign > 0.0 { hi } else { lo };
+            let gap = (a - bound).abs().to_degrees();
+            assert!(
+                gap < 0.5,
+                "control {sign}: joint {j} rests {gap:.2}° from its bound"
+            );
+        }
     }
 }
 
 #[test]
-fn a_speculative_limit_stops_a_hinge_rapiers_lets_through_at_one_iteration() {
-    // Why `--env ant` uses speculative limits: rapier's engage once a hinge has crossed, so at
-    // the same single iteration they let it a physics step's travel past.
-    let rapier = saturated_excursion(Solver {
-        iterations: 1,
-        limits: JointLimits::Rapier,
-    });
-    let speculative = saturated_excursion(SOLVER);
-    assert!(
-        rapier > 2.0 && speculative < 0.5 * rapier,
-        "rapier's limits {rapier:.2}°, speculative {speculative:.2}°"
-    );
+fn a_hinge_leaving_its_range_at_the_first_step_is_held() {
+    // Every hinge at its upper bound, moving out at 10 rad/s, in a state just set: the limits
+    // hold from the very first physics step (the mass matrix is factored by `set_state`).
+    let mut s = AntState::rest(0.0, 0.0, 0.0);
+    for j in 0..JOINTS {
+        s.angles[j] = joint_range(j)[1];
+        s.joint_vels[j] = 10.0;
+    }
+    let mut ant = Ant::new(&AntState::rest(0.0, 0.0, 0.0), SOLVER);
+    ant.set_state(&s);
+    ant.step(&[0.0; JOINTS]);
+    let after = overshoot(&ant);
+    assert!(after < 0.5, "one control step later {after:.2}° past");
 }
 
 #[test]
@@ -238,7 +249,7 @@ fn random_controls_never_explode() {
         }
     }
     assert!(
-        worst < 2.0,
+        worst < 1.0,
         "a joint left its range by {worst:.2}° under random controls"
     );
 }
@@ -314,4 +325,29 @@ fn a_state_set_is_the_state_read() {
         r.angvel,
         s.angvel
     );
+}
+
+#[test]
+fn a_hinge_started_past_its_range_is_put_back_on_its_bound() {
+    // Every hinge 10° past its upper bound (or its lower one, alternately), at rest: the first
+    // physics step moves it back onto the bound without giving it speed, so one control step
+    // later it is within its range and has not been thrown across it.
+    let mut s = AntState::rest(0.0, 0.0, 0.0);
+    let bound: [f32; JOINTS] = std::array::from_fn(|j| joint_range(j)[usize::from(j % 4 < 2)]);
+    for (j, angle) in s.angles.iter_mut().enumerate() {
+        let out = if j % 4 < 2 { 10f32 } else { -10f32 };
+        *angle = bound[j] + out.to_radians();
+    }
+    let mut ant = Ant::new(&s, SOLVER);
+    assert!(overshoot(&ant) > 9.9, "the state starts outside the ranges");
+    ant.step(&[0.0; JOINTS]);
+    let after = overshoot(&ant);
+    assert!(after < 0.5, "one control step later still {after:.2}° past");
+    for (j, (&a, &b)) in ant.angles().iter().zip(&bound).enumerate() {
+        let away = (a - b).abs().to_degrees();
+        assert!(
+            away < 3.0,
+            "joint {j} ended {away:.1}° from the bound it started past"
+        );
+    }
 }

@@ -70,8 +70,8 @@ crate::section! {
         #[range = open(0.0, 100.0)]
         #[since = ANT_CELL]
         pub cell: f64,
-        /// Ant only: rapier's solver iterations per physics step (`--env ant`: 1; 4 is 2.6×
-        /// slower, and what rapier's own joint limits need to stay within 2°).
+        /// Ant only: rapier's solver iterations per physics step (`--env ant`: 1; each one more
+        /// is a full substep).
         #[range = ints(1, 64)]
         #[since = 4]
         pub solver_iterations: usize,

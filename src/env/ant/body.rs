@@ -20,8 +20,8 @@
 //! and opposite torques about the hinge's world-space axis on the two bodies it joins; projected
 //! through the multibody's Jacobian that is exactly a generalised force on that hinge and on no
 //! other degree of freedom. The hinges' ranges are held by speculative impulses before each
-//! physics step ([`JointLimits::Speculative`]), which keep them within 0.5° at one solver
-//! iteration, where rapier's own limits need four.
+//! physics step ([`JointLimits::Speculative`]), which keep them within 0.4° at one solver
+//! iteration, where rapier's own limits are 2° past at four.
 //!
 //! Joint angles and velocities are in MuJoCo's `qpos` order (hip 1, ankle 1, …, hip 4, ankle 4);
 //! [`ACTUATOR_JOINT`] maps an actuator to its joint. docs/environments.md ("Ant-pinpad")
@@ -98,14 +98,14 @@ pub struct Solver {
 }
 
 /// How the hinges' ranges are held (docs/environments.md, "Joint limits").
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum JointLimits {
     /// Impulses before each physics step that land a hinge about to cross a bound on it
-    /// ([`Ant`]'s `limit_lookahead`): within 0.5° at one solver iteration.
+    /// ([`Ant`]'s `limit_lookahead`): within 0.4° at one solver iteration.
     Speculative,
-    /// rapier's multibody limits, which engage once a hinge has crossed: 5° past at one
-    /// iteration, four iterations to stay within 2°.
+    /// rapier's multibody limits, which engage once a hinge has crossed: 6° past at one
+    /// iteration, 2° at four.
     Rapier,
 }
 
@@ -204,8 +204,6 @@ pub struct Ant {
     links: [usize; JOINTS],
     dofs: [usize; JOINTS],
     limits: JointLimits,
-    /// Whether rapier has factored the augmented mass (at the first step).
-    factored: bool,
     scratch: LimitScratch,
 }
 
@@ -213,7 +211,7 @@ pub struct Ant {
 struct Active {
     dof: usize,
     /// The velocity that lands it on the bound in one step, rad/s.
-    velocity: f32,
+    target: f32,
     upper: bool,
     impulse: f32,
 }
@@ -221,6 +219,7 @@ struct Active {
 /// Buffers of [`Ant::limit_lookahead`], kept between steps.
 struct LimitScratch {
     predicted: DVector,
+    displacement: DVector,
     /// Column `k` of A⁻¹ at the k-th active hinge's degree of freedom.
     columns: Vec<DVector>,
     active: Vec<Active>,
@@ -232,8 +231,8 @@ const FLOOR: Group = Group::GROUP_1;
 const BODY: Group = Group::GROUP_2;
 
 impl Ant {
-    /// Builds the ant in `state` (hinge angles outside their ranges are kept: the limits push
-    /// them back in, as MuJoCo's would).
+    /// Builds the ant in `state` (hinge angles outside their ranges are kept: the limits put
+    /// them back at the first step).
     pub fn new(state: &AntState, solver: Solver) -> Ant {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::new(0.0, 0.0, -GRAVITY);
@@ -314,9 +313,9 @@ impl Ant {
             links,
             dofs,
             limits: solver.limits,
-            factored: false,
             scratch: LimitScratch {
                 predicted: DVector::zeros(ndofs),
+                displacement: DVector::zeros(ndofs),
                 columns: vec![DVector::zeros(ndofs); JOINTS],
                 active: Vec::with_capacity(JOINTS),
             },
@@ -385,6 +384,9 @@ impl Ant {
             }
         }
         mb.update_rigid_bodies(bodies, true);
+        // Factor the mass matrix at this pose (rapier otherwise does so only inside a step), so
+        // the speculative limits hold from the first step on.
+        mb.dof_inverse_inertia(bodies);
     }
 
     /// Hinge angles in the joint order, radians.
@@ -469,35 +471,39 @@ impl Ant {
             self.world.bodies[self.child[j]].add_torque(t * axis, true);
             self.world.bodies[self.parent[j]].add_torque(-t * axis, true);
         }
-        // Before rapier's first step there is no factored mass matrix: that one step runs without
-        // limits (a fresh ant starts within its ranges, or is pushed back at the next step).
-        if self.limits == JointLimits::Speculative && self.factored {
+        if self.limits == JointLimits::Speculative {
             self.limit_lookahead(torque);
         }
         self.world.step();
-        self.factored = true;
     }
 
-    /// The joint limits: the generalised impulse, applied before the step, that stops every
-    /// hinge the step would carry past its range at the range's end.
+    /// The joint limits, held before each physics step: a hinge past its bound is moved back
+    /// onto it, and a generalised impulse stops every hinge the step would carry past its range
+    /// at the range's end.
     ///
     /// rapier's own multibody limits engage only once a hinge has crossed its bound, so one
-    /// physics step at the hinge's speed ω carries it ω·dt past (5° at one solver iteration, and
-    /// four iterations, 2.6× the cost, to get under 2°). These limits are speculative instead, as
-    /// speculative contacts are: the step's velocity is predicted as v⁺ = v + dt·A⁻¹(τ − D v),
-    /// with A the multibody's augmented mass (mass matrix + armature + dt·damping, as rapier
-    /// factored it at the previous step), τ the hinge torques and D the hinge damping (gravity,
-    /// contacts and Coriolis terms are small beside 150 N·m and are left out). For the hinges
-    /// whose predicted angle q + dt·v⁺ leaves [lo, hi], projected Gauss–Seidel finds impulses λ
-    /// on those degrees of freedom that land each on its bound, λ ≤ 0 at an upper bound and ≥ 0
-    /// at a lower one (a limit only pushes), and v ← v + A⁻¹λ moves every coupled degree of
-    /// freedom as that impulse would. A hinge already past its bound (an initial state, or what
-    /// the prediction left out) is brought back to it within the step. docs/environments.md,
-    /// "Joint limits", has the measured excursions.
+    /// physics step at the hinge's speed ω carries it ω·dt past (6° at one solver iteration, and
+    /// still 2° at four, 2.9× the cost). These limits are speculative instead, as speculative
+    /// contacts are:
+    /// 1. a hinge past its bound (an initial state, or what step 2 left out) is put back onto
+    ///    it, a position correction that adds no velocity, as rapier's stabilisation is;
+    /// 2. the step's velocity is predicted as v⁺ = v + dt·A⁻¹(τ − D v), with A the multibody's
+    ///    augmented mass (mass matrix M̃ with armature, plus dt·damping; rapier factored it at
+    ///    the previous step, or [`Ant::set_state`] at this pose), τ the hinge torques and D the
+    ///    hinge damping (gravity, contacts and Coriolis terms are small beside 150 N·m and are
+    ///    left to the step);
+    /// 3. for the hinges whose predicted angle q + dt·v⁺ leaves [lo, hi], projected
+    ///    Gauss–Seidel finds impulses λ on those degrees of freedom that land each on its bound,
+    ///    λ ≤ 0 at an upper bound and ≥ 0 at a lower one (a limit only pushes), through the
+    ///    columns of A⁻¹, so the torso and the other legs take the reaction;
+    /// 4. the velocity changes by M̃⁻¹λ, which rapier's step (damping it by dt·A⁻¹D once more)
+    ///    turns into the A⁻¹λ that step 3 solved for; M̃⁻¹ ≈ A⁻¹ + dt·A⁻¹DA⁻¹ to first order.
+    ///
+    /// docs/environments.md, "Joint limits", has the measured excursions.
     fn limit_lookahead(&mut self, torque: &[f32; JOINTS]) {
         /// Gauss–Seidel sweeps over the active hinges (they couple only through the torso).
         const SWEEPS: usize = 4;
-        let angles = self.angles();
+        let mut angles = self.angles();
         let dofs = self.dofs;
         let scratch = &mut self.scratch;
         let mb = self
@@ -505,15 +511,39 @@ impl Ant {
             .multibody_joints
             .get_multibody_mut(self.multibody)
             .expect("the ant's multibody");
+
+        // 1. Back onto the bound.
+        let displacement = &mut scratch.displacement;
+        displacement.fill(0.0);
+        let mut moved = false;
+        for (j, &d) in dofs.iter().enumerate() {
+            let [lo, hi] = joint_range(j);
+            let held = angles[j].clamp(lo, hi);
+            if held != angles[j] {
+                displacement[d] = held - angles[j];
+                angles[j] = held;
+                moved = true;
+            }
+        }
+        if moved {
+            // The links' poses follow at the step's start, which runs forward kinematics from
+            // the joint coordinates (this step's contacts are found at the pose before).
+            mb.apply_displacements(displacement.as_slice());
+        }
+
+        // 2. The step's velocity without limits.
         let lu = mb.inv_augmented_mass();
+        let damping = mb.damping();
         let v = mb.generalized_velocity();
         let predicted = &mut scratch.predicted;
         predicted.fill(0.0);
         for (j, &d) in dofs.iter().enumerate() {
-            predicted[d] = DT * (torque[j] - DAMPING * v[d]);
+            predicted[d] = DT * (torque[j] - damping[d] * v[d]);
         }
         lu.solve_mut(predicted);
         *predicted += v;
+
+        // 3. The impulses that land the hinges it carries past a bound on that bound.
         scratch.active.clear();
         for (j, &d) in dofs.iter().enumerate() {
             let [lo, hi] = joint_range(j);
@@ -531,7 +561,7 @@ impl Ant {
             lu.solve_mut(column);
             scratch.active.push(Active {
                 dof: d,
-                velocity: (bound - angles[j]) / DT,
+                target: (bound - angles[j]) / DT,
                 upper,
                 impulse: 0.0,
             });
@@ -541,7 +571,7 @@ impl Ant {
         }
         for _ in 0..SWEEPS {
             for (a, column) in scratch.active.iter_mut().zip(&scratch.columns) {
-                let wanted = a.impulse + (a.velocity - predicted[a.dof]) / column[a.dof];
+                let wanted = a.impulse + (a.target - predicted[a.dof]) / column[a.dof];
                 let wanted = if a.upper {
                     wanted.min(0.0)
                 } else {
@@ -551,10 +581,22 @@ impl Ant {
                 a.impulse = wanted;
             }
         }
-        // rapier's step starts from the generalised velocities (the bodies' own are derived).
-        let mut v = mb.generalized_velocity_mut();
+
+        // 4. Δv = M̃⁻¹λ ≈ w + dt·A⁻¹D w, w = A⁻¹λ; rapier's step starts from the generalised
+        // velocities (the bodies' own are derived from them).
+        let w = &mut scratch.predicted;
+        w.fill(0.0);
         for (a, column) in scratch.active.iter().zip(&scratch.columns) {
-            v.axpy(a.impulse, column, 1.0);
+            w.axpy(a.impulse, column, 1.0);
         }
+        let damped = &mut scratch.displacement;
+        damped.fill(0.0);
+        for &d in &dofs {
+            damped[d] = DT * damping[d] * w[d];
+        }
+        lu.solve_mut(damped);
+        let mut v = mb.generalized_velocity_mut();
+        v += &*w;
+        v += &*damped;
     }
 }
