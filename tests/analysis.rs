@@ -76,6 +76,9 @@ fn rollout(episodes: f64, success: f64, first_transition: f64) -> Value {
         "episodes": episodes,
         "success_rate": success,
         "transitions": { "0->1": [episodes, first_transition * episodes] },
+        // Every episode completes the first subgoal, `first_transition` of them the second,
+        // none the third.
+        "chain": [[episodes, episodes], [first_transition * episodes, first_transition * episodes]],
     })
 }
 
@@ -435,7 +438,7 @@ fn the_report_writes_its_figures_and_refuses_a_hand_written_report() {
             ],
             "rl-success-post" => &["internal RL (frozen) (n = 3)", "raw-action RL (n = 3)"],
             "probe-layers" => &["probe", "chance"],
-            _ => &["takes 0->1", "post-training success", "uncontrolled"],
+            _ => &["takes 0->1", "task success", "uncontrolled"],
         };
         for e in expect {
             assert!(
@@ -445,6 +448,16 @@ fn the_report_writes_its_figures_and_refuses_a_hand_written_report() {
         }
     }
     assert!(md.contains("Largest slope discontinuity"), "{md}");
+    // Where the chains break: the k-th choice of the post task made by the episodes able to.
+    assert!(
+        md.contains("| controlled layer | 0 first | 0->1 | 1->2 | 2->3 | 3->0 | 0->1 |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| none | 1.000 | 0.010 | 0 | – | – | – |"),
+        "{md}"
+    );
+    assert!(md.contains("| 2 | 1.000 | 0.500 | 0 | – | – | – |"), "{md}");
     assert!(sweep.root.join("tables/meta.csv").is_file());
     assert!(sweep.root.join("tables/all.csv").is_file());
     // A REPORT.md not written by tempo is never replaced.
@@ -627,6 +640,15 @@ fn controllers_on_a_task_without_an_unseen_transition_say_so() {
             "{c:?}"
         );
     }
+    // The report still shows the controllers' success and where the episodes break off.
+    let w = write(&sweep, Spread::Iqr).unwrap();
+    let md = std::fs::read_to_string(&w.path).unwrap();
+    assert!(
+        md.contains("no transition that pretraining never shows.\n\n| layer | success |"),
+        "{md}"
+    );
+    assert!(md.contains("| 2 | 0.250 |"), "{md}");
+    assert!(md.contains("| controlled layer | 0 first | 0->2 |"), "{md}");
 }
 
 #[test]
@@ -643,4 +665,55 @@ fn a_probe_must_beat_the_majority_guess_when_the_labels_are_imbalanced() {
     let checks = check(&sweep);
     let c = checks.iter().find(|c| c.id == "C1").unwrap();
     assert_eq!(c.verdict, Verdict::Fail, "{c:?}");
+}
+
+#[test]
+fn controllers_are_reported_per_base_setting() {
+    // sweeps/cpu-bases.toml's shape: one set of controllers per base setting and seed.
+    let text = r#"
+name = "bases"
+preset = "ci"
+stages = ["data", "base", "control"]
+seeds = [0, 1]
+seed_keys = ["base.seed", "control.seed"]
+[ablations.short]
+base.steps = 100
+[ablations.long]
+base.steps = 200
+"#;
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = store(dir.path(), text, |job| {
+        (job.stage == "control").then(|| {
+            let r = if job.config.base.steps == 200 {
+                0.4
+            } else {
+                0.1
+            };
+            json!({
+                "uncontrolled_post": rollout(500.0, 0.0, 0.01),
+                "layers": [{"layer": 2, "post": rollout(500.0, r / 2.0, r)}],
+            })
+        })
+    });
+    let w = write(&sweep, Spread::Iqr).unwrap();
+    let md = std::fs::read_to_string(&w.path).unwrap();
+    let short = md.find("### ablation=\"short\"").expect(&md);
+    let long = md
+        .find("### ablation=\"long\"")
+        .expect("a section per setting");
+    assert!(short < long, "in plan order: {md}");
+    assert!(md[short..long].contains("| 2 | 0.100 | 0.050 |"), "{md}");
+    assert!(md[long..].contains("| 2 | 0.400 | 0.200 |"), "{md}");
+    assert!(
+        md[long..].contains("| 2 | 1.000 | 0.400 | 0 | – | – | – |"),
+        "{md}"
+    );
+    for name in ["ablation-short", "ablation-long"] {
+        assert!(
+            sweep
+                .root
+                .join(format!("figures/control-layers-{name}.svg"))
+                .is_file()
+        );
+    }
 }

@@ -56,3 +56,26 @@ fn rollouts_are_seeded() {
     let b = rollout(&spec(pretrain(), true), &mut RandomPolicy::new(3)).unwrap();
     assert_eq!(a, b);
 }
+
+#[test]
+fn the_chain_counts_where_episodes_break_off() {
+    // The expert completes all six subgoals of the post task in every episode.
+    let post = rollout(&spec(vec![GRID_POST.to_vec()], false), expert(0).as_mut()).unwrap();
+    assert_eq!(post.chain, vec![(300, 300); 6]);
+    // Random play breaks off early: each position is reached only by episodes that completed
+    // the one before, and completed only where it was started.
+    let r = rollout(
+        &spec(vec![GRID_POST.to_vec()], false),
+        &mut RandomPolicy::new(2),
+    )
+    .unwrap();
+    assert!(!r.chain.is_empty() && r.chain[0].0 <= 300, "{:?}", r.chain);
+    for (k, &(started, completed)) in r.chain.iter().enumerate() {
+        assert!(completed <= started, "{:?}", r.chain);
+        if k > 0 {
+            assert!(started <= r.chain[k - 1].1, "{:?}", r.chain);
+        }
+    }
+    let started: usize = r.pairs.values().map(|p| p.0).sum();
+    assert_eq!(started, r.chain.iter().map(|c| c.0).sum::<usize>());
+}

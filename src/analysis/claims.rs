@@ -164,11 +164,11 @@ fn stat_of(values: &[f64]) -> Stat {
 }
 
 /// Per-layer statistics over the jobs of a per-layer stage: layer → values over jobs.
-fn by_layer(
+fn by_layer<T>(
     jobs: &[(JobView, &serde_json::Value)],
-    value: impl Fn(&JobView, &serde_json::Value) -> Option<f64>,
-) -> BTreeMap<usize, Vec<f64>> {
-    let mut out: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+    value: impl Fn(&JobView, &serde_json::Value) -> Option<T>,
+) -> BTreeMap<usize, Vec<T>> {
+    let mut out: BTreeMap<usize, Vec<T>> = BTreeMap::new();
     for (job, s) in jobs {
         for l in s["layers"].as_array().into_iter().flatten() {
             if let (Some(layer), Some(v)) = (l["layer"].as_u64(), value(job, l)) {
@@ -289,35 +289,128 @@ fn transition_rate(stats: &serde_json::Value, key: &str) -> Option<f64> {
     Some(completed / episodes)
 }
 
-/// Controllers per layer: (first unseen transition rate, post success) medians, the
-/// uncontrolled rate, the transition and the depth.
-pub struct ControlLayers {
-    pub transition: String,
-    pub rate: BTreeMap<usize, Stat>,
-    pub success: BTreeMap<usize, Stat>,
-    pub uncontrolled: Stat,
-    pub depth: usize,
+/// Per position k of a rollout's chain of subgoals, the fraction of the episodes able to make
+/// the k-th choice that made it: of every episode for k = 0, of those that completed subgoal
+/// k − 1 after that (None where none did). `positions` long; None for a summary without the
+/// chain counts (written before they were kept).
+fn chain_rates(stats: &serde_json::Value, positions: usize) -> Option<Vec<Option<f64>>> {
+    let episodes = number(stats, "episodes").filter(|&e| e > 0.0)?;
+    let chain = stats.get("chain")?.as_array()?;
+    let at = |k: usize, i: usize| chain.get(k).and_then(|c| c[i].as_f64()).unwrap_or(0.0);
+    Some(
+        (0..positions)
+            .map(|k| {
+                let able = if k == 0 { episodes } else { at(k - 1, 1) };
+                (able > 0.0).then(|| at(k, 0) / able)
+            })
+            .collect(),
+    )
 }
 
-/// What the control jobs measured, per controlled layer.
+/// [`chain_rates`] over jobs: per position, the statistics of the positions some job defines.
+fn chain_stats(rates: &[Vec<Option<f64>>], positions: usize) -> Vec<Option<Stat>> {
+    (0..positions)
+        .map(|k| Stat::of(&rates.iter().filter_map(|r| r[k]).collect::<Vec<_>>()))
+        .collect()
+}
+
+/// Controllers per layer: (first unseen transition rate, post success) medians, the
+/// uncontrolled rate, the transition and the depth; and where the chains of subgoals break.
+pub struct ControlLayers {
+    /// The task's first unseen transition (None: the task has none; `rate` is then empty).
+    pub transition: Option<String>,
+    pub rate: BTreeMap<usize, Stat>,
+    pub success: BTreeMap<usize, Stat>,
+    /// The uncontrolled base's rate of that transition (None without one, or without the
+    /// uncontrolled rollouts).
+    pub uncontrolled: Option<Stat>,
+    pub depth: usize,
+    /// The task's subgoal labels, in order.
+    pub subgoals: Vec<u8>,
+    /// Per layer, [`chain_rates`] per position of the task, over jobs (empty where no summary
+    /// has the chain counts).
+    pub chain: BTreeMap<usize, Vec<Option<Stat>>>,
+    /// The same for the uncontrolled base.
+    pub uncontrolled_chain: Vec<Option<Stat>>,
+}
+
+/// What the control jobs measured, per controlled layer, pooled over every condition (the
+/// claims' reading: the paper's sweeps have one).
 pub fn control_layers(sweep: &Sweep) -> Option<ControlLayers> {
-    let jobs = sweep.finished("control");
+    control_layers_of(sweep.finished("control"))
+}
+
+/// [`control_layers`] per condition of the runs (their labels but the seed), in plan order: a
+/// sweep over base settings (sweeps/cpu-bases.toml) has one set of controllers per setting.
+pub fn control_conditions(sweep: &Sweep) -> Vec<(String, ControlLayers)> {
+    let mut groups: Vec<(String, Vec<(JobView, &serde_json::Value)>)> = Vec::new();
+    let mut seen = std::collections::BTreeSet::new();
+    for run in sweep.runs() {
+        let Some(job) = sweep.plan.job_of(run.run, "control") else {
+            continue;
+        };
+        let Some(summary) = sweep.summaries.get(&job.id) else {
+            continue;
+        };
+        if !seen.insert(job.id.clone()) {
+            continue;
+        }
+        let entry = (sweep.view(job), summary);
+        match groups.iter_mut().find(|(c, _)| *c == run.condition) {
+            Some((_, jobs)) => jobs.push(entry),
+            None => groups.push((run.condition.clone(), vec![entry])),
+        }
+    }
+    groups
+        .into_iter()
+        .filter_map(|(c, jobs)| Some((c, control_layers_of(jobs)?)))
+        .collect()
+}
+
+fn control_layers_of(jobs: Vec<(JobView, &serde_json::Value)>) -> Option<ControlLayers> {
     let (job, _) = jobs.first()?;
-    let key = first_unseen_transition(&job.config)?;
-    let rate = by_layer(&jobs, |_, l| transition_rate(&l["post"], &key));
+    let key = first_unseen_transition(&job.config);
+    let rate = match &key {
+        Some(key) => by_layer(&jobs, |_, l| transition_rate(&l["post"], key)),
+        None => BTreeMap::new(),
+    };
     let success = by_layer(&jobs, |_, l| number(&l["post"], "success_rate"));
-    let uncontrolled: Vec<f64> = jobs
-        .iter()
-        .filter_map(|(_, s)| transition_rate(&s["uncontrolled_post"], &key))
-        .collect();
+    let uncontrolled: Vec<f64> = key.as_ref().map_or(vec![], |key| {
+        jobs.iter()
+            .filter_map(|(_, s)| transition_rate(&s["uncontrolled_post"], key))
+            .collect()
+    });
     let stats =
         |m: BTreeMap<usize, Vec<f64>>| m.into_iter().map(|(l, v)| (l, stat_of(&v))).collect();
+    let rules = job.config.env.rules();
+    let task =
+        crate::stages::one_task(rules.as_ref(), "control.task", &job.config.control.task).ok()?;
+    let subgoals = rules.subgoal_labels(&task);
+    let k = subgoals.len();
+    let chains = by_layer(&jobs, |_, l| chain_rates(&l["post"], k));
+    let uncontrolled_chain: Vec<_> = jobs
+        .iter()
+        .filter_map(|(_, s)| chain_rates(&s["uncontrolled_post"], k))
+        .collect();
+    if rate.is_empty() && success.is_empty() {
+        return None;
+    }
     Some(ControlLayers {
         transition: key,
         rate: stats(rate),
         success: stats(success),
-        uncontrolled: Stat::of(&uncontrolled)?,
+        uncontrolled: Stat::of(&uncontrolled),
         depth: job.config.base.layers,
+        chain: chains
+            .into_iter()
+            .map(|(l, r)| (l, chain_stats(&r, k)))
+            .collect(),
+        uncontrolled_chain: if uncontrolled_chain.is_empty() {
+            vec![]
+        } else {
+            chain_stats(&uncontrolled_chain, k)
+        },
+        subgoals,
     })
 }
 
@@ -327,7 +420,12 @@ fn c2(sweep: &Sweep) -> Vec<Check> {
         "a linear controller at L/2 steers the frozen model through an unseen transition",
         "mid-depth control beats control at the last layer",
     ];
-    let Some(c) = control_layers(sweep) else {
+    let c = control_layers(sweep);
+    let steering = c.as_ref().and_then(|c| {
+        let transition = c.transition.as_ref()?;
+        Some((c, transition, c.uncontrolled.as_ref()?))
+    });
+    let Some((c, transition, uncontrolled)) = steering else {
         let jobs = sweep.finished("control");
         let why = match jobs.first() {
             None => absent(sweep, "control"),
@@ -352,7 +450,7 @@ fn c2(sweep: &Sweep) -> Vec<Check> {
         format!(
             "layer {l}: {} take {} (post success {})",
             at(&c.rate),
-            c.transition,
+            transition,
             at(&c.success)
         )
     };
@@ -368,15 +466,14 @@ fn c2(sweep: &Sweep) -> Vec<Check> {
             id: "C2",
             claim: claims[0].into(),
             paper: PAPER,
-            measured: format!("{}; uncontrolled {}", show(mid), fmt(c.uncontrolled.median)),
+            measured: format!("{}; uncontrolled {}", show(mid), fmt(uncontrolled.median)),
             threshold: format!(
                 "≥ {} of episodes and ≥ {}× uncontrolled",
                 t::STEER_MIN_RATE,
                 t::STEER_FACTOR
             ),
             verdict: Verdict::of(
-                r.median >= t::STEER_MIN_RATE
-                    && r.median >= t::STEER_FACTOR * c.uncontrolled.median,
+                r.median >= t::STEER_MIN_RATE && r.median >= t::STEER_FACTOR * uncontrolled.median,
             ),
         }),
     }

@@ -149,47 +149,86 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
         );
     }
 
-    if let Some(c) = claims::control_layers(sweep) {
-        let _ = write!(
-            md,
-            "\n## Supervised controllers (Fig. 4)\n\nPer controlled layer: the fraction of \
-             post-training episodes that complete the task's first unseen transition ({}), \
-             and full post-training success.\n\n| layer | takes {} | post success |\n|---|---|---|\n",
-            c.transition, c.transition
-        );
-        for (l, r) in &c.rate {
-            let success = c.success.get(l).map_or("–".into(), |s| s.show(spread));
-            let _ = writeln!(md, "| {l} | {} | {success} |", r.show(spread));
+    let controls = claims::control_conditions(sweep);
+    let several = controls.len() > 1;
+    if !controls.is_empty() {
+        md += "\n## Supervised controllers (Fig. 4)\n\nPer controlled layer: the fraction of \
+               episodes of the controllers' task that complete its first unseen transition, and \
+               the task's full success";
+        md += if several {
+            ", per condition of the sweep (its labels but the seed).\n"
+        } else {
+            ".\n"
+        };
+    }
+    for (condition, c) in &controls {
+        if several {
+            let _ = writeln!(md, "\n### {condition}");
         }
-        let _ = writeln!(
-            md,
-            "\nuncontrolled base: {} take {}",
-            c.uncontrolled.show(spread),
-            c.transition
-        );
-        let series = [
-            band_of(
-                &format!("takes {}", c.transition),
-                c.rate.iter().map(|(l, s)| (*l as f64, *s)),
-            ),
-            band_of(
-                "post-training success",
-                c.success.iter().map(|(l, s)| (*l as f64, *s)),
-            ),
-        ];
+        let layers: std::collections::BTreeSet<usize> =
+            c.rate.keys().chain(c.success.keys()).copied().collect();
+        let cell = |m: &BTreeMap<usize, Stat>, l| m.get(l).map_or("–".into(), |s| s.show(spread));
+        match &c.transition {
+            Some(t) => {
+                let _ = write!(md, "\n| layer | takes {t} | success |\n|---|---|---|\n");
+                for l in &layers {
+                    let _ = writeln!(
+                        md,
+                        "| {l} | {} | {} |",
+                        cell(&c.rate, l),
+                        cell(&c.success, l)
+                    );
+                }
+            }
+            None => {
+                md += "\nThe task has no transition that pretraining never shows.\n\n\
+                       | layer | success |\n|---|---|\n";
+                for l in &layers {
+                    let _ = writeln!(md, "| {l} | {} |", cell(&c.success, l));
+                }
+            }
+        }
+        if let (Some(t), Some(u)) = (&c.transition, &c.uncontrolled) {
+            let _ = writeln!(md, "\nuncontrolled base: {} take {t}", u.show(spread));
+        }
+        chain_table(&mut md, c, spread);
+        let mut series = vec![band_of(
+            "task success",
+            c.success.iter().map(|(l, s)| (*l as f64, *s)),
+        )];
+        if let Some(t) = &c.transition {
+            series.insert(
+                0,
+                band_of(
+                    &format!("takes {t}"),
+                    c.rate.iter().map(|(l, s)| (*l as f64, *s)),
+                ),
+            );
+        }
+        let (name, title) = if several {
+            (
+                format!("control-layers-{}", slug(condition)),
+                format!("Supervised controllers by layer, {condition}"),
+            )
+        } else {
+            (
+                "control-layers".into(),
+                "Supervised controllers by layer (Fig. 4)".into(),
+            )
+        };
         figure(
             &mut md,
-            "control-layers",
-            "Controllers by layer: first unseen transition and post-training success, with the \
+            &name,
+            "Controllers by layer: first unseen transition and success on the task, with the \
              uncontrolled base's transition rate",
             plot::bands(
-                "Supervised controllers by layer (Fig. 4)",
+                &title,
                 "controlled layer",
                 "fraction of episodes",
                 &series,
                 false,
                 Some((0.0, 1.0)),
-                Some(("uncontrolled", c.uncontrolled.median)),
+                c.uncontrolled.as_ref().map(|u| ("uncontrolled", u.median)),
             ),
         );
     }
@@ -258,10 +297,7 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
         tasks.sort();
         tasks.dedup();
         for task in tasks {
-            let name = format!(
-                "rl-success-{}",
-                task.replace(|c: char| !c.is_alphanumeric(), "-")
-            );
+            let name = format!("rl-success-{}", slug(task));
             figure(
                 &mut md,
                 &name,
@@ -529,6 +565,55 @@ fn spread_text(spread: Spread) -> &'static str {
         Spread::Iqr => "(median [25th, 75th percentile])",
         Spread::Sd => "(mean ± population sd)",
     }
+}
+
+/// Where the controlled episodes break off: per position of the controllers' task, the fraction
+/// of the episodes able to start that subgoal that started it (docs/analysis.md, "Supervised
+/// controllers"). Nothing for summaries written before the chain counts were kept.
+fn chain_table(md: &mut String, c: &claims::ControlLayers, spread: Spread) {
+    if c.chain.is_empty() {
+        return;
+    }
+    let heads: Vec<String> = c
+        .subgoals
+        .iter()
+        .enumerate()
+        .map(|(k, g)| match k {
+            0 => format!("{g} first"),
+            _ => format!("{}->{g}", c.subgoals[k - 1]),
+        })
+        .collect();
+    let _ = write!(
+        md,
+        "\nWhere the episodes break off: for each subgoal of the task in order, the fraction of \
+         the episodes that could start it (all of them for the first; then those that completed \
+         the one before) that did. A row's product, times the share of started subgoals that \
+         were completed, is its success.\n\n| controlled layer | {} |\n|---|{}\n",
+        heads.join(" | "),
+        "---|".repeat(heads.len())
+    );
+    let row = |md: &mut String, name: &str, stats: &[Option<Stat>]| {
+        let cells: Vec<String> = stats
+            .iter()
+            .map(|s| s.as_ref().map_or("–".into(), |s| s.show(spread)))
+            .collect();
+        let _ = writeln!(md, "| {name} | {} |", cells.join(" | "));
+    };
+    if !c.uncontrolled_chain.is_empty() {
+        row(md, "none", &c.uncontrolled_chain);
+    }
+    for (l, stats) in &c.chain {
+        row(md, &l.to_string(), stats);
+    }
+}
+
+/// A file-name part of `text`: its alphanumeric runs joined by `-` (`ablation="a b"` →
+/// `ablation-a-b`).
+fn slug(text: &str) -> String {
+    text.split(|c: char| !c.is_alphanumeric())
+        .filter(|w| !w.is_empty())
+        .collect::<Vec<_>>()
+        .join("-")
 }
 
 /// A by-layer (or by-x) series from per-x statistics.

@@ -8,7 +8,10 @@
 //! * failures, by kind (the grid: entering a wrong colour), and truncation;
 //! * per subgoal: how often a subgoal, once started, is completed;
 //! * per subgoal transition g → g′: how often g′ is completed once g is done (the post-training
-//!   task consists only of transitions absent from pretraining).
+//!   task consists only of transitions absent from pretraining);
+//! * per position in the episode's chain of subgoals: how many episodes started and completed
+//!   their k-th subgoal, which shows where a chain breaks (a controller that steers each choice
+//!   with probability p completes a K-subgoal task with about p^K).
 
 pub mod boundaries;
 
@@ -56,6 +59,10 @@ pub struct RolloutStats {
     pub pairs: BTreeMap<u8, (usize, usize)>,
     /// "g->h" → (subgoal h started right after subgoal g was completed, then completed).
     pub transitions: BTreeMap<String, (usize, usize)>,
+    /// Per position k of an episode's subgoal sequence: (episodes that started their k-th
+    /// subgoal, of those the ones that completed it). Where a chain of subgoals breaks: the k-th
+    /// choice is taken in `chain[k].0 / chain[k-1].1` of the episodes that could take it.
+    pub chain: Vec<(usize, usize)>,
 }
 
 impl RolloutStats {
@@ -196,7 +203,12 @@ impl Tally {
 /// Adds one episode's subgoals to the per-subgoal and transition counts.
 fn count_subgoals(env: &dyn Environment, slot: usize, stats: &mut RolloutStats) {
     let progress = env.subgoal_progress(slot);
+    if stats.chain.len() < progress.len() {
+        stats.chain.resize(progress.len(), (0, 0));
+    }
     for (k, &(label, done)) in progress.iter().enumerate() {
+        stats.chain[k].0 += 1;
+        stats.chain[k].1 += done as usize;
         let e = stats.pairs.entry(label).or_default();
         e.0 += 1;
         e.1 += done as usize;
