@@ -568,8 +568,8 @@ fn spread_text(spread: Spread) -> &'static str {
 }
 
 /// Where the controlled episodes break off: per position of the controllers' task, the fraction
-/// of the episodes able to start that subgoal that started it (docs/analysis.md, "Supervised
-/// controllers"). Nothing for summaries written before the chain counts were kept.
+/// of the episodes able to start that subgoal that started it (docs/analysis.md, "Where
+/// controlled episodes break off"). Nothing for summaries written before the chain counts.
 fn chain_table(md: &mut String, c: &claims::ControlLayers, spread: Spread) {
     if c.chain.is_empty() {
         return;
