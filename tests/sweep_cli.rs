@@ -713,3 +713,58 @@ fn reuse_copies_another_stores_finished_jobs_and_runs_only_the_rest() {
     refused(&["run", "u.toml", "--reuse", "results/s"], "not reused");
     assert!(done_jobs(&dir.path().join("results/u")).is_empty());
 }
+
+#[test]
+fn a_clone_of_a_committed_store_restores_what_a_new_run_reads_and_counts_it_apart() {
+    let dir = tempfile::tempdir().unwrap();
+    let tiny = "name = \"r\"\npreset = \"ci\"\nstages = [\"meta\", \"rl\"]\n[set]\n\
+        data.episodes_per_task = 8\ndata.star_episodes_per_task = 4\ndata.trace_episodes = 0\n\
+        base.steps = 10\nbase.eval_every = 5\nbase.eval_episodes = 8\nbase.batch = 8\n\
+        meta.steps = 5\nmeta.batch = 8\nmeta.trace_trajectories = 1\nrl.episodes = 32\n";
+    std::fs::write(dir.path().join("r.toml"), tiny).unwrap();
+    run(dir.path(), &["run", "r.toml"]);
+    // The clone: every job's record, none of the git-ignored weights, datasets, checkpoints.
+    let jobs = dir.path().join("results/r/jobs");
+    for job in done_jobs(&dir.path().join("results/r")) {
+        for entry in std::fs::read_dir(jobs.join(&job)).unwrap().flatten() {
+            let (path, name) = (
+                entry.path(),
+                entry.file_name().to_string_lossy().to_string(),
+            );
+            if path.is_dir() {
+                std::fs::remove_dir_all(&path).unwrap();
+            } else if name.ends_with(".safetensors") || name.ends_with(".mcap") {
+                std::fs::remove_file(&path).unwrap();
+            }
+        }
+    }
+    // A second internal-RL seed reads the base and the metacontroller, which read the data.
+    std::fs::write(
+        dir.path().join("r.toml"),
+        format!("{tiny}[grid]\nrl.seed = [0, 1]\n"),
+    )
+    .unwrap();
+    let planned = run(dir.path(), &["plan", "r.toml"]);
+    let planned = String::from_utf8_lossy(&planned.stdout);
+    assert!(
+        planned.contains("5 jobs, 4 done, 4 to run (3 of them committed records"),
+        "{planned}"
+    );
+    let out = run(dir.path(), &["run", "r.toml"]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("ran 1 (and restored the outputs of 3 committed records), already done 1"),
+        "{stdout}"
+    );
+    let log = std::fs::read_to_string(dir.path().join("results/r/runs.jsonl")).unwrap();
+    let line: serde_json::Value = serde_json::from_str(log.lines().last().unwrap()).unwrap();
+    assert_eq!(
+        (line["ran"].as_u64(), line["restored"].as_u64()),
+        (Some(1), Some(3))
+    );
+    let report = std::fs::read_to_string(dir.path().join("results/r/REPORT.md")).unwrap();
+    assert!(
+        report.contains("| ran | restored | reused | failed |"),
+        "{report}"
+    );
+}

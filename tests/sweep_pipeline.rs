@@ -6,7 +6,7 @@ use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use tempo::stages::Registry;
-use tempo::sweep::local::{LocalOptions, Report, run_local};
+use tempo::sweep::local::{LocalOptions, Report, Summary, run_local};
 use tempo::sweep::plan::plan;
 use tempo::sweep::{Plan, Store, SweepSpec};
 
@@ -85,11 +85,14 @@ const TINY: &str = "preset = \"ci\"\nstages = [\"probe\", \"control\", \"meta\"]
      meta.steps = 5\nmeta.batch = 8\nmeta.trace_trajectories = 1\n\
      [grid]\nmeta.base = [\"frozen\", \"cotrain\"]\n";
 
-/// Runs the tiny pipeline into `dir` with `jobs` at once on `cores` cores.
-fn run_tiny(dir: &Path, jobs: usize, cores: usize, threads_per_job: Option<usize>) -> Store {
-    let p = planned(TINY);
-    assert_eq!(p.jobs.len(), 6);
-    let store = Store::open(dir).unwrap();
+/// Runs `p` into `store` in this process, quietly.
+fn run(
+    p: &Plan,
+    store: &Store,
+    jobs: usize,
+    cores: usize,
+    threads_per_job: Option<usize>,
+) -> Summary {
     let opts = LocalOptions {
         jobs,
         cores,
@@ -98,14 +101,16 @@ fn run_tiny(dir: &Path, jobs: usize, cores: usize, threads_per_job: Option<usize
         retries: 0,
         report: Report::Quiet,
     };
-    let s = run_local(
-        &p,
-        &store,
-        &Registry::standard(),
-        &opts,
-        &Arc::new(AtomicBool::new(false)),
-    )
-    .unwrap();
+    let stop = Arc::new(AtomicBool::new(false));
+    run_local(p, store, &Registry::standard(), &opts, &stop).unwrap()
+}
+
+/// Runs the tiny pipeline into `dir` with `jobs` at once on `cores` cores.
+fn run_tiny(dir: &Path, jobs: usize, cores: usize, threads_per_job: Option<usize>) -> Store {
+    let p = planned(TINY);
+    assert_eq!(p.jobs.len(), 6);
+    let store = Store::open(dir).unwrap();
+    let s = run(&p, &store, jobs, cores, threads_per_job);
     assert!(s.failed.is_empty(), "{:?}", s.failed);
     assert_eq!(s.ran.len(), 6);
     store.write_index(&p).unwrap();
@@ -184,4 +189,124 @@ fn a_fixed_thread_count_per_job_gives_the_same_bits_however_the_jobs_are_schedul
     for (path, bytes) in &files_a {
         assert!(&files_b[path] == bytes, "{path} differs");
     }
+}
+
+/// What a clone of a committed store holds: every job folder without the git-ignored files
+/// (weights, datasets, traces, checkpoints; .gitignore).
+fn strip_to_records(dir: &Path) {
+    for entry in std::fs::read_dir(dir).unwrap().flatten() {
+        let path = entry.path();
+        let name = entry.file_name().to_string_lossy().to_string();
+        if path.is_dir() && name == "checkpoint" {
+            std::fs::remove_dir_all(&path).unwrap();
+        } else if path.is_dir() {
+            strip_to_records(&path);
+        } else if name.ends_with(".safetensors") || name.ends_with(".mcap") {
+            std::fs::remove_file(&path).unwrap();
+        }
+    }
+}
+
+/// The tiny pipeline with a second metacontroller seed: new meta jobs on the same data and base.
+fn with_a_second_meta_seed() -> Plan {
+    planned(&format!("{TINY}meta.seed = [0, 1]\n"))
+}
+
+fn job_of(p: &Plan, stage: &str) -> String {
+    p.jobs
+        .iter()
+        .find(|j| j.stage() == stage)
+        .unwrap()
+        .id
+        .clone()
+}
+
+#[test]
+fn a_committed_record_gets_its_outputs_back_bit_for_bit_when_a_job_to_run_reads_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = run_tiny(dir.path(), 2, 2, None);
+    let p = planned(TINY);
+    let (data, base) = (job_of(&p, "data"), job_of(&p, "base"));
+    let (outputs, _) = artifacts(&store);
+    let record = std::fs::read(store.job_dir(&base).join("job.json")).unwrap();
+    strip_to_records(&store.root().join("jobs"));
+    assert!(store.is_done(&base) && !store.is_complete(&base));
+    assert_eq!(store.missing_outputs(&base), ["base.safetensors"]);
+    assert_eq!(store.missing_outputs(&data), ["D.mcap", "Dstar.mcap"]);
+    assert!(
+        store.to_run(&p).iter().all(|&r| !r),
+        "a plan with nothing left to run restores nothing"
+    );
+
+    let more = with_a_second_meta_seed();
+    let s = run(&more, &store, 2, 2, None);
+    assert!(s.failed.is_empty(), "{:?}", s.failed);
+    let mut restored = s.restored.clone();
+    restored.sort();
+    assert_eq!(
+        restored,
+        [base.clone(), data.clone()],
+        "only what the new metas read"
+    );
+    assert_eq!(s.ran.len(), 2, "the two new metacontrollers");
+    for (id, name) in [
+        (&base, "base.safetensors"),
+        (&data, "D.mcap"),
+        (&data, "Dstar.mcap"),
+    ] {
+        let key = format!("{id}/{name}");
+        let again = std::fs::read(store.job_dir(id).join(name)).unwrap();
+        assert!(again == outputs[&key], "{key} is not the recorded file");
+    }
+    assert_eq!(
+        std::fs::read(store.job_dir(&base).join("job.json")).unwrap(),
+        record,
+        "the record itself is not rewritten"
+    );
+    let log = std::fs::read_to_string(store.job_dir(&base).join("restores.jsonl")).unwrap();
+    assert!(log.contains("base.safetensors"), "{log}");
+    let old_meta = job_of(&p, "meta");
+    assert!(
+        store.is_done(&old_meta) && !store.is_complete(&old_meta),
+        "a record nothing reads stays a record"
+    );
+}
+
+#[test]
+fn a_record_whose_rerun_differs_fails_naming_both_fingerprints_and_stays_as_it_was() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = run_tiny(dir.path(), 2, 2, None);
+    let base = job_of(&planned(TINY), "base");
+    strip_to_records(&store.root().join("jobs"));
+    // A record of a computation this build does not reproduce (here: edited by hand).
+    let path = store.job_dir(&base).join("job.json");
+    let mut desc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let real = desc["outputs"]["base.safetensors"]["sha256"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    desc["outputs"]["base.safetensors"]["sha256"] = "0".repeat(64).into();
+    let edited = serde_json::to_string_pretty(&desc).unwrap();
+    std::fs::write(&path, &edited).unwrap();
+
+    let s = run(&with_a_second_meta_seed(), &store, 2, 2, None);
+    assert_eq!(s.failed.len(), 1, "{:?}", s.failed);
+    let (id, error) = &s.failed[0];
+    assert_eq!(id, &base);
+    for part in ["does not reproduce", &real, &"0".repeat(64)] {
+        assert!(error.contains(part), "{error}");
+    }
+    assert_eq!(
+        s.skipped.len(),
+        1,
+        "the new frozen-base metacontroller does not run on another model"
+    );
+    assert_eq!(
+        s.ran.len(),
+        1,
+        "the co-trained one reads only the (restored) dataset"
+    );
+    assert_eq!(std::fs::read_to_string(&path).unwrap(), edited);
+    assert_eq!(store.missing_outputs(&base), ["base.safetensors"]);
 }

@@ -819,19 +819,22 @@ fn provenance(sweep: &Sweep) -> String {
     if log.is_empty() {
         md += "No invocation log (`runs.jsonl`): the store was made before tempo recorded one.\n";
     } else {
-        md += "| command | commit | started (UTC) | wall | ran | reused | failed |\n|---|---|---|---|---|---|---|\n";
+        md += "| command | commit | started (UTC) | wall | ran | restored | reused | failed |\n\
+               |---|---|---|---|---|---|---|---|\n";
         let mut total = 0.0;
         for r in &log {
             let s = r["seconds"].as_f64().unwrap_or(0.0);
             total += s;
             let _ = writeln!(
                 md,
-                "| `{}` | {} | {} | {:.0} s | {} | {} | {} |",
+                "| `{}` | {} | {} | {:.0} s | {} | {} | {} | {} |",
                 r["command"].as_str().unwrap_or("?"),
                 r["commit"].as_str().unwrap_or("?"),
                 r["started"].as_str().unwrap_or("?"),
                 s,
                 r["ran"],
+                // Logs written before records could be restored restored nothing.
+                r["restored"].as_u64().unwrap_or(0),
                 // Logs written before `--reuse` existed reused nothing.
                 r["reused"].as_u64().unwrap_or(0),
                 r["failed"]
@@ -865,6 +868,9 @@ pub struct Invocation {
     pub commit: String,
     pub seconds: f64,
     pub ran: usize,
+    /// Committed records run again to restore their outputs (docs/architecture.md,
+    /// "Committing a store").
+    pub restored: usize,
     pub failed: usize,
     /// Jobs copied in from other stores (`--reuse`) rather than run.
     pub reused: usize,
@@ -886,6 +892,7 @@ pub fn record_invocation(root: &Path, inv: &Invocation) -> Result<()> {
         "started": utc(inv.started),
         "seconds": inv.seconds,
         "ran": inv.ran,
+        "restored": inv.restored,
         "failed": inv.failed,
         "reused": inv.reused,
     });

@@ -257,7 +257,8 @@ impl PlanArgs {
     pub fn run(&self) -> Result<()> {
         let l = load(&self.sweep, false)?;
         // Read-only: the store is only looked at, never created.
-        let finished = Store::at(&l.store_path).done_ids();
+        let store = Store::at(&l.store_path);
+        let finished = store.done_ids();
         let done = |id: &str| finished.contains(id);
         let sources: Vec<_> = self
             .reuse
@@ -303,11 +304,22 @@ impl PlanArgs {
         } else {
             format!(", {reusable} to copy from --reuse")
         };
+        let restore = (store.to_run(&l.plan).iter().zip(&l.plan.jobs))
+            .filter(|&(&runs, j)| runs && done(&j.id))
+            .count();
+        let restoring = if restore > 0 {
+            format!(
+                " ({restore} of them committed records that a job to run reads, run again to \
+                 restore their outputs)"
+            )
+        } else {
+            String::new()
+        };
         println!(
-            "{} jobs, {} done{from}, {} to run",
+            "{} jobs, {} done{from}, {} to run{restoring}",
             l.plan.jobs.len(),
             total_done,
-            l.plan.jobs.len() - total_done - reusable
+            l.plan.jobs.len() - total_done - reusable + restore
         );
         Ok(())
     }
@@ -358,12 +370,18 @@ impl RunArgs {
             commit,
             seconds: s.seconds,
             ran: s.ran.len(),
+            restored: s.restored.len(),
             failed: s.failed.len(),
             reused,
         };
         record_invocation(store.root(), &invocation)?;
+        let restored = match s.restored.len() {
+            0 => String::new(),
+            n => format!(" (and restored the outputs of {n} committed records)"),
+        };
         println!(
-            "{}: ran {}, already done {}, failed {}, skipped {}, not started {} ({:.1}s); index: {}",
+            "{}: ran {}{restored}, already done {}, failed {}, skipped {}, not started {} \
+             ({:.1}s); index: {}",
             l.spec.name,
             s.ran.len(),
             s.already_done,
@@ -500,6 +518,8 @@ impl SubmitArgs {
                 commit,
                 seconds: clock.elapsed().as_secs_f64(),
                 ran: submission.arrays.iter().map(|a| a.jobs.len()).sum(),
+                // Counted with the ran: a Slurm array does not tell restored jobs apart.
+                restored: 0,
                 failed: states.iter().filter(|s| s.label() == "failed").count(),
                 reused,
             };
@@ -570,6 +590,9 @@ impl WorkerArgs {
         }
         match outcome {
             Outcome::Done { seconds } => println!("{}: done in {seconds:.2}s", job.id),
+            Outcome::Restored { seconds } => {
+                println!("{}: outputs restored in {seconds:.2}s", job.id)
+            }
             Outcome::AlreadyDone => println!("{}: already done", job.id),
             Outcome::Skipped(why) => println!("{}: skipped: {why}", job.id),
             Outcome::Stopped => bail!("{}: stopped on request; run it again to resume", job.id),

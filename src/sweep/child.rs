@@ -39,12 +39,15 @@ pub mod exit {
     pub const ELSEWHERE: i32 = 5;
     /// Already in the store.
     pub const ALREADY_DONE: i32 = 6;
+    /// Ran again to restore a committed record's outputs, which matched the record.
+    pub const RESTORED: i32 = 7;
 
     /// The status that reports `outcome` (what [`super::ChildRun::run`] reads back).
     pub fn of(outcome: &super::Outcome) -> i32 {
         use super::Outcome;
         match outcome {
             Outcome::Done { .. } => DONE,
+            Outcome::Restored { .. } => RESTORED,
             Outcome::AlreadyDone => ALREADY_DONE,
             Outcome::Skipped(_) => SKIPPED,
             Outcome::Stopped => STOPPED,
@@ -210,6 +213,9 @@ impl ChildRun<'_> {
         };
         match (status.code(), status.signal()) {
             (Some(exit::DONE), _) => Ok(Outcome::Done {
+                seconds: started.elapsed().as_secs_f64(),
+            }),
+            (Some(exit::RESTORED), _) => Ok(Outcome::Restored {
                 seconds: started.elapsed().as_secs_f64(),
             }),
             (Some(exit::ALREADY_DONE), _) => Ok(Outcome::AlreadyDone),

@@ -22,6 +22,8 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 pub enum Outcome {
     /// Ran and stored, in this many seconds.
     Done { seconds: f64 },
+    /// Ran again to restore the outputs its committed record lacks, which matched the record.
+    Restored { seconds: f64 },
     /// Already in the store (another process finished it).
     AlreadyDone,
     /// Failed on every attempt; the last error.
@@ -98,9 +100,11 @@ impl Executor<'_> {
         grant: &Arc<AtomicUsize>,
     ) -> Result<Outcome> {
         let threads = pool.current_num_threads();
-        if self.store.is_done(&job.id) {
+        if self.store.is_complete(&job.id) {
             return Ok(Outcome::AlreadyDone);
         }
+        // Done but without its outputs: a committed record a dependent needs, run again.
+        let restoring = self.store.is_done(&job.id);
         lock.announce(&Holder {
             pid: std::process::id(),
             host: hostname(),
@@ -114,6 +118,14 @@ impl Executor<'_> {
         for (s, id) in &job.upstream {
             if !self.store.is_done(id) {
                 return Ok(Outcome::Skipped(format!("upstream job {id} is not done")));
+            }
+            let missing = self.store.missing_outputs(id);
+            if !missing.is_empty() {
+                return Ok(Outcome::Skipped(format!(
+                    "upstream job {id} is a record without its outputs ({}); `tempo run` \
+                     restores them first",
+                    missing.join(", ")
+                )));
             }
             upstream.insert(s.clone(), self.store.job_dir(id));
         }
@@ -145,6 +157,14 @@ impl Executor<'_> {
                 pool.install(|| catch_unwind(AssertUnwindSafe(|| stage.run(&job.config, &ctx))));
             let seconds = started.elapsed().as_secs_f64();
             let error = match result {
+                Ok(Ok(_)) if restoring => match self.store.restore(&job.id, &work, lock) {
+                    Ok(_) => {
+                        drop(ctx);
+                        std::fs::remove_dir_all(&work).ok();
+                        return Ok(Outcome::Restored { seconds });
+                    }
+                    Err(e) => format!("{e:#}"),
+                },
                 Ok(Ok(metrics)) => {
                     // Storing the result can fail too (a full disk): that is the attempt's
                     // failure, recorded like the stage's own.
@@ -159,6 +179,7 @@ impl Executor<'_> {
                                 "started_unix": started_unix,
                                 "seconds": seconds,
                                 "host": hostname(),
+                                "outputs": super::store::fingerprints(&work, stage.outputs())?,
                             }),
                         )
                     });
@@ -244,7 +265,7 @@ fn bytes(n: f64) -> String {
     format!("{v:.1} {}", units[u])
 }
 
-fn hostname() -> String {
+pub(super) fn hostname() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname")
         .map(|s| s.trim().to_string())
         .unwrap_or_default()

@@ -62,6 +62,8 @@ pub struct LocalOptions {
 pub struct Summary {
     /// Jobs this run executed successfully.
     pub ran: Vec<String>,
+    /// Committed records run again to restore the outputs a job that ran needed.
+    pub restored: Vec<String>,
     /// Jobs found done (before the run, or finished by another process meanwhile).
     pub already_done: usize,
     /// Failed jobs and their errors.
@@ -230,7 +232,7 @@ impl Coordinator<'_> {
                 break;
             };
             let id = &self.plan.jobs[i].id;
-            if self.store.is_done(id) {
+            if self.store.is_complete(id) {
                 self.summary.already_done += 1;
                 self.reporter.finished(id, "already done");
                 self.dag.finish(i, State::Done);
@@ -294,6 +296,14 @@ impl Coordinator<'_> {
                 self.summary.ran.push(id);
                 self.dag.finish(i, State::Done);
             }
+            Outcome::Restored { seconds } => {
+                self.reporter.finished(
+                    &id,
+                    &format!("outputs restored in {seconds:.2}s (they match its record)"),
+                );
+                self.summary.restored.push(id);
+                self.dag.finish(i, State::Done);
+            }
             Outcome::AlreadyDone => {
                 self.summary.already_done += 1;
                 self.reporter.finished(&id, "already done");
@@ -322,7 +332,7 @@ impl Coordinator<'_> {
         let mut still = Vec::new();
         for i in std::mem::take(&mut self.elsewhere) {
             let id = &self.plan.jobs[i].id;
-            if self.store.is_done(id) {
+            if self.store.is_complete(id) {
                 self.summary.already_done += 1;
                 self.reporter.finished(id, "done elsewhere");
                 self.dag.finish(i, State::Done);
@@ -444,8 +454,10 @@ struct Dag {
 }
 
 impl Dag {
-    /// The DAG of `plan` with the jobs the store holds marked done; also returns their number.
+    /// The DAG of `plan` with the jobs the store holds marked done, but for the records whose
+    /// outputs a job to run needs ([`Store::to_run`]); also returns the number marked done.
     fn new(plan: &Plan, store: &Store) -> (Dag, usize) {
+        let to_run = store.to_run(plan);
         let n = plan.jobs.len();
         let mut dag = Dag {
             state: vec![State::Waiting; n],
@@ -459,7 +471,7 @@ impl Dag {
             for &u in job.upstream.iter() {
                 dag.dependents[u as usize].push(i);
             }
-            if store.is_done(&job.id) {
+            if !to_run[i] {
                 dag.state[i] = State::Done;
                 done += 1;
             }

@@ -18,7 +18,6 @@
 use super::spec::{SpecError, SweepSpec, is_label};
 use crate::stages::{Config, Registry};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use std::borrow::Cow;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::Arc;
@@ -1188,16 +1187,7 @@ fn hash_of(
     for (s, id) in upstream {
         write!(text, "\nupstream {s}={id}").expect("a String takes any text");
     }
-    const HEX: &[u8; 16] = b"0123456789abcdef";
-    Sha256::digest(text.as_bytes())
-        .iter()
-        .flat_map(|b| {
-            [
-                HEX[(b >> 4) as usize] as char,
-                HEX[(b & 15) as usize] as char,
-            ]
-        })
-        .collect()
+    crate::fsio::sha256_hex(text.as_bytes())
 }
 
 /// A spelling of a TOML value that does not depend on key order or formatting.

@@ -58,8 +58,9 @@ pub fn submit(
     let dir = root.join("tmp/slurm");
     std::fs::create_dir_all(dir.join("logs"))?;
     let mut arrays: Vec<Array> = Vec::new();
+    let to_run = store.to_run(plan);
     for (i, job) in plan.jobs.iter().enumerate() {
-        if store.is_done(&job.id) {
+        if !to_run[i] {
             continue;
         }
         store.save_spec(&plan.spec(i, registry)?)?;

@@ -24,8 +24,11 @@
 //! lock, which the OS drops when the holder dies, so concurrent `tempo run`s and Slurm workers
 //! on one store run each job exactly once; the shared files (plan, index) are written under the
 //! store's `.lock` and replaced atomically. Nothing in `jobs/` is ever overwritten or deleted.
-//! Everything but the sweep file and the index lives in `jobs/` and `tmp/`, which git ignores:
-//! a plan of 10,000 runs is megabytes, not something to commit beside a report.
+//! `tmp/` is git-ignored (a plan of 10,000 runs is megabytes, not something to commit beside a
+//! report), and so are the jobs' weights, datasets and checkpoints; the rest of a job folder is
+//! its record, committed, which a clone resumes from: a record's outputs are made again when a
+//! job that runs needs them, and must match the SHA-256 its job.json records ([`Store::restore`],
+//! docs/architecture.md "Committing a store").
 
 use super::plan::{JobSpec, Plan};
 use crate::fsio::write_atomic;
@@ -60,6 +63,39 @@ fn attempts_of(dir: &Path, id: &str) -> Result<Vec<PathBuf>> {
         .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
         .map(|e| e.path())
         .collect())
+}
+
+/// What job.json records of one output file, so that a copy made again can be checked
+/// against it.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Fingerprint {
+    /// Size in bytes.
+    pub bytes: u64,
+    /// SHA-256 of the content, lowercase hex.
+    pub sha256: String,
+}
+
+impl Fingerprint {
+    /// The fingerprint of the file at `path`.
+    pub fn of(path: &Path) -> Result<Fingerprint> {
+        let bytes = fs::metadata(path)
+            .with_context(|| format!("cannot read {}", path.display()))?
+            .len();
+        Ok(Fingerprint {
+            bytes,
+            sha256: crate::fsio::sha256_file(path)?,
+        })
+    }
+}
+
+/// The fingerprints of the files `names` in `dir` (those present: a stage may leave one out),
+/// as job.json records them under `outputs`.
+pub fn fingerprints(dir: &Path, names: &[&str]) -> Result<BTreeMap<String, Fingerprint>> {
+    names
+        .iter()
+        .filter(|name| dir.join(name).is_file())
+        .map(|name| Ok((name.to_string(), Fingerprint::of(&dir.join(name))?)))
+        .collect()
 }
 
 /// A sweep's result folder.
@@ -170,6 +206,112 @@ impl Store {
             .filter(|e| e.path().is_dir())
             .filter_map(|e| e.file_name().into_string().ok())
             .collect()
+    }
+
+    /// Whether the job has finished and its folder holds every output its job.json records: a
+    /// record committed without its artifacts (docs/architecture.md, "Committing a store") is
+    /// done, so its numbers count, but not complete, so a job that reads its outputs cannot run
+    /// on it before it is restored ([`Store::restore`]).
+    pub fn is_complete(&self, id: &str) -> bool {
+        self.is_done(id) && self.missing_outputs(id).is_empty()
+    }
+
+    /// The outputs job `id`'s job.json records that its folder lacks, by name. A job.json
+    /// that records none (written before tempo recorded them, or unreadable) lacks none: such
+    /// a job is what its folder holds.
+    pub fn missing_outputs(&self, id: &str) -> Vec<String> {
+        let dir = self.job_dir(id);
+        self.recorded_outputs(id)
+            .unwrap_or_default()
+            .into_keys()
+            .filter(|name| !dir.join(name).is_file())
+            .collect()
+    }
+
+    /// The outputs job.json records (name → size and SHA-256), empty when it records none.
+    fn recorded_outputs(&self, id: &str) -> Result<BTreeMap<String, Fingerprint>> {
+        let path = self.job_dir(id).join("job.json");
+        let text =
+            fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        let desc: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a job description", path.display()))?;
+        match desc.get("outputs") {
+            None => Ok(BTreeMap::new()),
+            Some(v) => serde_json::from_value(v.clone())
+                .with_context(|| format!("{}: `outputs` is not a map of files", path.display())),
+        }
+    }
+
+    /// Moves the outputs a record lacks from `work`, where the job has just run again, into
+    /// its folder, after checking that each is the file the record describes (same size and
+    /// SHA-256): the dependents then run on the very model the record's numbers came from.
+    /// Only missing files are added, nothing in the folder is replaced; `restores.jsonl` in it
+    /// gains a line (when, where, which files). Returns the files restored.
+    pub fn restore(&self, id: &str, work: &Path, _lock: &JobLock) -> Result<Vec<String>> {
+        let dir = self.job_dir(id);
+        let recorded = self.recorded_outputs(id)?;
+        let missing: Vec<(&String, &Fingerprint)> = recorded
+            .iter()
+            .filter(|(name, _)| !dir.join(name).is_file())
+            .collect();
+        for (name, want) in &missing {
+            let got = Fingerprint::of(&work.join(name))?;
+            anyhow::ensure!(
+                got == **want,
+                "job {id} was run again to restore {name}, and gave {} bytes with SHA-256 {} \
+                 where its record ({}) has {} bytes with SHA-256 {}: this build or machine does \
+                 not reproduce the recorded job, so its dependents cannot be run on it here. Run \
+                 them where the record was made, or move {} out of the store to compute the job \
+                 afresh (its numbers will then be this build's)",
+                got.bytes,
+                got.sha256,
+                dir.join("job.json").display(),
+                want.bytes,
+                want.sha256,
+                dir.display()
+            );
+        }
+        let mut restored = Vec::new();
+        for (name, _) in missing {
+            fs::rename(work.join(name), dir.join(name))
+                .with_context(|| format!("cannot move {name} into {}", dir.display()))?;
+            restored.push(name.clone());
+        }
+        let line = serde_json::json!({
+            "unix": std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0.0, |d| d.as_secs_f64()),
+            "host": super::exec::hostname(),
+            "files": restored,
+        });
+        let log = dir.join("restores.jsonl");
+        fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log)
+            .and_then(|mut f| writeln!(f, "{line}"))
+            .with_context(|| format!("cannot write {}", log.display()))?;
+        Ok(restored)
+    }
+
+    /// Which jobs of `plan` a run executes: those not done, and the done ones whose outputs
+    /// the store lacks (committed records) where a job that runs reads them, transitively (a
+    /// record's restoration needs its own upstream outputs).
+    pub fn to_run(&self, plan: &Plan) -> Vec<bool> {
+        let done = self.done_ids();
+        let mut runs: Vec<bool> = plan.jobs.iter().map(|j| !done.contains(&j.id)).collect();
+        // Upstream jobs come first in plan order, so one backward pass reaches every ancestor.
+        for i in (0..plan.jobs.len()).rev() {
+            if runs[i] {
+                for &u in &plan.jobs[i].upstream {
+                    let u = u as usize;
+                    if !runs[u] && !self.missing_outputs(&plan.jobs[u].id).is_empty() {
+                        runs[u] = true;
+                    }
+                }
+            }
+        }
+        runs
     }
 
     /// The job's metrics, once it is done (stores written before summary.json was the one
