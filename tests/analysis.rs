@@ -533,6 +533,12 @@ fn a_swept_layer_gets_a_by_layer_table_and_figure_and_c4_reads_l_over_2() {
                 };
                 s["curve"]["last"] = json!(last);
                 s["curve"]["points"][2][1] = json!(last);
+                // Graded where success is 0: layer 4's codes steer furthest at α = 0.17.
+                let best = match a == 0.1 {
+                    true => [0.5, 1.5, 1.0][l / 2],
+                    false => [0.5, 1.0, 1.25][l / 2],
+                };
+                s["code_search"] = json!({"best_subgoals": best});
             }
             "rl" if kind == RlKind::Internal(Family::Forced) && l != 2 => {
                 s["curve"]["initial"] = json!(0.0);
@@ -571,6 +577,13 @@ fn a_swept_layer_gets_a_by_layer_table_and_figure_and_c4_reads_l_over_2() {
         md.contains("Best by median internal-RL success: α = 0.1: layer 2 (0.800)"),
         "{md}"
     );
+    assert!(
+        md.contains(
+            "Best by median subgoals per episode of the best constant code: α = 0.1: layer 2 \
+             (1.500); α = 0.17: layer 4 (1.250)."
+        ),
+        "{md}"
+    );
     let csv = std::fs::read_to_string(sweep.root.join("tables/layers.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 6, "{csv}");
     let svg = std::fs::read_to_string(sweep.root.join("figures/layers.svg")).unwrap();
@@ -581,6 +594,7 @@ fn a_swept_layer_gets_a_by_layer_table_and_figure_and_c4_reads_l_over_2() {
         "rate: KL",
         "distortion: action NLL",
         "internal RL: final success",
+        "code search: subgoals per episode",
         "subgoal probe",
         "α = 0.1",
         "α = 0.17",

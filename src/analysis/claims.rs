@@ -714,6 +714,10 @@ pub struct RlRun {
     pub curve: Vec<(f64, f64)>,
     pub initial: f64,
     pub last: f64,
+    /// Subgoals per episode of the best constant code per layout (the rl stage's code search:
+    /// how far the codes alone can steer, graded where every success rate is 0); None for
+    /// raw-action RL and runs without the search.
+    pub best_code_subgoals: Option<f64>,
     /// The steered layer and the α (`meta.kl_weight`, or CompILE's α_z) of the codes' model;
     /// None for raw-action RL.
     pub steering: Option<(usize, f64)>,
@@ -745,6 +749,7 @@ pub fn rl_runs(sweep: &Sweep) -> Vec<RlRun> {
                 curve,
                 initial: number(s, "curve.initial")?,
                 last: number(s, "curve.last")?,
+                best_code_subgoals: number(s, "code_search.best_subgoals"),
                 steering: steering(&job.config),
                 depth: job.config.base.layers,
             })

@@ -326,7 +326,10 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
                block's output), per α, over seeds ";
         md += spread_text(spread);
         md += "; internal RL's final training success on the post-training task on each; the \
-               probe's held-out accuracy at that layer (every α's row repeats it).\n\n";
+               subgoals per episode of its code search's best constant code (per layout, the \
+               most subgoals one code z ~ N(0, I) held for the whole episode completes: how far \
+               the codes alone steer the base, graded where every success is 0); the probe's \
+               held-out accuracy at that layer (every α's row repeats it).\n\n";
         let table: Vec<table::Row> = rows.iter().map(|r| r.row.clone()).collect();
         md += &table::markdown(&table, &cols, spread).replace("| condition |", "| α, layer |");
         md += &layer_reading(&rows);
@@ -337,8 +340,9 @@ pub fn write(sweep: &Sweep, spread: Spread) -> Result<Written> {
         figure(
             &mut md,
             "layers",
-            "By controlled layer: boundary F1, rate, distortion and internal-RL success per α \
-             (median and IQR over seeds), and the probe's accuracy with chance",
+            "By controlled layer: boundary F1, rate, distortion, internal-RL success and the \
+             best constant code's subgoals per episode per α (median and IQR over seeds), and \
+             the probe's accuracy with chance",
             plot::panels(
                 "Metacontroller by controlled layer",
                 "controlled layer (0 = embedding)",
@@ -366,6 +370,7 @@ const F1: usize = 0;
 const RATE: usize = 2;
 const DISTORTION: usize = 3;
 const RL_SUCCESS: usize = 4;
+const BEST_CODE: usize = 5;
 
 /// The by-layer table's columns; [`layer_rows`] fills them in this order.
 fn layer_columns() -> Vec<Column> {
@@ -375,6 +380,11 @@ fn layer_columns() -> Vec<Column> {
         ("rate (nats/step)", "meta", "metrics.rate"),
         ("distortion (nats/step)", "meta", "metrics.distortion"),
         ("internal RL success", "rl", "curve.last"),
+        (
+            "best code: subgoals/episode",
+            "rl",
+            "code_search.best_subgoals",
+        ),
         ("probe accuracy", "probe", "layers[layer].val_acc"),
     ]
     .iter()
@@ -421,12 +431,12 @@ fn layer_rows(
                 .collect();
             let stat =
                 |f: fn(&MetaRun) -> f64| Stat::of(&runs.iter().map(|r| f(r)).collect::<Vec<_>>());
-            let rl: Vec<f64> = rls
+            let rl: Vec<&RlRun> = rls
                 .iter()
                 .filter(|r| r.kind == RlKind::Internal(Family::Frozen) && r.task == "post")
                 .filter(|r| r.depth == depth && r.steering == Some((layer, alpha)))
-                .map(|r| r.last)
                 .collect();
+            let best_code: Vec<f64> = rl.iter().filter_map(|r| r.best_code_subgoals).collect();
             let mut seeds: Vec<u64> = runs.iter().map(|r| r.seed).collect();
             seeds.sort();
             let series = match depths {
@@ -444,7 +454,8 @@ fn layer_rows(
                         stat(|r| r.switches),
                         stat(|r| r.rate),
                         stat(|r| r.distortion),
-                        Stat::of(&rl),
+                        Stat::of(&rl.iter().map(|r| r.last).collect::<Vec<_>>()),
+                        Stat::of(&best_code),
                         // One probe job per sweep: its depth is the runs' when it does not vary.
                         probe
                             .filter(|_| !depths)
@@ -469,11 +480,17 @@ fn layer_series(rows: &[LayerRow]) -> Vec<&str> {
     out
 }
 
-/// Which layer is best per series by median F1 and by median internal-RL success (the paper
-/// reads mid-depth as best for both), one sentence per measure; ties list every best layer.
+/// Which layer is best per series by median F1, by median internal-RL success (the paper
+/// reads mid-depth as best for both) and by the best constant code's subgoals per episode (the
+/// graded reading where every success is 0), one sentence per measure; ties list every best
+/// layer.
 fn layer_reading(rows: &[LayerRow]) -> String {
     let mut md = String::new();
-    for (col, what) in [(F1, "boundary F1"), (RL_SUCCESS, "internal-RL success")] {
+    for (col, what) in [
+        (F1, "boundary F1"),
+        (RL_SUCCESS, "internal-RL success"),
+        (BEST_CODE, "subgoals per episode of the best constant code"),
+    ] {
         let parts: Vec<String> = layer_series(rows)
             .into_iter()
             .filter_map(|name| {
@@ -551,6 +568,13 @@ fn layer_panels(
             "success rate",
             unit,
             series(RL_SUCCESS),
+            None,
+        ),
+        panel(
+            "code search: subgoals per episode of the best constant code",
+            "subgoals",
+            None,
+            series(BEST_CODE),
             None,
         ),
         panel("subgoal probe", "held-out accuracy", unit, probe, chance),
