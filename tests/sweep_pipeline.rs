@@ -238,7 +238,13 @@ fn a_committed_record_gets_its_outputs_back_bit_for_bit_when_a_job_to_run_reads_
         "a plan with nothing left to run restores nothing"
     );
 
+    // Only the new seed's runs (`--only meta.seed=1`): the shared jobs' configuration is then
+    // a seed-1 run's, not the one their records (and the dataset's metadata) hold.
     let more = with_a_second_meta_seed();
+    let only: tempo::sweep::plan::Only = "meta.seed=1".parse().unwrap();
+    let more = more.select(&[only]).unwrap();
+    let shared = more.jobs.iter().find(|j| j.id == data).unwrap();
+    assert_eq!(more.job_config(shared).meta.seed, 1);
     let s = run(&more, &store, 2, 2, None);
     assert!(s.failed.is_empty(), "{:?}", s.failed);
     let mut restored = s.restored.clone();
@@ -272,28 +278,43 @@ fn a_committed_record_gets_its_outputs_back_bit_for_bit_when_a_job_to_run_reads_
     );
 }
 
-#[test]
-fn a_record_whose_rerun_differs_fails_naming_both_fingerprints_and_stays_as_it_was() {
+/// Runs a second metacontroller seed on a clone of the tiny pipeline's store whose base record
+/// has `file` edited by `edit`: the base is not restored, and its record stays as edited.
+/// Returns the run's summary and the base's error.
+fn run_on_an_edited_base_record(
+    file: &str,
+    edit: impl FnOnce(&str) -> String,
+) -> (Summary, String) {
     let dir = tempfile::tempdir().unwrap();
     let store = run_tiny(dir.path(), 2, 2, None);
     let base = job_of(&planned(TINY), "base");
     strip_to_records(&store.root().join("jobs"));
-    // A record of a computation this build does not reproduce (here: edited by hand).
-    let path = store.job_dir(&base).join("job.json");
-    let mut desc: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    let real = desc["outputs"]["base.safetensors"]["sha256"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    desc["outputs"]["base.safetensors"]["sha256"] = "0".repeat(64).into();
-    let edited = serde_json::to_string_pretty(&desc).unwrap();
+    let path = store.job_dir(&base).join(file);
+    let text = std::fs::read_to_string(&path).unwrap();
+    let edited = edit(&text);
+    assert_ne!(edited, text);
     std::fs::write(&path, &edited).unwrap();
 
     let s = run(&with_a_second_meta_seed(), &store, 2, 2, None);
     assert_eq!(s.failed.len(), 1, "{:?}", s.failed);
-    let (id, error) = &s.failed[0];
-    assert_eq!(id, &base);
+    let (id, error) = s.failed[0].clone();
+    assert_eq!(id, base);
+    assert_eq!(std::fs::read_to_string(&path).unwrap(), edited);
+    assert_eq!(store.missing_outputs(&base), ["base.safetensors"]);
+    (s, error)
+}
+
+#[test]
+fn a_record_whose_rerun_differs_fails_naming_both_fingerprints_and_stays_as_it_was() {
+    // A record of a computation this build does not reproduce (here: edited by hand).
+    let mut real = String::new();
+    let (s, error) = run_on_an_edited_base_record("job.json", |text| {
+        let mut desc: serde_json::Value = serde_json::from_str(text).unwrap();
+        let sha = &mut desc["outputs"]["base.safetensors"]["sha256"];
+        real = sha.as_str().unwrap().to_string();
+        *sha = "0".repeat(64).into();
+        serde_json::to_string_pretty(&desc).unwrap()
+    });
     for part in ["does not reproduce", &real, &"0".repeat(64)] {
         assert!(error.contains(part), "{error}");
     }
@@ -307,6 +328,13 @@ fn a_record_whose_rerun_differs_fails_naming_both_fingerprints_and_stays_as_it_w
         1,
         "the co-trained one reads only the (restored) dataset"
     );
-    assert_eq!(std::fs::read_to_string(&path).unwrap(), edited);
-    assert_eq!(store.missing_outputs(&base), ["base.safetensors"]);
+}
+
+#[test]
+fn a_record_whose_config_describes_another_job_is_not_run_again() {
+    // The first `steps` key of a config.toml is `base.steps` (10 in the tiny pipeline).
+    let (_, error) = run_on_an_edited_base_record("config.toml", |text| {
+        text.replacen("steps = 10\n", "steps = 11\n", 1)
+    });
+    assert!(error.contains("describes another job"), "{error}");
 }

@@ -10,7 +10,7 @@ use super::plan::JobSpec;
 use super::store::{Holder, JobLock, Store};
 use crate::job::JobContext;
 use crate::stages::{Config, Registry, Stage};
-use anyhow::{Result, anyhow};
+use anyhow::{Context, Result, anyhow, ensure};
 use std::collections::BTreeMap;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::atomic::{AtomicBool, AtomicUsize};
@@ -129,7 +129,22 @@ impl Executor<'_> {
             }
             upstream.insert(s.clone(), self.store.job_dir(id));
         }
-        if let Some(why) = too_big(stage, &job.config) {
+        // A record runs again with the configuration it recorded: a shared job's configuration
+        // is its first run's, whose keys outside the hashed section depend on which runs
+        // `--only` picked (or on the sweep a `--reuse` copied it from), and a dataset or a
+        // checkpoint embeds all of it.
+        let config = match restoring {
+            true => match self.recorded_config(job, stage) {
+                Ok(config) => config,
+                Err(e) => {
+                    let error = format!("job {}: {e:#}", job.id);
+                    self.store.record_error(&job.id, None, &error, lock)?;
+                    return Ok(Outcome::Failed(error));
+                }
+            },
+            false => job.config.clone(),
+        };
+        if let Some(why) = too_big(stage, &config) {
             let error = format!("job {}: {why}", job.id);
             self.store.record_error(&job.id, None, &error, lock)?;
             return Ok(Outcome::Failed(error));
@@ -154,7 +169,7 @@ impl Executor<'_> {
             let started = Instant::now();
             let started_unix = SystemTime::now().duration_since(UNIX_EPOCH)?.as_secs_f64();
             let result =
-                pool.install(|| catch_unwind(AssertUnwindSafe(|| stage.run(&job.config, &ctx))));
+                pool.install(|| catch_unwind(AssertUnwindSafe(|| stage.run(&config, &ctx))));
             let seconds = started.elapsed().as_secs_f64();
             let error = match result {
                 Ok(Ok(_)) if restoring => match self.store.restore(&job.id, &work, lock) {
@@ -208,6 +223,31 @@ impl Executor<'_> {
                 .record_failure(&job.id, &work, &last_error, lock)?;
         }
         Ok(Outcome::Failed(last_error))
+    }
+
+    /// The configuration a committed record of `job` ran with (its `config.toml`), which must
+    /// still describe the job: hashed as this build plans it, it gives the record's id.
+    fn recorded_config(&self, job: &JobSpec, stage: &dyn Stage) -> Result<Config> {
+        let path = self.store.job_dir(&job.id).join("config.toml");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read {} to restore its outputs", path.display()))?;
+        let config = Config::from_stored(&text, &job.config)
+            .with_context(|| format!("{} is not a configuration of this tempo", path.display()))?;
+        let hash = super::plan::job_hash(
+            &job.stage,
+            stage.version(),
+            &stage.section(&config),
+            &job.upstream,
+        );
+        ensure!(
+            hash == job.hash,
+            "{} describes another job ({}-{}) than its folder's: the record was edited, or this \
+             build hashes it differently",
+            path.display(),
+            job.stage,
+            &hash[..16]
+        );
+        Ok(config)
     }
 }
 
