@@ -731,3 +731,53 @@ base.steps = 200
         );
     }
 }
+
+#[test]
+fn the_beta_traces_figure_shows_the_best_run_that_kept_its_traces() {
+    use tempo::stages::meta::traces::{Trace, write_traces};
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = store(dir.path(), SWEEP, paper_like);
+    let spec = SweepSpec::parse(Path::new("doctored.toml"), SWEEP.to_string()).unwrap();
+    let registry = registry_for(&spec);
+    let plan = plan(&spec, &registry, &[]).unwrap();
+    // Frozen-base metacontrollers at α = 0.17 (F1 0.99, every seed) and α = 0 (F1 0.3).
+    let frozen_meta = |alpha: f64, seed: u64| {
+        (0..plan.jobs.len())
+            .map(|i| plan.spec(i, &registry).unwrap())
+            .find(|j| {
+                j.stage == "meta"
+                    && Family::of(&j.config) == Family::Frozen
+                    && j.config.meta.kl_weight == alpha
+                    && j.config.meta.seed == seed
+            })
+            .map(|j| sweep.root.join("jobs").join(j.id).join("traces.mcap"))
+            .unwrap()
+    };
+    let trace = Trace {
+        index: 0,
+        beta: vec![1.0, 0.0, 0.9, 0.0],
+        z: vec![vec![0.0]; 4],
+        actions: vec![0; 4],
+        subgoals: vec![0, 0, 1, 1],
+        switches: vec![true, false, true, false],
+    };
+    let (best, other) = (frozen_meta(0.17, 1), frozen_meta(0.0, 0));
+    for path in [&best, &other] {
+        write_traces(path, std::slice::from_ref(&trace)).unwrap();
+    }
+    let caption = |sweep: &Sweep| {
+        let md = std::fs::read_to_string(write(sweep, Spread::Iqr).unwrap().path).unwrap();
+        md.lines()
+            .find(|l| l.starts_with("*β of the frozen-base"))
+            .map(str::to_string)
+    };
+    // Seeds 0 and 2 tie with seed 1 but, like records cloned from git, keep no traces.
+    let shown = caption(&sweep).expect("a β figure");
+    assert!(shown.contains("α = 0.17, seed 1 (F1 0.990)"), "{shown}");
+    assert!(sweep.root.join("figures/beta-traces.svg").is_file());
+    std::fs::remove_file(&best).unwrap();
+    let shown = caption(&sweep).expect("a β figure");
+    assert!(shown.contains("α = 0, seed 0 (F1 0.300)"), "{shown}");
+    std::fs::remove_file(&other).unwrap();
+    assert_eq!(caption(&sweep), None, "no run kept its traces");
+}

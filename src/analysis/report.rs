@@ -803,12 +803,19 @@ const TRACES_SHOWN: usize = 4;
 /// β traces of the frozen, learned-switch run at the aligned α with the best F1 (else the best
 /// run), from its traces.mcap, with the caption naming the run.
 fn beta_traces(sweep: &Sweep, metas: &[MetaRun]) -> Option<(String, Vec<Trace>)> {
-    let run = metas
+    // A record from git has no traces.mcap unless a run restored it: the best run of those
+    // that have theirs (the last of equals, as `max_by` picks).
+    let mut frozen: Vec<&MetaRun> = metas
         .iter()
+        .rev()
         .filter(|r| r.family == Family::Frozen)
-        .max_by(|a, b| a.f1.total_cmp(&b.f1))?;
-    let file = sweep.job_dir(&run.id).join("traces.mcap");
-    let traces = crate::stages::meta::traces::read_traces(&file).ok()??;
+        .collect();
+    frozen.sort_by(|a, b| b.f1.total_cmp(&a.f1));
+    let (run, traces) = frozen.into_iter().find_map(|run| {
+        let file = sweep.job_dir(&run.id).join("traces.mcap");
+        let traces = crate::stages::meta::traces::read_traces(&file).ok()??;
+        Some((run, traces))
+    })?;
     let shown: Vec<Trace> = traces
         .iter()
         .take(TRACES_SHOWN)
@@ -824,9 +831,13 @@ fn beta_traces(sweep: &Sweep, metas: &[MetaRun]) -> Option<(String, Vec<Trace>)>
     }
     Some((
         format!(
-            "β of the frozen-base metacontroller α = {}, seed {} (F1 {}) on held-out \
+            "β of the frozen-base metacontroller α = {}{}, seed {} (F1 {}) on held-out \
              trajectories; dashed: the true subgoal changes",
             run.alpha,
+            match metas.iter().any(|r| r.layer != run.layer) {
+                true => format!(" at layer {}", run.layer),
+                false => String::new(),
+            },
             run.seed,
             fmt(run.f1)
         ),
