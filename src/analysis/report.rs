@@ -800,11 +800,10 @@ fn rd_families(metas: &[MetaRun], fits: &[Fit]) -> Vec<RdFamily> {
 /// How many held-out trajectories the β figure shows.
 const TRACES_SHOWN: usize = 4;
 
-/// β traces of the frozen, learned-switch run at the aligned α with the best F1 (else the best
-/// run), from its traces.mcap, with the caption naming the run.
+/// β traces of the frozen, learned-switch run with the best F1 of those whose traces.mcap is in
+/// the store, with the caption naming the run.
 fn beta_traces(sweep: &Sweep, metas: &[MetaRun]) -> Option<(String, Vec<Trace>)> {
-    // A record from git has no traces.mcap unless a run restored it: the best run of those
-    // that have theirs (the last of equals, as `max_by` picks).
+    // A record from git has no traces.mcap unless a run restored it. Of equal F1, the last.
     let mut frozen: Vec<&MetaRun> = metas
         .iter()
         .rev()
