@@ -737,21 +737,18 @@ fn the_beta_traces_figure_shows_the_best_run_that_kept_its_traces() {
     use tempo::stages::meta::traces::{Trace, write_traces};
     let dir = tempfile::tempdir().unwrap();
     let sweep = store(dir.path(), SWEEP, paper_like);
-    let spec = SweepSpec::parse(Path::new("doctored.toml"), SWEEP.to_string()).unwrap();
-    let registry = registry_for(&spec);
-    let plan = plan(&spec, &registry, &[]).unwrap();
     // Frozen-base metacontrollers at α = 0.17 (F1 0.99, every seed) and α = 0 (F1 0.3).
     let frozen_meta = |alpha: f64, seed: u64| {
-        (0..plan.jobs.len())
-            .map(|i| plan.spec(i, &registry).unwrap())
-            .find(|j| {
-                j.stage == "meta"
-                    && Family::of(&j.config) == Family::Frozen
+        let (job, _) = sweep
+            .finished("meta")
+            .into_iter()
+            .find(|(j, _)| {
+                Family::of(&j.config) == Family::Frozen
                     && j.config.meta.kl_weight == alpha
                     && j.config.meta.seed == seed
             })
-            .map(|j| sweep.root.join("jobs").join(j.id).join("traces.mcap"))
-            .unwrap()
+            .unwrap();
+        sweep.job_dir(&job.id).join("traces.mcap")
     };
     let trace = Trace {
         index: 0,

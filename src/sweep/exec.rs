@@ -11,6 +11,7 @@ use super::store::{Holder, JobLock, Store};
 use crate::job::JobContext;
 use crate::stages::{Config, Registry, Stage};
 use anyhow::{Context, Result, anyhow, ensure};
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::atomic::{AtomicBool, AtomicUsize};
@@ -133,21 +134,20 @@ impl Executor<'_> {
         // is its first run's, whose keys outside the hashed section depend on which runs
         // `--only` picked (or on the sweep a `--reuse` copied it from), and a dataset or a
         // checkpoint embeds all of it.
-        let config = match restoring {
-            true => match self.recorded_config(job, stage) {
-                Ok(config) => config,
-                Err(e) => {
-                    let error = format!("job {}: {e:#}", job.id);
-                    self.store.record_error(&job.id, None, &error, lock)?;
-                    return Ok(Outcome::Failed(error));
-                }
-            },
-            false => job.config.clone(),
-        };
-        if let Some(why) = too_big(stage, &config) {
+        let refuse = |why: String| -> Result<Outcome> {
             let error = format!("job {}: {why}", job.id);
             self.store.record_error(&job.id, None, &error, lock)?;
-            return Ok(Outcome::Failed(error));
+            Ok(Outcome::Failed(error))
+        };
+        let config = match restoring {
+            true => match self.recorded_config(job, stage) {
+                Ok(config) => Cow::Owned(config),
+                Err(e) => return refuse(format!("{e:#}")),
+            },
+            false => Cow::Borrowed(&job.config),
+        };
+        if let Some(why) = too_big(stage, &config) {
+            return refuse(why);
         }
         let mut last_error = String::new();
         for attempt in 0..=self.retries {
