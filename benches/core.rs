@@ -72,17 +72,37 @@ fn randn(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
 }
 
 /// Runs `step` for warm-up, then for about `seconds`; returns steps per second.
-fn time(seconds: f64, mut step: impl FnMut()) -> f64 {
+/// Steps per second of wall time, and per second of this process's CPU time (all its threads):
+/// on a machine that other work shares, the second is what a step costs, the first is not.
+struct Rate {
+    wall: f64,
+    cpu: f64,
+}
+
+fn cpu_seconds() -> f64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes only the timespec it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut t) };
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+}
+
+fn time(seconds: f64, mut step: impl FnMut()) -> Rate {
     for _ in 0..3 {
         step();
     }
-    let start = Instant::now();
+    let (start, cpu) = (Instant::now(), cpu_seconds());
     let mut n = 0;
     while n < 5 || start.elapsed().as_secs_f64() < seconds {
         step();
         n += 1;
     }
-    n as f64 / start.elapsed().as_secs_f64()
+    Rate {
+        wall: n as f64 / start.elapsed().as_secs_f64(),
+        cpu: n as f64 / (cpu_seconds() - cpu),
+    }
 }
 
 fn run(a: &Args) -> String {
@@ -106,7 +126,7 @@ fn run(a: &Args) -> String {
     let y: Vec<u32> = (0..BATCH * SEQ).map(|i| (i * 7 % CLASSES) as u32).collect();
     let tokens = (BATCH * SEQ) as f64;
     let fwd = fwd_flops_per_token(a.d, LAYERS, SEQ) * tokens;
-    let (steps_per_s, flops) = match a.mode.as_str() {
+    let (rate, flops) = match a.mode.as_str() {
         "train" => {
             let mut opt = AdamW::new(3e-4, 0.03);
             let sps = time(a.seconds, || {
@@ -231,12 +251,13 @@ fn run(a: &Args) -> String {
         m => panic!("unknown --mode {m} (train | forward | controller | infer | meta)"),
     };
     format!(
-        "{{\"impl\": \"tempo\", \"mode\": \"{}\", \"d\": {}, \"threads\": {}, \"steps_per_s\": {:.3}, \"gflops\": {:.2}, \"peak_rss_mib\": {:.1}}}",
+        "{{\"impl\": \"tempo\", \"mode\": \"{}\", \"d\": {}, \"threads\": {}, \"steps_per_s\": {:.3}, \"steps_per_cpu_s\": {:.3}, \"gflops\": {:.2}, \"peak_rss_mib\": {:.1}}}",
         a.mode,
         a.d,
         a.threads,
-        steps_per_s,
-        steps_per_s * flops / 1e9,
+        rate.wall,
+        rate.cpu,
+        rate.wall * flops / 1e9,
         tempo::bench::peak_rss_mib()
     )
 }

@@ -10,7 +10,10 @@ model, on a 64x32 batch: GRU embedder and history, encoder, step-by-step switch 
 integration, rank-16 hypernetwork decoder; loss NLL + alpha KL; AdamW).
 
 Usage: python3 benches/core_torch.py --mode train --d 64 --threads 1 --seconds 3
-(torch is not a project dependency: install it into a cache folder and put it on PYTHONPATH.)
+(torch is not a project dependency: install it into a cache folder and put it on PYTHONPATH,
+with its dependencies: `pip install --target DIR torch==2.15.0`. The registry's Linux wheel
+loads its CUDA libraries when imported, even on a machine without a GPU, so `--no-deps` gives a
+torch that cannot be imported.)
 """
 
 import argparse
@@ -123,13 +126,14 @@ def fwd_flops_per_token(d, t):
 
 
 def timed(seconds, step):
+    """Steps per second of wall time and of this process's CPU time (as benches/core.rs)."""
     for _ in range(3):
         step()
-    start, n = time.perf_counter(), 0
+    start, cpu, n = time.perf_counter(), time.process_time(), 0
     while n < 5 or time.perf_counter() - start < seconds:
         step()
         n += 1
-    return n / (time.perf_counter() - start)
+    return n / (time.perf_counter() - start), n / (time.process_time() - cpu)
 
 
 def main():
@@ -232,7 +236,8 @@ def main():
         raise SystemExit(f"unknown --mode {a.mode}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps({"impl": "torch", "mode": a.mode, "d": d, "threads": a.threads,
-                      "steps_per_s": round(sps, 3), "gflops": round(sps * flops / 1e9, 2),
+                      "steps_per_s": round(sps[0], 3), "steps_per_cpu_s": round(sps[1], 3),
+                      "gflops": round(sps[0] * flops / 1e9, 2),
                       "peak_rss_mib": round(peak, 1)}))
 
 

@@ -124,3 +124,61 @@ impl KvCache {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Causal attention of step `t`'s query over keys and values `0..=t`, written out plainly.
+    fn naive(qkv: &[Vec<f32>], bi: usize, h: usize, heads: usize, dh: usize, t: usize) -> Vec<f32> {
+        let d = heads * dh;
+        let at = |s: usize, part: usize, c: usize| qkv[s][bi * 3 * d + part * d + h * dh + c];
+        let scores: Vec<f64> = (0..=t)
+            .map(|j| {
+                (0..dh)
+                    .map(|c| (at(t, 0, c) * at(j, 1, c)) as f64)
+                    .sum::<f64>()
+            })
+            .map(|s| s / (dh as f64).sqrt())
+            .collect();
+        let max = scores.iter().cloned().fold(f64::MIN, f64::max);
+        let e: Vec<f64> = scores.iter().map(|s| (s - max).exp()).collect();
+        let z: f64 = e.iter().sum();
+        (0..dh)
+            .map(|c| (0..=t).map(|j| e[j] / z * at(j, 2, c) as f64).sum::<f64>() as f32)
+            .collect()
+    }
+
+    /// Cached steps against the plain attention, for head widths below, at and past one 8-lane
+    /// vector and contexts up to 45 positions.
+    #[test]
+    fn cached_steps_equal_plain_attention() {
+        for &(heads, dh, len) in &[(2, 3, 11), (1, 8, 37), (4, 16, 45), (1, 25, 33)] {
+            let (b, d) = (2, heads * dh);
+            let qkv: Vec<Vec<f32>> = (0..len)
+                .map(|s| {
+                    (0..b * 3 * d)
+                        .map(|i| ((s * 7919 + i * 104_729) % 2000) as f32 / 1000.0 - 1.0)
+                        .collect()
+                })
+                .collect();
+            let mut cache = KvCache::new(b, heads, d, len);
+            let mut out = vec![0.0; b * d];
+            for (t, row) in qkv.iter().enumerate() {
+                cache.step(row, None, &mut out);
+                for bi in 0..b {
+                    for h in 0..heads {
+                        let want = naive(&qkv, bi, h, heads, dh, t);
+                        let got = &out[bi * d + h * dh..bi * d + (h + 1) * dh];
+                        for (g, w) in got.iter().zip(&want) {
+                            assert!(
+                                (g - w).abs() < 1e-5 * (1.0 + w.abs()),
+                                "dh {dh}, step {t}, row {bi}, head {h}: {g} vs {w}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
