@@ -71,7 +71,6 @@ fn randn(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
     (0..n).map(|_| normal(rng)).collect()
 }
 
-/// Runs `step` for warm-up, then for about `seconds`; returns steps per second.
 /// Steps per second of wall time, and per second of this process's CPU time (all its threads):
 /// on a machine that other work shares, the second is what a step costs, the first is not.
 struct Rate {
@@ -89,6 +88,7 @@ fn cpu_seconds() -> f64 {
     t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
 }
 
+/// Runs `step` for warm-up, then for about `seconds`; returns its rates.
 fn time(seconds: f64, mut step: impl FnMut()) -> Rate {
     for _ in 0..3 {
         step();

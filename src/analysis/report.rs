@@ -833,9 +833,10 @@ fn beta_traces(sweep: &Sweep, metas: &[MetaRun]) -> Option<(String, Vec<Trace>)>
             "β of the frozen-base metacontroller α = {}{}, seed {} (F1 {}) on held-out \
              trajectories; dashed: the true subgoal changes",
             run.alpha,
-            match metas.iter().any(|r| r.layer != run.layer) {
-                true => format!(" at layer {}", run.layer),
-                false => String::new(),
+            if metas.iter().any(|r| r.layer != run.layer) {
+                format!(" at layer {}", run.layer)
+            } else {
+                String::new()
             },
             run.seed,
             fmt(run.f1)
