@@ -11,13 +11,23 @@ pub use super::ops::linear::linear_forward;
 pub use super::ops::norm::layer_norm_forward;
 pub use super::ops::recurrent::{gru_step, scan_step};
 
-/// Keys and values of one attention layer for `B` sequences, `[B, H, capacity, dh]` each.
+/// Eight positions (or channels) per vector: the width of an AVX2 register of f32.
+const LANES: usize = 8;
+
+/// Keys and values of one attention layer for `B` sequences. Keys sit in blocks of eight
+/// positions, channel-major inside a block (`[B, H, ⌈capacity/8⌉, dh, 8]`), values row by row
+/// (`[B, H, capacity, dh]`). Both products of a step then run on whole eight-lane vectors with no
+/// horizontal sums: a block's eight scores are Σ_c q_c k[block, c, ·], the output is Σ_j p_j v_j
+/// in register-held accumulators. A dot product per position, each ending in a horizontal sum,
+/// was half of the rollout step.
 #[derive(Clone, Debug)]
 pub struct KvCache {
     b: usize,
     heads: usize,
     dh: usize,
     cap: usize,
+    /// Key blocks per sequence and head: ⌈cap / 8⌉.
+    blocks: usize,
     len: usize,
     k: Vec<f32>,
     v: Vec<f32>,
@@ -32,16 +42,17 @@ impl KvCache {
             0,
             "KvCache: width {d} not divisible by {heads} heads"
         );
-        let n = b * d * capacity;
+        let blocks = capacity.div_ceil(LANES);
         Self {
             b,
             heads,
             dh: d / heads,
             cap: capacity,
+            blocks,
             len: 0,
-            k: vec![0.0; n],
-            v: vec![0.0; n],
-            scores: vec![0.0; b * heads * capacity],
+            k: vec![0.0; b * d * blocks * LANES],
+            v: vec![0.0; b * d * capacity],
+            scores: vec![0.0; b * heads * blocks * LANES],
         }
     }
 
@@ -73,14 +84,6 @@ impl KvCache {
             "KvCache::step: qkv must be [B, 3D]"
         );
         let t = self.len;
-        for bi in 0..self.b {
-            for h in 0..heads {
-                let dst = ((bi * heads + h) * cap + t) * dh;
-                let src = bi * 3 * d + h * dh;
-                self.k[dst..dst + dh].copy_from_slice(&qkv[src + d..src + d + dh]);
-                self.v[dst..dst + dh].copy_from_slice(&qkv[src + 2 * d..src + 2 * d + dh]);
-            }
-        }
         self.len += 1;
         let scale = 1.0 / (dh as f32).sqrt();
         // The bias of query t against every cached position, per head, as one contiguous row.
@@ -90,38 +93,136 @@ impl KvCache {
                 .flat_map(|h| (0..=t).map(move |j| tab[h * nb + bk[t - j] as usize]))
                 .collect()
         });
-        let (k, v) = (&self.k, &self.v);
-        let task = |bi: usize, ob: &mut [f32], sc: &mut [f32]| {
+        // Per (sequence, head): key blocks of ⌈cap/8⌉·dh·8, value rows of cap·dh. Positions
+        // 0..=t fill the first `used` key blocks; the lanes past t are stale and never read.
+        let (kstride, vstride, row_len) = (self.blocks * dh * LANES, cap * dh, self.blocks * LANES);
+        let used = t / LANES + 1;
+        let kend = self.k.as_ptr_range().end as usize;
+        // One sequence: append its keys and values at t, then attend, head by head. Appending
+        // here rather than in a loop of its own lets the prefetch of a head's blocks (issued
+        // while the head before it computes) serve the stores too.
+        let task = |bi: usize, ob: &mut [f32], sc: &mut [f32], kb: &mut [f32], vb: &mut [f32]| {
             for h in 0..heads {
-                let q = &qkv[bi * 3 * d + h * dh..][..dh];
-                let base = (bi * heads + h) * cap * dh;
-                let row = &mut sc[h * cap..h * cap + t + 1];
-                for (j, s) in row.iter_mut().enumerate() {
-                    *s = scale * super::vecmath::dot(q, &k[base + j * dh..base + (j + 1) * dh]);
+                let next_k = kb[h * kstride..].as_ptr().wrapping_add(kstride);
+                let next_v = vb[h * vstride..].as_ptr().wrapping_add(vstride);
+                if (next_k as usize) < kend {
+                    prefetch(next_k, used * dh * LANES);
+                    prefetch(next_v, (t + 1) * dh);
                 }
+                let src = &qkv[bi * 3 * d + h * dh..];
+                let (q, kn, vn) = (&src[..dh], &src[d..d + dh], &src[2 * d..2 * d + dh]);
+                let kh = &mut kb[h * kstride..h * kstride + used * dh * LANES];
+                let last = &mut kh[(used - 1) * dh * LANES + t % LANES..];
+                for (c, &kc) in kn.iter().enumerate() {
+                    last[c * LANES] = kc;
+                }
+                let vh = &mut vb[h * vstride..h * vstride + (t + 1) * dh];
+                vh[t * dh..].copy_from_slice(vn);
+                let row = &mut sc[h * row_len..h * row_len + used * LANES];
+                block_scores(q, kh, scale, row);
+                let row = &mut row[..=t];
                 let hb = rows.as_deref().map(|r| &r[h * (t + 1)..(h + 1) * (t + 1)]);
                 causal_softmax_row(row, t, hb);
-                let o = &mut ob[h * dh..(h + 1) * dh];
-                o.fill(0.0);
-                for (j, &p) in row.iter().enumerate() {
-                    for (oo, vv) in o.iter_mut().zip(&v[base + j * dh..base + (j + 1) * dh]) {
-                        *oo += p * vv;
-                    }
-                }
+                weighted_rows(row, vh, &mut ob[h * dh..(h + 1) * dh]);
             }
         };
-        let sc = &mut self.scores;
+        let (sc, k, v) = (&mut self.scores, &mut self.k, &mut self.v);
         if rayon::current_num_threads() > 1 {
             out.par_chunks_mut(d)
-                .zip(sc.par_chunks_mut(heads * cap))
+                .zip(sc.par_chunks_mut(heads * row_len))
+                .zip(k.par_chunks_mut(heads * kstride))
+                .zip(v.par_chunks_mut(heads * vstride))
                 .enumerate()
-                .for_each(|(bi, (ob, s))| task(bi, ob, s));
+                .for_each(|(bi, (((ob, s), kb), vb))| task(bi, ob, s, kb, vb));
         } else {
             out.chunks_mut(d)
-                .zip(sc.chunks_mut(heads * cap))
+                .zip(sc.chunks_mut(heads * row_len))
+                .zip(k.chunks_mut(heads * kstride))
+                .zip(v.chunks_mut(heads * vstride))
                 .enumerate()
-                .for_each(|(bi, (ob, s))| task(bi, ob, s));
+                .for_each(|(bi, (((ob, s), kb), vb))| task(bi, ob, s, kb, vb));
         }
+    }
+}
+
+/// Asks the cache for the `len` floats at `x`, a line at a time, ahead of their use: each head's
+/// keys and values are a run of a few KiB apart from the last head's, too short for the
+/// hardware's stream prefetcher to get ahead, and the attention waited on their lines. `x` may
+/// point into memory another thread is writing: a prefetch reads nothing into the program.
+#[inline]
+fn prefetch(x: *const f32, len: usize) {
+    #[cfg(target_arch = "x86_64")]
+    for i in (0..len).step_by(16) {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        // SAFETY: a prefetch is a hint: it dereferences nothing and cannot fault.
+        unsafe { _mm_prefetch::<_MM_HINT_T0>(x.wrapping_add(i).cast()) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (x, len);
+}
+
+/// `out[8b + l] = scale · Σ_c q_c kb[b, c, l]` for each block `b` of eight positions in
+/// `kb [blocks, dh, 8]`; two accumulators (even and odd channels) halve the add chain.
+fn block_scores(q: &[f32], kb: &[f32], scale: f32, out: &mut [f32]) {
+    let dh = q.len();
+    for (blk, o) in kb.chunks_exact(dh * LANES).zip(out.chunks_exact_mut(LANES)) {
+        let (mut a0, mut a1) = ([0.0f32; LANES], [0.0f32; LANES]);
+        let (mut qs, mut ks) = (q.chunks_exact(2), blk.chunks_exact(2 * LANES));
+        for (q2, k2) in (&mut qs).zip(&mut ks) {
+            let k2: &[f32; 2 * LANES] = k2.try_into().expect("two lanes of keys");
+            for l in 0..LANES {
+                a0[l] += q2[0] * k2[l];
+                a1[l] += q2[1] * k2[LANES + l];
+            }
+        }
+        if let [qc] = qs.remainder() {
+            let k1: &[f32; LANES] = ks.remainder().try_into().expect("one lane of keys");
+            for l in 0..LANES {
+                a0[l] += qc * k1[l];
+            }
+        }
+        for l in 0..LANES {
+            o[l] = scale * (a0[l] + a1[l]);
+        }
+    }
+}
+
+/// `o = Σ_j p_j v_j` over the rows `v_j` (width `o.len()`) of `v`: each group of eight channels
+/// sums in four register-held accumulators (rows j mod 4), so no add waits on the one before.
+fn weighted_rows(p: &[f32], v: &[f32], o: &mut [f32]) {
+    let dh = o.len();
+    let rows = v.chunks_exact(dh).zip(p);
+    let mut groups = o.chunks_exact_mut(LANES);
+    for (g, og) in (&mut groups).enumerate() {
+        let mut acc = [[0.0f32; LANES]; 4];
+        let lanes = |row: &[f32]| -> [f32; LANES] {
+            row[g * LANES..(g + 1) * LANES]
+                .try_into()
+                .expect("eight channels")
+        };
+        let mut quads = v.chunks_exact(4 * dh).zip(p.chunks_exact(4));
+        for (r4, p4) in &mut quads {
+            for (a, (row, &pj)) in acc.iter_mut().zip(r4.chunks_exact(dh).zip(p4)) {
+                let r = lanes(row);
+                for l in 0..LANES {
+                    a[l] += pj * r[l];
+                }
+            }
+        }
+        let done = p.len() / 4 * 4;
+        for (row, &pj) in rows.clone().skip(done) {
+            let r = lanes(row);
+            for l in 0..LANES {
+                acc[0][l] += pj * r[l];
+            }
+        }
+        for l in 0..LANES {
+            og[l] = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]);
+        }
+    }
+    let c0 = dh - groups.into_remainder().len();
+    for (c, oc) in o.iter_mut().enumerate().skip(c0) {
+        *oc = rows.clone().map(|(row, &pj)| pj * row[c]).sum();
     }
 }
 
@@ -150,31 +251,39 @@ mod tests {
     }
 
     /// Cached steps against the plain attention, for head widths below, at and past one 8-lane
-    /// vector and contexts up to 45 positions.
+    /// vector, contexts up to 45 positions (not all whole key blocks), and a second episode after
+    /// a reset, whose key blocks still hold the first one's keys past its position.
     #[test]
     fn cached_steps_equal_plain_attention() {
         for &(heads, dh, len) in &[(2, 3, 11), (1, 8, 37), (4, 16, 45), (1, 25, 33)] {
             let (b, d) = (2, heads * dh);
-            let qkv: Vec<Vec<f32>> = (0..len)
-                .map(|s| {
-                    (0..b * 3 * d)
-                        .map(|i| ((s * 7919 + i * 104_729) % 2000) as f32 / 1000.0 - 1.0)
-                        .collect()
-                })
-                .collect();
             let mut cache = KvCache::new(b, heads, d, len);
             let mut out = vec![0.0; b * d];
-            for (t, row) in qkv.iter().enumerate() {
-                cache.step(row, None, &mut out);
-                for bi in 0..b {
-                    for h in 0..heads {
-                        let want = naive(&qkv, bi, h, heads, dh, t);
-                        let got = &out[bi * d + h * dh..bi * d + (h + 1) * dh];
-                        for (g, w) in got.iter().zip(&want) {
-                            assert!(
-                                (g - w).abs() < 1e-5 * (1.0 + w.abs()),
-                                "dh {dh}, step {t}, row {bi}, head {h}: {g} vs {w}"
-                            );
+            for episode in 0..2 {
+                let qkv: Vec<Vec<f32>> = (0..len)
+                    .map(|s| {
+                        (0..b * 3 * d)
+                            .map(|i| {
+                                let x = (s * 7919 + i * 104_729 + episode * 331) % 2000;
+                                x as f32 / 1000.0 - 1.0
+                            })
+                            .collect()
+                    })
+                    .collect();
+                cache.reset();
+                for (t, row) in qkv.iter().enumerate() {
+                    cache.step(row, None, &mut out);
+                    for bi in 0..b {
+                        for h in 0..heads {
+                            let want = naive(&qkv, bi, h, heads, dh, t);
+                            let got = &out[bi * d + h * dh..bi * d + (h + 1) * dh];
+                            for (g, w) in got.iter().zip(&want) {
+                                assert!(
+                                    (g - w).abs() < 1e-5 * (1.0 + w.abs()),
+                                    "dh {dh}, episode {episode}, step {t}, row {bi}, head {h}: \
+                                     {g} vs {w}"
+                                );
+                            }
                         }
                     }
                 }
