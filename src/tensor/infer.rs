@@ -16,10 +16,11 @@ const LANES: usize = 8;
 
 /// Keys and values of one attention layer for `B` sequences. Keys sit in blocks of eight
 /// positions, channel-major inside a block (`[B, H, ⌈capacity/8⌉, dh, 8]`), values row by row
-/// (`[B, H, capacity, dh]`). Both products of a step then run on whole eight-lane vectors with no
+/// (`[B, H, capacity, dh]`). Both products of a step then run on eight-lane vectors with no
 /// horizontal sums: a block's eight scores are Σ_c q_c k[block, c, ·], the output is Σ_j p_j v_j
-/// in register-held accumulators. A dot product per position, each ending in a horizontal sum,
-/// was half of the rollout step.
+/// in register-held accumulators (eight channels at a time; channels past the last multiple of
+/// eight sum one by one). With a dot product per position, each ending in a horizontal sum, the
+/// attention was half of the rollout step.
 #[derive(Clone, Debug)]
 pub struct KvCache {
     b: usize,
@@ -94,18 +95,21 @@ impl KvCache {
                 .collect()
         });
         // Per (sequence, head): key blocks of ⌈cap/8⌉·dh·8, value rows of cap·dh. Positions
-        // 0..=t fill the first `used` key blocks; the lanes past t are stale and never read.
+        // 0..=t fill the first `used` key blocks; the lanes past t are stale (zero, or an earlier
+        // episode's keys): their scores are computed and dropped before the softmax.
         let (kstride, vstride, row_len) = (self.blocks * dh * LANES, cap * dh, self.blocks * LANES);
         let used = t / LANES + 1;
-        let kend = self.k.as_ptr_range().end as usize;
+        let b = self.b;
         // One sequence: append its keys and values at t, then attend, head by head. Appending
         // here rather than in a loop of its own lets the prefetch of a head's blocks (issued
         // while the head before it computes) serve the stores too.
         let task = |bi: usize, ob: &mut [f32], sc: &mut [f32], kb: &mut [f32], vb: &mut [f32]| {
             for h in 0..heads {
-                let next_k = kb[h * kstride..].as_ptr().wrapping_add(kstride);
-                let next_v = vb[h * vstride..].as_ptr().wrapping_add(vstride);
-                if (next_k as usize) < kend {
+                // The next (sequence, head), which may be another task's: there is none after
+                // the last.
+                if bi + 1 < b || h + 1 < heads {
+                    let next_k = kb[h * kstride..].as_ptr().wrapping_add(kstride);
+                    let next_v = vb[h * vstride..].as_ptr().wrapping_add(vstride);
                     prefetch(next_k, used * dh * LANES);
                     prefetch(next_v, (t + 1) * dh);
                 }
@@ -151,8 +155,11 @@ impl KvCache {
 /// point into memory another thread is writing: a prefetch reads nothing into the program.
 #[inline]
 fn prefetch(x: *const f32, len: usize) {
+    /// f32s per 64-byte cache line.
     #[cfg(target_arch = "x86_64")]
-    for i in (0..len).step_by(16) {
+    const LINE: usize = 16;
+    #[cfg(target_arch = "x86_64")]
+    for i in (0..len).step_by(LINE) {
         use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
         // SAFETY: a prefetch is a hint: it dereferences nothing and cannot fault.
         unsafe { _mm_prefetch::<_MM_HINT_T0>(x.wrapping_add(i).cast()) };
@@ -188,7 +195,8 @@ fn block_scores(q: &[f32], kb: &[f32], scale: f32, out: &mut [f32]) {
 }
 
 /// `o = Σ_j p_j v_j` over the rows `v_j` (width `o.len()`) of `v`: each group of eight channels
-/// sums in four register-held accumulators (rows j mod 4), so no add waits on the one before.
+/// sums in four register-held accumulators, one per row of each run of four (the rows past the
+/// last run go to the first), so four add chains run side by side instead of one.
 fn weighted_rows(p: &[f32], v: &[f32], o: &mut [f32]) {
     let dh = o.len();
     let rows = v.chunks_exact(dh).zip(p);
@@ -200,8 +208,7 @@ fn weighted_rows(p: &[f32], v: &[f32], o: &mut [f32]) {
                 .try_into()
                 .expect("eight channels")
         };
-        let mut quads = v.chunks_exact(4 * dh).zip(p.chunks_exact(4));
-        for (r4, p4) in &mut quads {
+        for (r4, p4) in v.chunks_exact(4 * dh).zip(p.chunks_exact(4)) {
             for (a, (row, &pj)) in acc.iter_mut().zip(r4.chunks_exact(dh).zip(p4)) {
                 let r = lanes(row);
                 for l in 0..LANES {
@@ -252,9 +259,20 @@ mod tests {
 
     /// Cached steps against the plain attention, for head widths below, at and past one 8-lane
     /// vector, contexts up to 45 positions (not all whole key blocks), and a second episode after
-    /// a reset, whose key blocks still hold the first one's keys past its position.
+    /// a reset, whose key blocks still hold the first one's keys past its position; on one thread
+    /// and on two (the sequential and the parallel loop).
     #[test]
     fn cached_steps_equal_plain_attention() {
+        for threads in [1, 2] {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("thread pool")
+                .install(check_cached_steps);
+        }
+    }
+
+    fn check_cached_steps() {
         for &(heads, dh, len) in &[(2, 3, 11), (1, 8, 37), (4, 16, 45), (1, 25, 33)] {
             let (b, d) = (2, heads * dh);
             let mut cache = KvCache::new(b, heads, d, len);
