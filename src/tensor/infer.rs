@@ -33,6 +33,8 @@ pub struct KvCache {
     k: Vec<f32>,
     v: Vec<f32>,
     scores: Vec<f32>,
+    /// The relative-position bias of the current query, `[H, len]`, refilled each step.
+    bias_rows: Vec<f32>,
 }
 
 impl KvCache {
@@ -54,6 +56,7 @@ impl KvCache {
             k: vec![0.0; b * d * blocks * LANES],
             v: vec![0.0; b * d * capacity],
             scores: vec![0.0; b * heads * blocks * LANES],
+            bias_rows: Vec::with_capacity(heads * capacity),
         }
     }
 
@@ -88,11 +91,13 @@ impl KvCache {
         self.len += 1;
         let scale = 1.0 / (dh as f32).sqrt();
         // The bias of query t against every cached position, per head, as one contiguous row.
-        let rows: Option<Vec<f32>> = bias.map(|(tab, bk)| {
+        let rows = bias.map(|(tab, bk)| {
             let nb = tab.len() / heads;
-            (0..heads)
-                .flat_map(|h| (0..=t).map(move |j| tab[h * nb + bk[t - j] as usize]))
-                .collect()
+            self.bias_rows.clear();
+            self.bias_rows.extend(
+                (0..heads).flat_map(|h| (0..=t).map(move |j| tab[h * nb + bk[t - j] as usize])),
+            );
+            &self.bias_rows[..]
         });
         // Per (sequence, head): key blocks of ⌈cap/8⌉·dh·8, value rows of cap·dh. Positions
         // 0..=t fill the first `used` key blocks; the lanes past t are stale (zero, or an earlier
@@ -125,7 +130,7 @@ impl KvCache {
                 let row = &mut sc[h * row_len..h * row_len + used * LANES];
                 block_scores(q, kh, scale, row);
                 let row = &mut row[..=t];
-                let hb = rows.as_deref().map(|r| &r[h * (t + 1)..(h + 1) * (t + 1)]);
+                let hb = rows.map(|r| &r[h * (t + 1)..(h + 1) * (t + 1)]);
                 causal_softmax_row(row, t, hb);
                 weighted_rows(row, vh, &mut ob[h * dh..(h + 1) * dh]);
             }
@@ -257,10 +262,11 @@ mod tests {
             .collect()
     }
 
-    /// Cached steps against the plain attention, for head widths below, at and past one 8-lane
-    /// vector, contexts up to 45 positions (not all whole key blocks), and a second episode after
-    /// a reset, whose key blocks still hold the first one's keys past its position; on one thread
-    /// and on two (the sequential and the parallel loop).
+    /// Cached steps against the plain attention, for head widths of 3 to 40 (below, at and past
+    /// one 8-lane vector; 16 and 32 are those of the d = 64 and d = 128 bases), contexts up to 45
+    /// positions (not all key blocks whole), and a second episode after a reset, whose key blocks
+    /// still hold the first one's keys past its position; on one thread and on two (the
+    /// sequential and the parallel loop).
     #[test]
     fn cached_steps_equal_plain_attention() {
         for threads in [1, 2] {
@@ -273,7 +279,14 @@ mod tests {
     }
 
     fn check_cached_steps() {
-        for &(heads, dh, len) in &[(2, 3, 11), (1, 8, 37), (4, 16, 45), (1, 25, 33)] {
+        for &(heads, dh, len) in &[
+            (2, 3, 11),
+            (1, 8, 37),
+            (4, 16, 45),
+            (1, 25, 33),
+            (2, 32, 32),
+            (1, 40, 23),
+        ] {
             let (b, d) = (2, heads * dh);
             let mut cache = KvCache::new(b, heads, d, len);
             let mut out = vec![0.0; b * d];
