@@ -33,7 +33,8 @@ pub struct KvCache {
     k: Vec<f32>,
     v: Vec<f32>,
     scores: Vec<f32>,
-    /// The relative-position bias of the current query, `[H, len]`, refilled each step.
+    /// The relative-position bias of the query at t against positions 0..=t, `[H, t + 1]`,
+    /// refilled by each step that is given a bias table.
     bias_rows: Vec<f32>,
 }
 
