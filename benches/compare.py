@@ -4,10 +4,13 @@ compare like with like).
 
 Usage: PYTHONPATH=/path/to/torch python3 benches/compare.py --rust target/release/deps/core-HASH
        [--reps 3] [--seconds 3] [--modes train,forward,controller,infer,meta] [--clock cpu]
+       [--input onehot]
 
 `--clock cpu` compares steps per second of each process's CPU time instead of wall time: on a
 machine that other work shares, a one-thread step's CPU time is what it costs (caches and memory
 bandwidth are still shared, so a quiet machine's wall clock remains the measurement of record).
+`--input onehot` runs both on observations shaped like the grid's (2,197 one-hot channels, as the
+cpu base's egocentric view) instead of 32 standard normals; PyTorch multiplies them densely.
 """
 
 import argparse
@@ -33,13 +36,14 @@ def main():
     p.add_argument("--modes", default="train,forward,controller,infer,meta")
     p.add_argument("--configs", default="64:1,64:2,128:1,128:2")
     p.add_argument("--clock", choices=["wall", "cpu"], default="wall")
+    p.add_argument("--input", choices=["randn", "onehot"], default="randn")
     a = p.parse_args()
     rate = "steps_per_s" if a.clock == "wall" else "steps_per_cpu_s"
     rows = []
     for mode in a.modes.split(","):
         for cfg in a.configs.split(","):
             d, th = cfg.split(":")
-            args = ["--mode", mode, "--d", d, "--threads", th, "--seconds", str(a.seconds)]
+            args = ["--mode", mode, "--d", d, "--threads", th, "--seconds", str(a.seconds), "--input", a.input]
             res = {"tempo": [], "torch": []}
             for _ in range(a.reps):
                 res["tempo"].append(run([a.rust, *args]))

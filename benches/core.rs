@@ -11,7 +11,9 @@
 //!
 //! `cargo bench --bench core` runs every configuration once; `cargo bench --bench core --
 //! --mode train --d 64 --threads 1 --seconds 3` runs one and prints one JSON line (the form
-//! `benches/compare.py` interleaves with `benches/core_torch.py`).
+//! `benches/compare.py` interleaves with `benches/core_torch.py`). `--input onehot` feeds the
+//! model observations shaped like the grid's (2,197 one-hot channels, ≈ 6% of them set, as the
+//! cpu base's egocentric view) instead of 32 standard normals.
 
 use std::time::Instant;
 
@@ -23,7 +25,12 @@ use tempo::stages::meta::MetaConfig;
 use tempo::stages::meta::model::{Metacontroller, Noise};
 use tempo::tensor::{AdamW, Init, ParamStore, Tape, Unary, params::normal};
 
+/// Observation width of `--input randn`; `--input onehot` is the cpu base's egocentric view.
 const OBS: usize = 32;
+/// The egocentric one-hot view of the 7×7 grid: 13 × 13 cells of 13 channels (8 colours, 4
+/// walls, off-grid), as `tempo::env::grid::obs` writes it.
+const ONEHOT_CELLS: usize = 169;
+const ONEHOT_CHANNELS: usize = 13;
 const LAYERS: usize = 4;
 const HEADS: usize = 4;
 const CLASSES: usize = 4;
@@ -41,6 +48,35 @@ struct Args {
     d: usize,
     threads: usize,
     seconds: f64,
+    /// `onehot`: observations like the grid's (2,197 wide, one channel set in 4 of 5 cells)
+    /// instead of 32 standard normals.
+    onehot: bool,
+}
+
+impl Args {
+    fn obs(&self) -> usize {
+        if self.onehot {
+            ONEHOT_CELLS * ONEHOT_CHANNELS
+        } else {
+            OBS
+        }
+    }
+
+    /// Observations for `rows` positions: one-hot rows (cell `c` of row `r` shows channel
+    /// `(r + c) mod 13` unless `(7r + 3c) mod 5 = 0`; benches/core_torch.py draws the same), or
+    /// standard normals.
+    fn inputs(&self, rows: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
+        if !self.onehot {
+            return randn(rows * OBS, rng);
+        }
+        let mut x = vec![0.0; rows * self.obs()];
+        for (r, row) in x.chunks_mut(self.obs()).enumerate() {
+            for c in (0..ONEHOT_CELLS).filter(|c| (7 * r + 3 * c) % 5 != 0) {
+                row[c * ONEHOT_CHANNELS + (r + c) % ONEHOT_CHANNELS] = 1.0;
+            }
+        }
+        x
+    }
 }
 
 fn parse() -> Option<Args> {
@@ -57,14 +93,20 @@ fn parse() -> Option<Args> {
         d: get("--d").map_or(64, |v| v.parse().expect("--d")),
         threads: get("--threads").map_or(1, |v| v.parse().expect("--threads")),
         seconds: get("--seconds").map_or(3.0, |v| v.parse().expect("--seconds")),
+        onehot: match get("--input").as_deref() {
+            None | Some("randn") => false,
+            Some("onehot") => true,
+            Some(other) => panic!("unknown --input {other} (randn | onehot)"),
+        },
     })
 }
 
-/// Forward GEMM FLOPs per token of the model (attention counted over the full T×T, as PyTorch's
-/// fused kernel computes it); training is three times this.
-fn fwd_flops_per_token(d: usize, layers: usize, t: usize) -> f64 {
+/// Forward GEMM FLOPs per token of the model with `obs` inputs (attention counted over the full
+/// T×T, as PyTorch's fused kernel computes it, and the embedding as a dense product); training is
+/// three times this.
+fn fwd_flops_per_token(obs: usize, d: usize, layers: usize, t: usize) -> f64 {
     let per_layer = 24 * d * d + 4 * t * d;
-    (2 * OBS * d + layers * per_layer + 2 * d * CLASSES) as f64
+    (2 * obs * d + layers * per_layer + 2 * d * CLASSES) as f64
 }
 
 fn randn(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
@@ -107,7 +149,7 @@ fn time(seconds: f64, mut step: impl FnMut()) -> Rate {
 
 fn run(a: &Args) -> String {
     let cfg = TransformerConfig {
-        obs: OBS,
+        obs: a.obs(),
         d: a.d,
         layers: LAYERS,
         heads: HEADS,
@@ -122,16 +164,17 @@ fn run(a: &Args) -> String {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut store = ParamStore::new();
     let model = Transformer::new(&mut store, cfg, &mut rng).expect("model");
-    let x = randn(BATCH * SEQ * OBS, &mut rng);
+    let obs_dim = a.obs();
+    let x = a.inputs(BATCH * SEQ, &mut rng);
     let y: Vec<u32> = (0..BATCH * SEQ).map(|i| (i * 7 % CLASSES) as u32).collect();
     let tokens = (BATCH * SEQ) as f64;
-    let fwd = fwd_flops_per_token(a.d, LAYERS, SEQ) * tokens;
+    let fwd = fwd_flops_per_token(obs_dim, a.d, LAYERS, SEQ) * tokens;
     let (rate, flops) = match a.mode.as_str() {
         "train" => {
             let mut opt = AdamW::new(3e-4, 0.03);
             let sps = time(a.seconds, || {
                 let mut t = Tape::new(&store);
-                let obs = t.input(&x, [BATCH, SEQ, OBS]);
+                let obs = t.input(&x, [BATCH, SEQ, obs_dim]);
                 let logits = model.forward(&mut t, obs);
                 let loss = t.cross_entropy(logits, &y, None);
                 let g = t.backward(loss).expect("backward");
@@ -144,7 +187,7 @@ fn run(a: &Args) -> String {
             let sps = time(a.seconds, || {
                 let mut t = Tape::new(&store);
                 t.set_grad_enabled(false);
-                let obs = t.input(&x, [BATCH, SEQ, OBS]);
+                let obs = t.input(&x, [BATCH, SEQ, obs_dim]);
                 let logits = model.forward(&mut t, obs);
                 std::hint::black_box(t.cross_entropy(logits, &y, None));
             });
@@ -163,7 +206,7 @@ fn run(a: &Args) -> String {
             let mut opt = AdamW::new(1e-3, 0.03);
             let sps = time(a.seconds, || {
                 let mut t = Tape::new(&store);
-                let obs = t.input(&x, [BATCH, SEQ, OBS]);
+                let obs = t.input(&x, [BATCH, SEQ, obs_dim]);
                 let e = model.embed(&mut t, obs);
                 let e = model.blocks(&mut t, e, 0, CTRL_LAYER);
                 let e = ctrl.apply(&mut t, e);
@@ -182,7 +225,7 @@ fn run(a: &Args) -> String {
             (sps, fwd + tokens * (upper + 3.0 * ctrl_f))
         }
         "infer" => {
-            let obs = randn(INFER_BATCH * OBS, &mut rng);
+            let obs = a.inputs(INFER_BATCH, &mut rng);
             let mut st = model.begin(INFER_BATCH);
             let mut logits = vec![0.0; INFER_BATCH * CLASSES];
             let sps = time(a.seconds, || {
@@ -192,7 +235,7 @@ fn run(a: &Args) -> String {
                 model.step(&store, &mut st, &obs, &mut logits);
             });
             // Average context over an episode of SEQ steps is (SEQ + 1) / 2.
-            let per = (2 * OBS * a.d
+            let per = (2 * obs_dim * a.d
                 + LAYERS * (24 * a.d * a.d + 2 * (SEQ + 1) * a.d)
                 + 2 * a.d * CLASSES) as f64;
             (sps, per * INFER_BATCH as f64)
@@ -205,14 +248,14 @@ fn run(a: &Args) -> String {
             };
             let meta = Metacontroller::new(&mut store, &mc, a.d, &mut rng).expect("metacontroller");
             let (b, steps) = (META_BATCH, META_SEQ);
-            let x = randn(b * steps * OBS, &mut rng);
+            let x = a.inputs(b * steps, &mut rng);
             let y: Vec<u32> = (0..b * steps).map(|i| (i * 7 % CLASSES) as u32).collect();
             let last = vec![steps - 1; b];
             let noise = Noise::draw(b, steps, mc.n_z, false, &mut rng);
             let mut opt = AdamW::new(mc.lr as f32, mc.weight_decay as f32);
             let sps = time(a.seconds, || {
                 let mut t = Tape::new(&store);
-                let obs = t.input(&x, [b, steps, OBS]);
+                let obs = t.input(&x, [b, steps, obs_dim]);
                 let e = model.embed(&mut t, obs);
                 let e = model.blocks(&mut t, e, 0, CTRL_LAYER);
                 let out = meta.forward(&mut t, e, &last, &noise);
@@ -232,7 +275,7 @@ fn run(a: &Args) -> String {
             // three GRUs-worth of gates (embedder n_s, history n_h), encoder, switch, and the
             // decoder's hypernetwork and its two rank-r products per step.
             let tok = (b * steps) as f64;
-            let fwd = fwd_flops_per_token(a.d, LAYERS, steps) * tok;
+            let fwd = fwd_flops_per_token(obs_dim, a.d, LAYERS, steps) * tok;
             let upper = (LAYERS - CTRL_LAYER) as f64 * (24 * a.d * a.d + 4 * steps * a.d) as f64
                 + (2 * a.d * CLASSES) as f64;
             let (d, r) = (a.d, mc.rank);
@@ -273,6 +316,7 @@ fn main() {
                     d,
                     threads: t,
                     seconds: 2.0,
+                    onehot: false,
                 })
             })
             .collect(),

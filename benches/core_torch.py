@@ -9,7 +9,7 @@ metacontroller of src/stages/meta/model.rs at the cpu preset's sizes after block
 model, on a 64x32 batch: GRU embedder and history, encoder, step-by-step switch and temporal
 integration, rank-16 hypernetwork decoder; loss NLL + alpha KL; AdamW).
 
-Usage: python3 benches/core_torch.py --mode train --d 64 --threads 1 --seconds 3
+Usage: python3 benches/core_torch.py --mode train --d 64 --threads 1 --seconds 3 [--input onehot]
 (torch is not a project dependency: install it into a cache folder and put it on PYTHONPATH,
 with its dependencies: `pip install --target DIR torch==2.15.0`. The registry's Linux wheel
 loads its CUDA libraries when imported, even on a machine without a GPU, so `--no-deps` gives a
@@ -26,6 +26,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 OBS, LAYERS, HEADS, CLASSES, BATCH, SEQ = 32, 4, 4, 4, 32, 64
+# `--input onehot`: the grid's egocentric one-hot view, 13 x 13 cells of 13 channels.
+ONEHOT_CELLS, ONEHOT_CHANNELS = 169, 13
 INFER_BATCH, CTRL_LAYER, CTRL_RANK = 256, 2, 16
 # The cpu preset's MetaConfig (src/stages/meta/mod.rs) and the bench's batch.
 META_BATCH, META_SEQ = 64, 32
@@ -51,10 +53,23 @@ class Block(nn.Module):
         return e + self.fc2(F.relu(self.fc1(self.ln2(e))))
 
 
+def inputs(rows, onehot):
+    """Observations for `rows` positions, as benches/core.rs draws them: one-hot rows (cell c of
+    row r shows channel (r + c) mod 13 unless (7r + 3c) mod 5 = 0) or standard normals."""
+    if not onehot:
+        return torch.randn(rows, OBS)
+    r = torch.arange(rows).unsqueeze(1)
+    c = torch.arange(ONEHOT_CELLS).unsqueeze(0)
+    on = ((7 * r + 3 * c) % 5 != 0).float()
+    x = torch.zeros(rows, ONEHOT_CELLS, ONEHOT_CHANNELS)
+    x.scatter_(2, ((r + c) % ONEHOT_CHANNELS).unsqueeze(2), on.unsqueeze(2))
+    return x.view(rows, ONEHOT_CELLS * ONEHOT_CHANNELS)
+
+
 class Model(nn.Module):
-    def __init__(self, d):
+    def __init__(self, d, obs):
         super().__init__()
-        self.embed = nn.Linear(OBS, d)
+        self.embed = nn.Linear(obs, d)
         self.pos = nn.Parameter(0.02 * torch.randn(SEQ, d))
         self.blocks = nn.ModuleList([Block(d) for _ in range(LAYERS)])
         self.ln_f = nn.LayerNorm(d)
@@ -71,7 +86,7 @@ class Model(nn.Module):
 
     @torch.inference_mode()
     def step(self, obs, t, kc, vc):
-        """One time step for B sequences: obs [B, OBS] -> logits [B, CLASSES]; caches [L, B, H, T, dh]."""
+        """One time step for B sequences: obs [B, obs] -> logits [B, CLASSES]; caches [L, B, H, T, dh]."""
         b, d = obs.shape[0], self.pos.shape[1]
         e = self.embed(obs) + self.pos[t]
         for li, blk in enumerate(self.blocks):
@@ -121,8 +136,8 @@ class Metacontroller(nn.Module):
         return e + u.view(b, t, d), kl
 
 
-def fwd_flops_per_token(d, t):
-    return 2 * OBS * d + LAYERS * (24 * d * d + 4 * t * d) + 2 * d * CLASSES
+def fwd_flops_per_token(obs, d, t):
+    return 2 * obs * d + LAYERS * (24 * d * d + 4 * t * d) + 2 * d * CLASSES
 
 
 def timed(seconds, step):
@@ -142,15 +157,18 @@ def main():
     p.add_argument("--d", type=int, default=64)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seconds", type=float, default=3.0)
+    p.add_argument("--input", choices=["randn", "onehot"], default="randn")
     a = p.parse_args()
+    onehot = a.input == "onehot"
+    obs_dim = ONEHOT_CELLS * ONEHOT_CHANNELS if onehot else OBS
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     d = a.d
-    model = Model(d)
-    x = torch.randn(BATCH, SEQ, OBS)
+    model = Model(d, obs_dim)
+    x = inputs(BATCH * SEQ, onehot).view(BATCH, SEQ, obs_dim)
     y = (torch.arange(BATCH * SEQ) * 7 % CLASSES).view(BATCH, SEQ)
     tokens = BATCH * SEQ
-    fwd = fwd_flops_per_token(d, SEQ) * tokens
+    fwd = fwd_flops_per_token(obs_dim, d, SEQ) * tokens
     if a.mode == "train":
         opt = torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=0.03)
 
@@ -189,7 +207,7 @@ def main():
         upper = (LAYERS - CTRL_LAYER) * (24 * d * d + 4 * SEQ * d) + 2 * d * CLASSES
         sps, flops = timed(a.seconds, step), fwd + tokens * (upper + 3 * 4 * d * CTRL_RANK)
     elif a.mode == "infer":
-        obs = torch.randn(INFER_BATCH, OBS)
+        obs = inputs(INFER_BATCH, onehot)
         kc = torch.zeros(LAYERS, INFER_BATCH, HEADS, SEQ, d // HEADS)
         vc = torch.zeros_like(kc)
         state = {"t": 0}
@@ -200,14 +218,14 @@ def main():
             model.step(obs, state["t"], kc, vc)
             state["t"] += 1
 
-        per = 2 * OBS * d + LAYERS * (24 * d * d + 2 * (SEQ + 1) * d) + 2 * d * CLASSES
+        per = 2 * obs_dim * d + LAYERS * (24 * d * d + 2 * (SEQ + 1) * d) + 2 * d * CLASSES
         sps, flops = timed(a.seconds, step), per * INFER_BATCH
     elif a.mode == "meta":
         model.requires_grad_(False)
         meta = Metacontroller(d)
         opt = torch.optim.AdamW(meta.parameters(), lr=META_LR, weight_decay=META_WD)
         b, t = META_BATCH, META_SEQ
-        xm = torch.randn(b, t, OBS)
+        xm = inputs(b * t, onehot).view(b, t, obs_dim)
         ym = (torch.arange(b * t) * 7 % CLASSES)
         eps = torch.randn(b, t, N_Z)
 
@@ -231,7 +249,7 @@ def main():
         per = (gru(d, N_S) + gru(d, N_H) + 2 * (d + N_H + N_S) * ENC_HIDDEN + 2 * ENC_HIDDEN * 2 * N_Z
                + 2 * (d + N_H + N_Z) * SWITCH_HIDDEN + 2 * SWITCH_HIDDEN + 2 * N_Z * DEC_HIDDEN
                + 2 * 2 * DEC_HIDDEN * d * META_RANK + 2 * 2 * d * META_RANK)
-        sps, flops = timed(a.seconds, step), fwd_flops_per_token(d, t) * tok + tok * (upper + 3 * per)
+        sps, flops = timed(a.seconds, step), fwd_flops_per_token(obs_dim, d, t) * tok + tok * (upper + 3 * per)
     else:
         raise SystemExit(f"unknown --mode {a.mode}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

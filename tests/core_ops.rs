@@ -203,6 +203,51 @@ fn fused_linear_activation_equals_the_two_ops() {
     }
 }
 
+/// A linear layer over a one-hot input at least 512 wide takes the products over its non-zeros
+/// (`tensor::ops::sparse`): its weight and bias gradients against finite differences, the
+/// weight's both fresh and added to a second use of it, and its outputs against the same layer
+/// on a dense input that differs only by a value of 1e-30 in each entry (the GEMM path).
+#[test]
+fn linear_over_one_hot_inputs() {
+    let (n, i, o) = (23, 2201, 6);
+    let mut x = vec![0.0f32; n * i];
+    for r in 0..n {
+        for cell in 0..i / 13 {
+            if (r * 7 + cell * 3) % 5 != 0 {
+                x[r * i + cell * 13 + (r + cell) % 13] = 1.0;
+            }
+        }
+    }
+    let sparse_x = x.clone();
+    run(
+        "linear over one-hot rows",
+        // Small weights keep the tanh off its saturation (each row has ≈ 135 ones).
+        &[Input::randn([o, i], 0.05, 0.0, 1), randn(&[o], 2)],
+        &move |t, v| {
+            let x = t.input(&sparse_x, [n, i]);
+            let y = t.linear(x, v[0], Some(v[1]));
+            let y2 = t.linear_act(x, v[0], None, Unary::Tanh);
+            t.add(y, y2)
+        },
+    );
+    let dense_x: Vec<f32> = x
+        .iter()
+        .map(|v| if *v == 0.0 { 1e-30 } else { *v })
+        .collect();
+    let w = randn(&[o, i], 3).data;
+    let store = ParamStore::new();
+    let out = |x: &[f32]| {
+        let mut t = Tape::new(&store);
+        let x = t.input(x, [n, i]);
+        let w = t.input(&w, [o, i]);
+        let y = t.linear(x, w, None);
+        t.value(y).to_vec()
+    };
+    for (a, b) in out(&x).iter().zip(out(&dense_x)) {
+        assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{a} vs {b}");
+    }
+}
+
 /// Each op's backward both starting an input's gradient (fresh buffer, overwritten) and adding
 /// to one that a later op already gave it: `x` feeds the op and, after it on the tape, a second
 /// term `x ⊙ x` whose backward runs first.

@@ -353,6 +353,12 @@ impl<'a> Minibatches<'a> {
         )
     }
 
+    /// The batch of the trajectories `indices` (a held-out chunk), built the way training
+    /// batches are.
+    pub fn batch_of(&self, indices: &[usize]) -> SeqBatch {
+        SeqBatch::new(self.data, indices, &self.input)
+    }
+
     /// Draws the next batch's trajectories without building it; returns the batch's shape
     /// (trajectories, padded steps), which is all the batch's own random draws depend on.
     pub fn skip(&mut self) -> (usize, usize) {

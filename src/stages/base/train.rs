@@ -55,12 +55,15 @@ pub fn plain(model: &BaseModel, t: &mut Tape, batch: &SeqBatch) -> Var {
 pub struct Imitation<'a, F> {
     batches: Minibatches<'a>,
     forward: F,
-    val: Vec<SeqBatch>,
+    /// The held-out batches' trajectories. Each batch is built when it is validated, not kept:
+    /// its one-hot inputs take 8.8 KB a step (egocentric), gigabytes for a large held-out set.
+    val: Vec<Vec<usize>>,
 }
 
 impl<'a, F: Forward> Imitation<'a, F> {
-    /// Training on `batches` through `forward`, validated on `val` (empty: no validation).
-    pub fn new(batches: Minibatches<'a>, forward: F, val: Vec<SeqBatch>) -> Self {
+    /// Training on `batches` through `forward`, validated on the batches of trajectories `val`
+    /// (empty: no validation).
+    pub fn new(batches: Minibatches<'a>, forward: F, val: Vec<Vec<usize>>) -> Self {
         Imitation {
             batches,
             forward,
@@ -97,11 +100,19 @@ impl<F: Forward> Objective<BaseModel> for Imitation<'_, F> {
         if self.val.is_empty() {
             return None;
         }
-        let v = evaluate(model, &self.val, &self.forward);
+        let v = self.validation(model);
         let mut scalars = vec![("nll", v.action_nll)];
         scalars.extend(v.action_acc.map(|a| ("acc", a)));
         scalars.push(("obs_nll", v.obs_nll));
         Some((scalars, v.action_nll))
+    }
+}
+
+impl<F: Forward> Imitation<'_, F> {
+    /// The loss parts on the held-out batches.
+    fn validation(&self, model: &BaseModel) -> LossParts {
+        let batches = self.val.iter().map(|c| self.batches.batch_of(c));
+        evaluate(model, batches, &self.forward)
     }
 }
 
@@ -124,9 +135,9 @@ pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Res
         cfg.val_fraction,
         super::SPLIT.seed(cfg.seed, &[]),
     );
-    let val: Vec<SeqBatch> = val_idx
+    let val: Vec<Vec<usize>> = val_idx
         .chunks(cfg.batch.max(1))
-        .map(|c| SeqBatch::new(data, c, &model.input))
+        .map(<[usize]>::to_vec)
         .collect();
     let batches = Minibatches::new(
         data,
@@ -153,7 +164,7 @@ pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Res
         &crate::tensor::io::to_bytes(&model.store)?,
     )?;
     let held_out = !objective.val.is_empty();
-    let val = evaluate(model, &objective.val, &plain);
+    let val = objective.validation(model);
     Ok(TrainSummary {
         steps: done.steps,
         best_step: done.best_step,
@@ -168,9 +179,14 @@ pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Res
 
 /// Mean loss parts over `batches` through `forward`, weighted by real steps, without recording
 /// gradients.
-pub fn evaluate(model: &BaseModel, batches: &[SeqBatch], forward: &impl Forward) -> LossParts {
+pub fn evaluate(
+    model: &BaseModel,
+    batches: impl IntoIterator<Item = SeqBatch>,
+    forward: &impl Forward,
+) -> LossParts {
     let (mut sum, mut acc, mut n) = (LossParts::default(), None::<f32>, 0.0);
     for b in batches {
+        let b = &b;
         let mut t = Tape::new(&model.store);
         t.set_grad_enabled(false);
         let logits = forward(model, &mut t, b);

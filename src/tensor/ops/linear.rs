@@ -4,6 +4,8 @@
 //! Backward of `y = x·Wᵀ + b`: `dx = dy·W`, `dW = dyᵀ·x`, `db = Σ_rows dy`. With a fused
 //! activation `y = f(x·Wᵀ + b)` the products see `dz = dy ⊙ f'(z)`, f' read from y, so only y
 //! is kept: an MLP's hidden layer stores one activation tensor instead of two.
+//! An input at least 512 wide and mostly zeros (the one-hot observations) takes the products
+//! over its non-zeros instead ([`sparse`]).
 //! Backward of `C = op(A)·op(B)`: `d op(A) = dC·op(B)ᵀ`, `d op(B) = op(A)ᵀ·dC`, each written
 //! through the same transposed view as its input, so no transpose is ever materialised.
 
@@ -14,6 +16,7 @@ use crate::tensor::gemm::{
     PAR_MIN_FLOPS, add_col_sums, add_to_rows, gemm, gemm_with, par_chunks, par_for, view, view_mut,
 };
 use crate::tensor::ops::elementwise::{per_unary, unary_inplace};
+use crate::tensor::ops::sparse;
 use crate::tensor::pool::Buf;
 use crate::tensor::shape::Shape;
 use crate::tensor::tape::{Op, Slots, Tape, Unary, Vals, Var};
@@ -29,6 +32,10 @@ pub fn linear_forward(
     i: usize,
     o: usize,
 ) {
+    if sparse::is_sparse(x, n, i) {
+        sparse::forward(y, x, w, b, n, i, o);
+        return;
+    }
     gemm(
         view_mut(y, n, o, o),
         false,
@@ -95,13 +102,18 @@ pub(crate) fn linear_backward(
     s.put_out(x, dx);
     let mut dw = s.take_out(w);
     if let Some(dw) = dw.as_mut() {
-        gemm(
-            view_mut(&mut dw.buf, o, i, i),
-            dw.acc,
-            view(g, n, o, o).transpose(),
-            view(v.get(x), n, i, i),
-            1.0,
-        );
+        let xv = v.get(x);
+        if sparse::is_sparse(xv, n, i) {
+            sparse::weight_grad(&mut dw.buf, dw.acc, g, xv, n, i, o);
+        } else {
+            gemm(
+                view_mut(&mut dw.buf, o, i, i),
+                dw.acc,
+                view(g, n, o, o).transpose(),
+                view(xv, n, i, i),
+                1.0,
+            );
+        }
     }
     s.put_out(w, dw);
     if let Some(b) = b {

@@ -10,3 +10,4 @@ pub mod linear;
 pub mod loss;
 pub mod norm;
 pub mod recurrent;
+pub mod sparse;
