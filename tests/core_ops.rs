@@ -203,13 +203,14 @@ fn fused_linear_activation_equals_the_two_ops() {
     }
 }
 
-/// A linear layer over a one-hot input at least 512 wide takes the products over its non-zeros
-/// (`tensor::ops::sparse`): its weight and bias gradients against finite differences, the
-/// weight's both fresh and added to a second use of it, and its outputs against the same layer
-/// on a dense input that differs only by a value of 1e-30 in each entry (the GEMM path).
+/// A linear layer over a one-hot input wider than 512 takes the products over its non-zeros
+/// (`tensor::ops::sparse`): its weight and bias gradients against finite differences (the
+/// weight's both fresh and added to a second, fused use of it), its outputs against the same
+/// layer on a dense input that differs only by a value of 1e-30 in each entry (the GEMM path),
+/// and the fused activation with a bias against the two ops, bit for bit.
 #[test]
 fn linear_over_one_hot_inputs() {
-    let (n, i, o) = (23, 2201, 6);
+    let (n, i, o) = (40, 2201, 6);
     let mut x = vec![0.0f32; n * i];
     for r in 0..n {
         for cell in 0..i / 13 {
@@ -218,6 +219,10 @@ fn linear_over_one_hot_inputs() {
             }
         }
     }
+    assert!(
+        tempo::tensor::ops::sparse::is_sparse(&x, n, i),
+        "the sparse path"
+    );
     let sparse_x = x.clone();
     run(
         "linear over one-hot rows",
@@ -246,6 +251,18 @@ fn linear_over_one_hot_inputs() {
     for (a, b) in out(&x).iter().zip(out(&dense_x)) {
         assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{a} vs {b}");
     }
+    let bias = randn(&[o], 4).data;
+    let mut t = Tape::new(&store);
+    let (xv, wv, bv) = (
+        t.input(&x, [n, i]),
+        t.input(&w, [o, i]),
+        t.input(&bias, [o]),
+    );
+    let fused = t.linear_act(xv, wv, Some(bv), Unary::Tanh);
+    let z = t.linear(xv, wv, Some(bv));
+    let two = t.unary(z, Unary::Tanh);
+    let bits = |v: Var| t.value(v).iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(fused), bits(two), "fused tanh over one-hot rows");
 }
 
 /// Each op's backward both starting an input's gradient (fresh buffer, overwritten) and adding

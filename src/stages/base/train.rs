@@ -70,6 +70,12 @@ impl<'a, F: Forward> Imitation<'a, F> {
             val,
         }
     }
+
+    /// The loss parts on the held-out batches.
+    fn validation(&self, model: &BaseModel) -> LossParts {
+        let batches = self.val.iter().map(|c| self.batches.batch_of(c));
+        evaluate(model, batches, &self.forward)
+    }
 }
 
 impl<F: Forward> Objective<BaseModel> for Imitation<'_, F> {
@@ -105,14 +111,6 @@ impl<F: Forward> Objective<BaseModel> for Imitation<'_, F> {
         scalars.extend(v.action_acc.map(|a| ("acc", a)));
         scalars.push(("obs_nll", v.obs_nll));
         Some((scalars, v.action_nll))
-    }
-}
-
-impl<F: Forward> Imitation<'_, F> {
-    /// The loss parts on the held-out batches.
-    fn validation(&self, model: &BaseModel) -> LossParts {
-        let batches = self.val.iter().map(|c| self.batches.batch_of(c));
-        evaluate(model, batches, &self.forward)
     }
 }
 
@@ -186,11 +184,10 @@ pub fn evaluate(
 ) -> LossParts {
     let (mut sum, mut acc, mut n) = (LossParts::default(), None::<f32>, 0.0);
     for b in batches {
-        let b = &b;
         let mut t = Tape::new(&model.store);
         t.set_grad_enabled(false);
-        let logits = forward(model, &mut t, b);
-        let (_, p) = model.loss(&mut t, logits, b);
+        let logits = forward(model, &mut t, &b);
+        let (_, p) = model.loss(&mut t, logits, &b);
         let w = b.real_steps() as f32;
         sum.action_nll += p.action_nll * w;
         sum.obs_nll += p.obs_nll * w;

@@ -1,8 +1,10 @@
-//! Linear layers over mostly-zero inputs. The grid's one-hot observations are 2,201 wide in the
-//! egocentric encoding (637 in the paper's) and 2–6% non-zero, which makes the embedding the
-//! widest product of the base model; a dense GEMM spends nearly all of it multiplying zeros.
+//! Linear layers over mostly-zero inputs. The grid's one-hot observations are 2,197 wide in the
+//! egocentric encoding (637 in the paper's), 4 more with the previous action, and 2–6% non-zero,
+//! which makes the embedding the widest product of the base model; a dense GEMM spends nearly
+//! all of it multiplying zeros.
 //!
-//! Forward, row by row: `y[r] = b + Σ_{c : x[r,c] ≠ 0} x[r,c]·Wᵀ[c]`, with `Wᵀ [in, out]` copied
+//! Forward, row by row: `y[r] = (Σ_{c : x[r,c] ≠ 0} x[r,c]·Wᵀ[c]) + b`, the bias last as in the
+//! GEMM path (so a fused activation equals the two ops bit for bit), with `Wᵀ [in, out]` copied
 //! once per call so that each term is one contiguous row. Weight gradient over the same
 //! non-zeros: `dWᵀ[c] += x[r,c]·dy[r]`, summed in fixed blocks of rows and the blocks in order,
 //! so the sum does not depend on the thread count (docs/architecture.md, "Determinism"). The input
@@ -16,8 +18,11 @@ use rayon::prelude::*;
 
 use crate::tensor::pool::Buf;
 
-/// Inputs narrower than this are hidden activations, dense: they are never scanned.
-const MIN_IN: usize = 512;
+/// Inputs no wider than this are hidden activations (the widest, the paper preset's MLP, is
+/// 512), dense or ReLU-sparse: they are never scanned.
+const MAX_HIDDEN: usize = 512;
+/// Fewer rows keep the GEMM: copying `Wᵀ` would cost more than the products it saves.
+const MIN_ROWS: usize = 32;
 /// How many of the first rows decide the path (padding sits at the end of each sequence).
 const PROBE_ROWS: usize = 64;
 /// At most one entry in this many non-zero takes the sparse path.
@@ -27,10 +32,10 @@ const BLOCK_ROWS: usize = 1024;
 /// Rows per task of the forward pass.
 const TASK_ROWS: usize = 32;
 
-/// Whether `x [n, i]` takes the sparse products: `i ≥ 512` and at most 1/8 of the entries of its
-/// first rows non-zero.
+/// Whether `x [n, i]` takes the sparse products: `i > 512`, `n ≥ 32` and at most 1/8 of the
+/// entries of its first rows non-zero.
 pub fn is_sparse(x: &[f32], n: usize, i: usize) -> bool {
-    if i < MIN_IN || n == 0 {
+    if i <= MAX_HIDDEN || n < MIN_ROWS {
         return false;
     }
     let probe = &x[..n.min(PROBE_ROWS) * i];
@@ -85,14 +90,14 @@ pub fn forward(
     let wt = transpose(w, o, i);
     let rows = |first: usize, out: &mut [f32]| {
         for (k, yr) in out.chunks_exact_mut(o).enumerate() {
-            match b {
-                Some(b) => yr.copy_from_slice(b),
-                None => yr.fill(0.0),
-            }
+            yr.fill(0.0);
             let r = first + k;
             for_nonzeros(&x[r * i..(r + 1) * i], |c, v| {
                 axpy(yr, v, &wt[c * o..(c + 1) * o])
             });
+            if let Some(b) = b {
+                axpy(yr, 1.0, b);
+            }
         }
     };
     let y = &mut y[..n * o];
@@ -123,11 +128,11 @@ pub fn weight_grad(dw: &mut [f32], acc: bool, dy: &[f32], x: &[f32], n: usize, i
     } else {
         (0..blocks).into_par_iter().map(block).collect()
     };
-    // The blocks' sum, in block order, transposed into dw.
-    for c in 0..i {
-        for r in 0..o {
+    // The blocks' sum, in block order, transposed into dw (row by row of dw, so its writes are
+    // contiguous).
+    for (r, row) in dw[..o * i].chunks_exact_mut(i).enumerate() {
+        for (c, d) in row.iter_mut().enumerate() {
             let s = parts.iter().fold(0.0, |s, p| s + p[c * o + r]);
-            let d = &mut dw[r * i + c];
             *d = if acc { *d + s } else { s };
         }
     }
@@ -157,7 +162,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         // Widths around the blocks: rows past one gradient block, a ragged last task, and an
         // input width that is not a multiple of 8.
-        for (n, i, o) in [(1, 520, 16), (37, 2201, 64), (1100, 637, 24)] {
+        for (n, i, o) in [(32, 520, 16), (37, 2201, 64), (1100, 637, 24)] {
             let x = onehot_rows(n, i, &mut rng);
             assert!(is_sparse(&x, n, i), "n {n} i {i}");
             let w: Vec<f32> = (0..o * i).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -197,11 +202,16 @@ mod tests {
 
     #[test]
     fn dense_or_narrow_inputs_keep_the_gemm() {
-        let dense = vec![1.0; 4 * 600];
-        assert!(!is_sparse(&dense, 4, 600));
-        let narrow = vec![0.0; 4 * 256];
-        assert!(!is_sparse(&narrow, 4, 256));
-        assert!(is_sparse(&vec![0.0; 4 * 600], 4, 600));
+        let dense = vec![1.0; 40 * 600];
+        assert!(!is_sparse(&dense, 40, 600));
+        let hidden = vec![0.0; 40 * 512];
+        assert!(!is_sparse(&hidden, 40, 512));
+        let zeros = vec![0.0; 40 * 600];
+        assert!(is_sparse(&zeros, 40, 600));
+        assert!(
+            !is_sparse(&zeros, 31, 600),
+            "too few rows to pay for the transpose"
+        );
     }
 
     #[test]
