@@ -353,10 +353,12 @@ impl<'a> Minibatches<'a> {
         )
     }
 
-    /// The batch of the trajectories `indices` (a held-out chunk), built the way training
-    /// batches are.
-    pub fn batch_of(&self, indices: &[usize]) -> SeqBatch {
-        SeqBatch::new(self.data, indices, &self.input)
+    /// The trajectories `indices` (a held-out set) in batches of this size, in order, each
+    /// built the way training batches are when the iterator reaches it.
+    pub fn batches_of<'b>(&'b self, indices: &'b [usize]) -> impl Iterator<Item = SeqBatch> + 'b {
+        indices
+            .chunks(self.size.max(1))
+            .map(|c| SeqBatch::new(self.data, c, &self.input))
     }
 
     /// Draws the next batch's trajectories without building it; returns the batch's shape

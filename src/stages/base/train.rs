@@ -55,15 +55,15 @@ pub fn plain(model: &BaseModel, t: &mut Tape, batch: &SeqBatch) -> Var {
 pub struct Imitation<'a, F> {
     batches: Minibatches<'a>,
     forward: F,
-    /// The held-out batches' trajectories. Each batch is built when it is validated, not kept:
-    /// its one-hot inputs take 8.8 KB a step (egocentric), gigabytes for a large held-out set.
-    val: Vec<Vec<usize>>,
+    /// The held-out trajectories. Their batches are built when validated, not kept: the one-hot
+    /// inputs take 8.8 KB per position (egocentric), gigabytes for a large held-out set.
+    val: Vec<usize>,
 }
 
 impl<'a, F: Forward> Imitation<'a, F> {
-    /// Training on `batches` through `forward`, validated on the batches of trajectories `val`
-    /// (empty: no validation).
-    pub fn new(batches: Minibatches<'a>, forward: F, val: Vec<Vec<usize>>) -> Self {
+    /// Training on `batches` through `forward`, validated on the trajectories `val` in batches
+    /// of the same size (empty: no validation).
+    pub fn new(batches: Minibatches<'a>, forward: F, val: Vec<usize>) -> Self {
         Imitation {
             batches,
             forward,
@@ -73,8 +73,7 @@ impl<'a, F: Forward> Imitation<'a, F> {
 
     /// The loss parts on the held-out batches.
     fn validation(&self, model: &BaseModel) -> LossParts {
-        let batches = self.val.iter().map(|c| self.batches.batch_of(c));
-        evaluate(model, batches, &self.forward)
+        evaluate(model, self.batches.batches_of(&self.val), &self.forward)
     }
 }
 
@@ -133,10 +132,6 @@ pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Res
         cfg.val_fraction,
         super::SPLIT.seed(cfg.seed, &[]),
     );
-    let val: Vec<Vec<usize>> = val_idx
-        .chunks(cfg.batch.max(1))
-        .map(<[usize]>::to_vec)
-        .collect();
     let batches = Minibatches::new(
         data,
         model.input.clone(),
@@ -144,7 +139,7 @@ pub fn fit_model(model: &mut BaseModel, data: &Dataset, job: &JobContext) -> Res
         cfg.batch,
         super::BATCHES.seed(cfg.seed, &[]),
     );
-    let mut objective = Imitation::new(batches, plain, val);
+    let mut objective = Imitation::new(batches, plain, val_idx);
     let schedule = Schedule {
         shards: cfg.shards,
         grad_clip: cfg.grad_clip,

@@ -33,16 +33,16 @@ pub fn linear_forward(
     o: usize,
 ) {
     if sparse::is_sparse(x, n, i) {
-        sparse::forward(y, x, w, b, n, i, o);
-        return;
+        sparse::product(y, x, w, n, i, o);
+    } else {
+        gemm(
+            view_mut(y, n, o, o),
+            false,
+            view(x, n, i, i),
+            view(w, o, i, i).transpose(),
+            1.0,
+        );
     }
-    gemm(
-        view_mut(y, n, o, o),
-        false,
-        view(x, n, i, i),
-        view(w, o, i, i).transpose(),
-        1.0,
-    );
     // The bias after the product, in one pass (copying it into each row first costs a memmove
     // call per row and makes the GEMM read its output).
     if let Some(b) = b {

@@ -3,9 +3,9 @@
 //! which makes the embedding the widest product of the base model; a dense GEMM spends nearly
 //! all of it multiplying zeros.
 //!
-//! Forward, row by row: `y[r] = (Σ_{c : x[r,c] ≠ 0} x[r,c]·Wᵀ[c]) + b`, the bias last as in the
-//! GEMM path (so a fused activation equals the two ops bit for bit), with `Wᵀ [in, out]` copied
-//! once per call so that each term is one contiguous row. Weight gradient over the same
+//! Forward, row by row: `y[r] = Σ_{c : x[r,c] ≠ 0} x[r,c]·Wᵀ[c]`, with `Wᵀ [in, out]` copied
+//! once per call so that each term is one contiguous row; the caller adds the bias after it, as
+//! after the GEMM. Weight gradient over the same
 //! non-zeros: `dWᵀ[c] += x[r,c]·dy[r]`, summed in fixed blocks of rows and the blocks in order,
 //! so the sum does not depend on the thread count (docs/architecture.md, "Determinism"). The input
 //! gradient `dy·W` is dense whatever `x` is, and stays a GEMM.
@@ -77,16 +77,8 @@ fn transpose(w: &[f32], o: usize, i: usize) -> Buf {
     t
 }
 
-/// `y[n, o] = x[n, i]·w[o, i]ᵀ + b[o]` over the non-zeros of `x`.
-pub fn forward(
-    y: &mut [f32],
-    x: &[f32],
-    w: &[f32],
-    b: Option<&[f32]>,
-    n: usize,
-    i: usize,
-    o: usize,
-) {
+/// `y[n, o] = x[n, i]·w[o, i]ᵀ` over the non-zeros of `x`.
+pub fn product(y: &mut [f32], x: &[f32], w: &[f32], n: usize, i: usize, o: usize) {
     let wt = transpose(w, o, i);
     let rows = |first: usize, out: &mut [f32]| {
         for (k, yr) in out.chunks_exact_mut(o).enumerate() {
@@ -95,9 +87,6 @@ pub fn forward(
             for_nonzeros(&x[r * i..(r + 1) * i], |c, v| {
                 axpy(yr, v, &wt[c * o..(c + 1) * o])
             });
-            if let Some(b) = b {
-                axpy(yr, 1.0, b);
-            }
         }
     };
     let y = &mut y[..n * o];
@@ -169,7 +158,8 @@ mod tests {
             let b: Vec<f32> = (0..o).map(|_| rng.random_range(-1.0..1.0)).collect();
             let dy: Vec<f32> = (0..n * o).map(|_| rng.random_range(-1.0..1.0)).collect();
             let mut y = vec![f32::NAN; n * o];
-            forward(&mut y, &x, &w, Some(&b), n, i, o);
+            // Through the layer's kernel, which adds the bias after the sparse product.
+            crate::tensor::ops::linear::linear_forward(&mut y, &x, &w, Some(&b), n, i, o);
             for r in 0..n {
                 for k in 0..o {
                     let want = f64::from(b[k])
