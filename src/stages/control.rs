@@ -27,7 +27,7 @@ use crate::train::{Schedule, fit};
 use anyhow::Result;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 crate::section! {
     /// Supervised low-rank controllers, one per subgoal (App. C.3, Table A7).
@@ -56,6 +56,10 @@ crate::section! {
         /// Episodes of that task per evaluation.
         #[range = at_least(1)]
         pub eval_episodes: usize,
+        /// How those rollouts (controlled and uncontrolled) pick each action: `base` as
+        /// `base.greedy` says, `greedy` the arg max, `sampled` a draw from the policy.
+        #[since = Actions::Base]
+        pub actions: Actions,
         /// Seed of the controllers' initialisation, batches and rollouts.
         #[range = at_least(0)]
         pub seed: u64,
@@ -73,6 +77,7 @@ impl Section for ControlConfig {
             weight_decay: 0.03,  // Table A7
             task: "post".into(), // Fig. 4: the post-training task
             eval_episodes: 1000,
+            actions: Actions::Base, // the paper does not say; its internal RL samples (Alg. 1)
             seed: 0,
         };
         // Table A7's 3,200 steps at 1/8 of its batch, which beat fewer steps and a higher lr
@@ -90,6 +95,29 @@ impl Section for ControlConfig {
                 eval_episodes: 200,
                 ..cpu
             },
+        }
+    }
+}
+
+/// How the post-task rollouts pick actions (`control.actions`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Actions {
+    /// As the base model's own rollouts (`base.greedy`).
+    Base,
+    /// The arg max of the controlled policy.
+    Greedy,
+    /// A draw from the controlled policy (seeded by `control.seed`).
+    Sampled,
+}
+
+impl Actions {
+    /// Whether the rollouts take the arg max, given the base section's `greedy`.
+    pub fn greedy(self, base_greedy: bool) -> bool {
+        match self {
+            Actions::Base => base_greedy,
+            Actions::Greedy => true,
+            Actions::Sampled => false,
         }
     }
 }
@@ -275,10 +303,8 @@ pub fn run(
         seed: ROLLOUT_EPISODES.seed(c.seed, &[]),
     };
     let actions = ROLLOUT_ACTIONS.seed(c.seed, &[]);
-    let uncontrolled_post = rollout(
-        &spec,
-        &mut ModelPolicy::new(base, config.base.greedy, actions),
-    )?;
+    let greedy = c.actions.greedy(config.base.greedy);
+    let uncontrolled_post = rollout(&spec, &mut ModelPolicy::new(base, greedy, actions))?;
     let mut out = Vec::new();
     for layer in layers {
         let mut model = base.clone();
@@ -294,7 +320,7 @@ pub fn run(
             model: &model,
         };
         let mut policy =
-            ModelPolicy::new(&model, config.base.greedy, actions).with_intervention(&mut switching);
+            ModelPolicy::new(&model, greedy, actions).with_intervention(&mut switching);
         let post = rollout(&spec, &mut policy)?;
         out.push(LayerControl {
             layer,
