@@ -377,6 +377,43 @@ fn control_task_picks_the_task_the_controllers_are_switched_through() {
     }
 }
 
+/// `control.actions` picks how the post-task rollouts act: `base` as `base.greedy` says, else
+/// the arg max or a draw, for the uncontrolled and the controlled rollouts alike, on the same
+/// controllers (their training does not read it).
+#[test]
+fn control_actions_pick_greedy_or_sampled_rollouts() {
+    use tempo::stages::control::Actions;
+    let mut cfg = config();
+    cfg.control.steps = 2;
+    cfg.control.batch = 4;
+    cfg.control.layers = vec![1];
+    cfg.control.eval_episodes = 64;
+    let d = tempo::stages::data::generate(&cfg, Kind::DStar).unwrap();
+    let base = BaseModel::new(&cfg.env, &cfg.base).unwrap();
+    let posts = |base_greedy: bool, actions: Actions| {
+        let mut cfg = cfg.clone();
+        cfg.base.greedy = base_greedy;
+        cfg.control.actions = actions;
+        let dir = tempfile::tempdir().unwrap();
+        let r = tempo::stages::control::run(&cfg, &base, &d, &JobContext::detached(dir.path()))
+            .unwrap();
+        let json = |s: &tempo::eval::RolloutStats| serde_json::to_string(s).unwrap();
+        (json(&r.uncontrolled_post), json(&r.layers[0].post))
+    };
+    let (greedy, sampled) = (posts(false, Actions::Greedy), posts(true, Actions::Sampled));
+    assert_eq!(posts(true, Actions::Base), greedy);
+    assert_eq!(posts(false, Actions::Base), sampled);
+    assert_ne!(greedy.0, sampled.0);
+    assert_ne!(greedy.1, sampled.1);
+    let err = Config::resolve(
+        Preset::Ci,
+        tempo::env::EnvKind::Grid,
+        &["control.actions=argmax".to_string()],
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("control.actions"), "{err}");
+}
+
 #[test]
 fn probes_find_linearly_encoded_labels_and_not_random_ones() {
     use tempo::stages::probe::{LinearProbe, Rows};

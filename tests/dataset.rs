@@ -205,6 +205,46 @@ fn generation_is_deterministic_whatever_the_thread_count() {
     );
 }
 
+/// A dataset's file is a function of its job (the `env` and `data` sections): the settings of
+/// the stages after it, which differ between the sweep runs that share the job, and keys at the
+/// value they had before they existed, leave its bytes alone, so a job run again to restore a
+/// record writes the recorded file whichever run restores it.
+#[test]
+fn a_dataset_file_depends_only_on_its_own_sections() {
+    let dir = tempfile::tempdir().unwrap();
+    let bytes = |cfg: &Config, name: &str| {
+        let path = dir.path().join(name);
+        write_mcap(
+            &path,
+            &tempo::stages::data::generate(cfg, Kind::DStar).unwrap(),
+            3,
+        )
+        .unwrap();
+        std::fs::read(path).unwrap()
+    };
+    let cfg = small();
+    let mut later = cfg.clone();
+    later.base.weight_decay = 0.5;
+    later.base.seed = 7;
+    later.control.actions = tempo::stages::control::Actions::Sampled;
+    later.meta.kl_weight = 0.3;
+    let mine = bytes(&cfg, "a.mcap");
+    assert_eq!(mine, bytes(&later, "b.mcap"));
+    let stored = read_mcap(&dir.path().join("a.mcap"))
+        .unwrap()
+        .meta
+        .config_toml;
+    let back = Config::from_stored(&stored, &later).unwrap();
+    assert_eq!((back.env, back.data), (cfg.env.clone(), cfg.data.clone()));
+    assert!(
+        !stored.contains("[base]") && !stored.contains("kind ="),
+        "{stored}"
+    );
+    let mut other = cfg.clone();
+    other.data.epsilon = 0.1;
+    assert_ne!(mine, bytes(&other, "c.mcap"));
+}
+
 #[test]
 fn trajectories_replay_and_expand_to_the_env_observations() {
     let cfg = small();

@@ -69,7 +69,7 @@ pub struct DatasetMeta {
     pub env: EnvConfig,
     /// The tasks that trajectories index.
     pub tasks: Vec<Task>,
-    /// The whole generating configuration, as TOML.
+    /// The generating configuration's `env` and `data` sections, as TOML.
     pub config_toml: String,
     /// Layouts rejected while generating.
     pub layouts: LayoutStats,

@@ -175,11 +175,19 @@ pub fn generate(config: &Config, kind: Kind) -> anyhow::Result<Dataset> {
             seed,
             env: config.env.clone(),
             tasks,
-            config_toml: config.to_toml(),
+            config_toml: provenance(config),
             layouts,
         },
         trajectories,
     })
+}
+
+/// The configuration a dataset embeds: its job's sections ([`DataStage::section`]) without the
+/// keys at their `since` value, so that its bytes depend on the job id alone, not on which run
+/// of a sweep made it (the base or control settings of that run) or on keys added since.
+fn provenance(config: &Config) -> String {
+    let sections = DataStage.section(config);
+    toml::to_string(&Config::without_since_values(&sections)).expect("a TOML value serialises")
 }
 
 /// What the data stage reports.

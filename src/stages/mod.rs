@@ -22,6 +22,7 @@ use crate::job::JobContext;
 use crate::seed::Stream;
 use anyhow::Result;
 use serde::Serialize;
+use std::borrow::Cow;
 
 /// A job's headline numbers: written to its `summary.json`; the scalar entries go into a sweep's
 /// run index.
@@ -311,6 +312,34 @@ impl Config {
     /// The whole configuration as TOML text.
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("a Config always serialises")
+    }
+
+    /// Sections (`{name: {key: value}}`) without the keys that sit at their
+    /// [`since`](config::Key::since) value: a job hashes (and a dataset describes itself) as
+    /// before such a key existed, so stores made then keep their jobs. Borrowed when no key is
+    /// left out.
+    pub fn without_since_values(sections: &toml::Value) -> Cow<'_, toml::Value> {
+        let at_since = |name: &str, key: &config::Key| {
+            key.since.is_some_and(|since| {
+                sections.get(name).and_then(|t| t.get(key.name)) == Some(&since())
+            })
+        };
+        let all = Config::sections();
+        if !all
+            .iter()
+            .any(|(name, keys)| keys.iter().any(|k| at_since(name, k)))
+        {
+            return Cow::Borrowed(sections);
+        }
+        let mut out = sections.clone();
+        for (name, keys) in all {
+            for key in keys.iter().filter(|k| at_since(name, k)) {
+                if let Some(table) = out.get_mut(name).and_then(toml::Value::as_table_mut) {
+                    table.remove(key.name);
+                }
+            }
+        }
+        Cow::Owned(out)
     }
 }
 

@@ -18,7 +18,6 @@
 use super::spec::{SpecError, SweepSpec, is_label};
 use crate::stages::{Config, Registry};
 use serde::{Deserialize, Serialize};
-use std::borrow::Cow;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::Arc;
 use toml::Value;
@@ -1067,7 +1066,7 @@ impl Planner<'_> {
                     ));
                 }
                 let mut text = String::new();
-                canonical(&without_since_values(&section), &mut text);
+                canonical(&Config::without_since_values(&section), &mut text);
                 let text: Arc<str> = text.into();
                 if few {
                     let texts = self.texts.entry((stage, reads)).or_default();
@@ -1143,34 +1142,8 @@ pub fn job_hash(
     upstream: &BTreeMap<String, String>,
 ) -> String {
     let mut text = String::new();
-    canonical(&without_since_values(section), &mut text);
+    canonical(&Config::without_since_values(section), &mut text);
     hash_of(stage, version, &text, upstream)
-}
-
-/// A stage's sections (`{name: {key: value}}`) without the keys that sit at their
-/// [`since`](crate::config::Key::since) value: a job hashes as it did before such a key existed,
-/// so stores made then keep their jobs. Borrowed when no key is left out (most sections).
-fn without_since_values(section: &Value) -> Cow<'_, Value> {
-    let at_since = |name: &str, key: &crate::config::Key| {
-        key.since
-            .is_some_and(|since| section.get(name).and_then(|t| t.get(key.name)) == Some(&since()))
-    };
-    let sections = Config::sections();
-    if !sections
-        .iter()
-        .any(|(name, keys)| keys.iter().any(|k| at_since(name, k)))
-    {
-        return Cow::Borrowed(section);
-    }
-    let mut out = section.clone();
-    for (name, keys) in sections {
-        for key in keys.iter().filter(|k| at_since(name, k)) {
-            if let Some(table) = out.get_mut(name).and_then(Value::as_table_mut) {
-                table.remove(key.name);
-            }
-        }
-    }
-    Cow::Owned(out)
 }
 
 /// [`job_hash`] of a section already in canonical text.
