@@ -230,18 +230,25 @@ fn a_dataset_file_depends_only_on_its_own_sections() {
     later.meta.kl_weight = 0.3;
     let mine = bytes(&cfg, "a.mcap");
     assert_eq!(mine, bytes(&later, "b.mcap"));
+    // It keeps the two sections it was made from, and they read back as they were, even
+    // against a current configuration whose own differ.
     let stored = read_mcap(&dir.path().join("a.mcap"))
         .unwrap()
         .meta
         .config_toml;
-    let back = Config::from_stored(&stored, &later).unwrap();
-    assert_eq!((back.env, back.data), (cfg.env.clone(), cfg.data.clone()));
-    assert!(
-        !stored.contains("[base]") && !stored.contains("kind ="),
+    let table: toml::Table = toml::from_str(&stored).unwrap();
+    assert_eq!(
+        table.keys().collect::<Vec<_>>(),
+        ["env", "data"],
         "{stored}"
     );
     let mut other = cfg.clone();
     other.data.epsilon = 0.1;
+    other.env.max_steps += 1;
+    let back = Config::from_stored(&stored, &other).unwrap();
+    assert_eq!((back.env, back.data), (cfg.env.clone(), cfg.data.clone()));
+    // No key at its `since` value (the grid's `env.kind`) is written anywhere in the file.
+    assert!(!mine.windows(7).any(|w| w == b"kind = "));
     assert_ne!(mine, bytes(&other, "c.mcap"));
 }
 

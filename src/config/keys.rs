@@ -154,6 +154,22 @@ impl fmt::Display for Range {
     }
 }
 
+/// Removes from a section's table the keys that sit at their [`since`](Key::since) value: the
+/// section as stores made before those keys existed hold it (job hashes, a dataset's metadata).
+/// Returns whether any key was removed.
+pub fn remove_since_values(table: &mut toml::Table, keys: &[Key]) -> bool {
+    let mut removed = false;
+    for key in keys {
+        if let Some(since) = key.since
+            && table.get(key.name) == Some(&since())
+        {
+            table.remove(key.name);
+            removed = true;
+        }
+    }
+    removed
+}
+
 /// Declares a config section: the struct (serde, unknown keys refused) and its key table
 /// ([`Keys::KEYS`](crate::config::Keys): each field's name, doc comment and `#[range = …]`, in
 /// declaration order). A key added to a section that stores already hold is declared with

@@ -10,7 +10,7 @@
 
 pub mod keys;
 
-pub use keys::{Key, Range};
+pub use keys::{Key, Range, remove_since_values};
 
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};

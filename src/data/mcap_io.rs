@@ -5,10 +5,12 @@
 //! (ground-truth subgoals and switch flags, evaluation only), `/trace` (JSON, one message per step
 //! of the first few episodes). Each episode is one message, so episode boundaries are explicit;
 //! its log time is the episode's start on a 10 Hz clock, so episodes follow each other on a
-//! timeline. A metadata record `tempo.dataset` holds the config, seed, ε, tasks and episode count.
+//! timeline. A metadata record `tempo.dataset` holds the generating `env` and `data` sections, seed,
+//! ε, tasks and episode count.
 
 use super::codec::{self, CONTINUOUS_EPISODE_ENCODING, EPISODE_ENCODING, LABEL_ENCODING};
 use super::{Dataset, DatasetMeta, FORMAT_VERSION, Kind};
+use crate::config::{Fields, Keys};
 use crate::env::tasks::{self, parse_task};
 use crate::env::{EnvConfig, LayoutStats, Rules, Trajectory};
 use anyhow::{Context, Result, anyhow, bail, ensure};
@@ -153,10 +155,7 @@ fn metadata_of(d: &Dataset) -> BTreeMap<String, String> {
         // `{:?}` prints the shortest text that parses back to the same f64.
         ("epsilon".into(), format!("{:?}", m.epsilon)),
         ("seed".into(), m.seed.to_string()),
-        (
-            "env".into(),
-            toml::to_string(&m.env).expect("EnvConfig serialises"),
-        ),
+        ("env".into(), env_text(&m.env)),
         ("tasks".into(), tasks.join(",")),
         ("episodes".into(), d.trajectories.len().to_string()),
         ("layouts_accepted".into(), m.layouts.accepted.to_string()),
@@ -164,6 +163,16 @@ fn metadata_of(d: &Dataset) -> BTreeMap<String, String> {
         ("layouts_too_long".into(), m.layouts.too_long.to_string()),
         ("config".into(), m.config_toml.clone()),
     ])
+}
+
+/// The environment's section as the file keeps it: without the keys at their `since` value, so
+/// that keys added to `env` later leave a dataset's bytes alone (they read back at that value).
+fn env_text(env: &EnvConfig) -> String {
+    let mut value = env.to_value();
+    if let Some(table) = value.as_table_mut() {
+        crate::config::remove_since_values(table, EnvConfig::KEYS);
+    }
+    toml::to_string(&value).expect("EnvConfig serialises")
 }
 
 /// Reads a dataset written by [`write_mcap`]. A truncated or corrupt file is an error naming

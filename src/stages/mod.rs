@@ -296,8 +296,9 @@ impl Config {
     }
 
     /// A configuration stored by a job (`config.toml`, a dataset's metadata). A section the text
-    /// lacks belongs to a stage added after the job was made, which the job cannot depend on: it
-    /// is taken from `current` (whole sections only: a key missing inside a section is an error).
+    /// lacks is one the job does not read (a dataset keeps only `env` and `data`) or belongs to a
+    /// stage added after the job was made: it is taken from `current`. Inside a section, a
+    /// missing key declared `#[since = …]` takes that value; any other is an error.
     pub fn from_stored(text: &str, current: &Config) -> Result<Config, toml::de::Error> {
         let mut table: toml::Table = toml::from_str(text)?;
         for (name, _) in Config::sections() {
@@ -333,10 +334,8 @@ impl Config {
         }
         let mut out = sections.clone();
         for (name, keys) in all {
-            for key in keys.iter().filter(|k| at_since(name, k)) {
-                if let Some(table) = out.get_mut(name).and_then(toml::Value::as_table_mut) {
-                    table.remove(key.name);
-                }
+            if let Some(table) = out.get_mut(name).and_then(toml::Value::as_table_mut) {
+                config::remove_since_values(table, keys);
             }
         }
         Cow::Owned(out)
