@@ -344,16 +344,22 @@ fn controller_training_moves_only_the_controllers() {
     assert_ne!(out(&model, true), out(&base, false));
 }
 
-#[test]
-fn control_task_picks_the_task_the_controllers_are_switched_through() {
+/// A control stage of 2 steps at layer 1 with 64 post-task episodes, its D* and an untrained base.
+fn quick_control() -> (Config, tempo::data::Dataset, BaseModel) {
     let mut cfg = config();
     cfg.control.steps = 2;
     cfg.control.batch = 4;
     cfg.control.layers = vec![1];
     cfg.control.eval_episodes = 64;
-    cfg.control.task = "4-5-2-3".into(); // subgoal labels 2 then 1
     let d = tempo::stages::data::generate(&cfg, Kind::DStar).unwrap();
     let base = BaseModel::new(&cfg.env, &cfg.base).unwrap();
+    (cfg, d, base)
+}
+
+#[test]
+fn control_task_picks_the_task_the_controllers_are_switched_through() {
+    let (mut cfg, d, base) = quick_control();
+    cfg.control.task = "4-5-2-3".into(); // subgoal labels 2 then 1
     let dir = tempfile::tempdir().unwrap();
     let report =
         tempo::stages::control::run(&cfg, &base, &d, &JobContext::detached(dir.path())).unwrap();
@@ -383,13 +389,7 @@ fn control_task_picks_the_task_the_controllers_are_switched_through() {
 #[test]
 fn control_actions_pick_greedy_or_sampled_rollouts() {
     use tempo::stages::control::Actions;
-    let mut cfg = config();
-    cfg.control.steps = 2;
-    cfg.control.batch = 4;
-    cfg.control.layers = vec![1];
-    cfg.control.eval_episodes = 64;
-    let d = tempo::stages::data::generate(&cfg, Kind::DStar).unwrap();
-    let base = BaseModel::new(&cfg.env, &cfg.base).unwrap();
+    let (cfg, d, base) = quick_control();
     let posts = |base_greedy: bool, actions: Actions| {
         let mut cfg = cfg.clone();
         cfg.base.greedy = base_greedy;
