@@ -21,6 +21,12 @@ pub struct Key {
 }
 
 impl Key {
+    /// Whether the section `table` holds this key at its [`since`](Key::since) value.
+    pub fn at_since(&self, table: &toml::Table) -> bool {
+        self.since
+            .is_some_and(|since| table.get(self.name) == Some(&since()))
+    }
+
     /// The doc comment as one line.
     pub fn doc_line(&self) -> String {
         self.doc.split_whitespace().collect::<Vec<_>>().join(" ")
@@ -156,18 +162,12 @@ impl fmt::Display for Range {
 
 /// Removes from a section's table the keys that sit at their [`since`](Key::since) value: the
 /// section as stores made before those keys existed hold it (job hashes, a dataset's metadata).
-/// Returns whether any key was removed.
-pub fn remove_since_values(table: &mut toml::Table, keys: &[Key]) -> bool {
-    let mut removed = false;
+pub fn remove_since_values(table: &mut toml::Table, keys: &[Key]) {
     for key in keys {
-        if let Some(since) = key.since
-            && table.get(key.name) == Some(&since())
-        {
+        if key.at_since(table) {
             table.remove(key.name);
-            removed = true;
         }
     }
-    removed
 }
 
 /// Declares a config section: the struct (serde, unknown keys refused) and its key table

@@ -320,15 +320,11 @@ impl Config {
     /// before such a key existed, so stores made then keep their jobs. Borrowed when no key is
     /// left out.
     pub fn without_since_values(sections: &toml::Value) -> Cow<'_, toml::Value> {
-        let at_since = |name: &str, key: &config::Key| {
-            key.since.is_some_and(|since| {
-                sections.get(name).and_then(|t| t.get(key.name)) == Some(&since())
-            })
-        };
+        let table = |name: &str| sections.get(name).and_then(toml::Value::as_table);
         let all = Config::sections();
         if !all
             .iter()
-            .any(|(name, keys)| keys.iter().any(|k| at_since(name, k)))
+            .any(|(name, keys)| table(name).is_some_and(|t| keys.iter().any(|k| k.at_since(t))))
         {
             return Cow::Borrowed(sections);
         }
