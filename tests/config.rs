@@ -274,7 +274,9 @@ fn a_key_added_later_reads_and_hashes_as_before_it_existed() {
     use tempo::stages::base::BaseConfig;
     use tempo::sweep::plan::job_hash;
 
-    let base = Config::preset(Preset::Cpu).base;
+    // The paper's schedule is constant: lr_warmup and lr_decay at the values they had before
+    // they existed.
+    let base = Config::preset(Preset::Paper).base;
     let mut stored: toml::Table = toml::from_str(&toml::to_string(&base).unwrap()).unwrap();
     for key in ["lr_warmup", "lr_decay"] {
         stored.remove(key).expect("the key is in today's section");

@@ -143,9 +143,15 @@ impl Section for BaseConfig {
             layers: 4,
             width: 64,
             mlp: 128, // 2 × width, as 512 = 2 × 256 in Table A4
-            steps: 8000,
+            // A warm-up and a cosine decay over 32,000 steps with weight decay 0.1: task-agnostic
+            // success 0.90 in 25 minutes on 2 cores, where 8,000 steps at a constant rate and
+            // decay 0.03 reached 0.48–0.64 (docs/presets.md, "The search for a steerable base").
+            steps: 32_000,
             batch: 64,
             lr: 2e-3,
+            lr_warmup: 1000,
+            lr_decay: LrDecay::Cosine,
+            weight_decay: 0.1,
             grad_clip: 1.0,
             eval_every: 500,
             patience: 6,
@@ -156,10 +162,14 @@ impl Section for BaseConfig {
         match preset {
             Preset::Paper => paper,
             Preset::Cpu => cpu,
+            // The claims test's base keeps the constant rate and Table A4's decay.
             Preset::Ci => BaseConfig {
                 width: 32,
                 mlp: 64,
                 steps: 4000,
+                lr_warmup: paper.lr_warmup,
+                lr_decay: paper.lr_decay,
+                weight_decay: paper.weight_decay,
                 patience: 4,
                 eval_episodes: 300,
                 ..cpu
