@@ -666,6 +666,57 @@ fn controllers_on_a_task_without_an_unseen_transition_say_so() {
 }
 
 #[test]
+fn c2_reads_the_controllers_of_the_task_with_an_unseen_transition_only() {
+    // sweeps/cpu-ctrl-layers.toml's shape: controllers on the post task and, in another
+    // condition, on seen subgoals (0-1-4-5: labels 0 -> 2), where they succeed more often and
+    // never take 0->1. Pooled, the seen task's jobs would halve L/2's 0->1 rate and lift its
+    // success.
+    let text = r#"
+name = "tasks"
+preset = "ci"
+stages = ["data", "base", "control"]
+seeds = [0, 1]
+seed_keys = ["base.seed", "control.seed"]
+[ablations.seen]
+control.layers = [2]
+control.task = "0-1-4-5"
+[ablations.post]
+control.layers = [0, 2, 4]
+"#;
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = store(dir.path(), text, |job| {
+        (job.stage == "control").then(|| {
+            if job.config.control.task == "0-1-4-5" {
+                json!({
+                    "uncontrolled_post": rollout(500.0, 0.0, 0.0),
+                    "layers": [{"layer": 2, "post": {
+                        "episodes": 500.0, "success_rate": 0.9,
+                        "transitions": {"0->2": [500.0, 450.0]},
+                    }}],
+                })
+            } else {
+                let layers: Vec<Value> = [(0, 0.2), (2, 0.5), (4, 0.1)]
+                    .iter()
+                    .map(|(l, r)| json!({"layer": l, "post": rollout(500.0, r / 2.0, *r)}))
+                    .collect();
+                json!({"uncontrolled_post": rollout(500.0, 0.0, 0.01), "layers": layers})
+            }
+        })
+    });
+    let checks = check(&sweep);
+    let c2: Vec<_> = checks.iter().filter(|c| c.id == "C2").collect();
+    assert_eq!(c2.len(), 2);
+    for c in &c2 {
+        assert_eq!(c.verdict, Verdict::Pass, "{c:?}");
+        assert!(
+            c.measured
+                .contains("layer 2: 0.500 take 0->1 (post success 0.250)"),
+            "{c:?}"
+        );
+    }
+}
+
+#[test]
 fn a_probe_must_beat_the_majority_guess_when_the_labels_are_imbalanced() {
     let dir = tempfile::tempdir().unwrap();
     let sweep = store(dir.path(), SWEEP, |job| {

@@ -335,9 +335,22 @@ pub struct ControlLayers {
 }
 
 /// What the control jobs measured, per controlled layer, pooled over every condition (the
-/// claims' reading: the paper's sweeps have one).
+/// claims' reading: the paper's sweeps have one) on one task: the first job's whose controllers
+/// face a transition pretraining never shows, else the first job's. A sweep that also runs
+/// controllers on seen subgoals (sweeps/cpu-ctrl-layers.toml) would otherwise pool another
+/// task's success and transitions into C2.
 pub fn control_layers(sweep: &Sweep) -> Option<ControlLayers> {
-    control_layers_of(sweep.finished("control"))
+    let jobs = sweep.finished("control");
+    let (first, _) = jobs
+        .iter()
+        .find(|(job, _)| first_unseen_transition(&job.config).is_some())
+        .or(jobs.first())?;
+    let task = first.config.control.task.clone();
+    control_layers_of(
+        jobs.into_iter()
+            .filter(|(job, _)| job.config.control.task == task)
+            .collect(),
+    )
 }
 
 /// [`control_layers`] per condition of the runs (their labels but the seed), in plan order: a
