@@ -695,11 +695,7 @@ control.layers = [0, 2, 4]
                     }}],
                 })
             } else {
-                let layers: Vec<Value> = [(0, 0.2), (2, 0.5), (4, 0.1)]
-                    .iter()
-                    .map(|(l, r)| json!({"layer": l, "post": rollout(500.0, r / 2.0, *r)}))
-                    .collect();
-                json!({"uncontrolled_post": rollout(500.0, 0.0, 0.01), "layers": layers})
+                paper_like(job).unwrap()
             }
         })
     });
