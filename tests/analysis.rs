@@ -139,6 +139,15 @@ fn paper_like(job: &Job) -> Option<Value> {
     })
 }
 
+/// A ci-preset sweep of data, base models and controllers over two seeds (each seeding base and
+/// controllers), with these `[ablations.*]` tables.
+fn control_sweep(ablations: &str) -> String {
+    format!(
+        "name = \"controls\"\npreset = \"ci\"\nstages = [\"data\", \"base\", \"control\"]\n\
+         seeds = [0, 1]\nseed_keys = [\"base.seed\", \"control.seed\"]\n{ablations}"
+    )
+}
+
 /// A store's summaries by job.
 type Summaries = dyn Fn(&Job) -> Option<Value>;
 
@@ -671,20 +680,16 @@ fn c2_reads_the_controllers_of_the_task_with_an_unseen_transition_only() {
     // condition, on seen subgoals (0-1-4-5: labels 0 -> 2), where they succeed more often and
     // never take 0->1. Pooled, the seen task's jobs would halve L/2's 0->1 rate and lift its
     // success.
-    let text = r#"
-name = "tasks"
-preset = "ci"
-stages = ["data", "base", "control"]
-seeds = [0, 1]
-seed_keys = ["base.seed", "control.seed"]
-[ablations.seen]
+    let text = control_sweep(
+        r#"[ablations.seen]
 control.layers = [2]
 control.task = "0-1-4-5"
 [ablations.post]
 control.layers = [0, 2, 4]
-"#;
+"#,
+    );
     let dir = tempfile::tempdir().unwrap();
-    let sweep = store(dir.path(), text, |job| {
+    let sweep = store(dir.path(), &text, |job| {
         (job.stage == "control").then(|| {
             if job.config.control.task == "0-1-4-5" {
                 json!({
@@ -731,19 +736,15 @@ fn a_probe_must_beat_the_majority_guess_when_the_labels_are_imbalanced() {
 #[test]
 fn controllers_are_reported_per_base_setting() {
     // sweeps/cpu-bases.toml's shape: one set of controllers per base setting and seed.
-    let text = r#"
-name = "bases"
-preset = "ci"
-stages = ["data", "base", "control"]
-seeds = [0, 1]
-seed_keys = ["base.seed", "control.seed"]
-[ablations.short]
+    let text = control_sweep(
+        r#"[ablations.short]
 base.steps = 100
 [ablations.long]
 base.steps = 200
-"#;
+"#,
+    );
     let dir = tempfile::tempdir().unwrap();
-    let sweep = store(dir.path(), text, |job| {
+    let sweep = store(dir.path(), &text, |job| {
         (job.stage == "control").then(|| {
             let r = if job.config.base.steps == 200 {
                 0.4
