@@ -718,6 +718,40 @@ control.layers = [0, 2, 4]
 }
 
 #[test]
+fn c2_pools_the_post_task_with_its_colours_written_out() {
+    // `post` and its colours are one task: their controllers pool (median of 0.5, 0.5, 0.7, 0.7).
+    let text = control_sweep(
+        r#"[ablations.post]
+control.layers = [0, 2, 4]
+[ablations.spelled]
+control.layers = [0, 2, 4]
+control.task = "0-1-2-3-4-5-6-7-0-1-2-3"
+"#,
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = store(dir.path(), &text, |job| {
+        (job.stage == "control").then(|| {
+            if job.config.control.task == "post" {
+                paper_like(job).unwrap()
+            } else {
+                let layers: Vec<Value> = [(0, 0.2), (2, 0.7), (4, 0.1)]
+                    .iter()
+                    .map(|(l, r)| json!({"layer": l, "post": rollout(500.0, r / 2.0, *r)}))
+                    .collect();
+                json!({"uncontrolled_post": rollout(500.0, 0.0, 0.01), "layers": layers})
+            }
+        })
+    });
+    let checks = check(&sweep);
+    let c2 = checks.iter().find(|c| c.id == "C2").unwrap();
+    assert!(
+        c2.measured
+            .starts_with("layer 2: 0.600 [0.500, 0.700] take 0->1"),
+        "{c2:?}"
+    );
+}
+
+#[test]
 fn a_probe_must_beat_the_majority_guess_when_the_labels_are_imbalanced() {
     let dir = tempfile::tempdir().unwrap();
     let sweep = store(dir.path(), SWEEP, |job| {

@@ -264,16 +264,21 @@ fn c1(sweep: &Sweep) -> Vec<Check> {
     ]
 }
 
-/// The first subgoal transition of the controllers' task (`control.task`, by default the
-/// post-training task) that pretraining never shows, as the `g->h` key of
-/// [`crate::eval::RolloutStats::transitions`].
+/// The controllers' task (`control.task`, by default the post-training task) as colours, so
+/// that `post` and the same colours written out are one task.
+fn control_task(config: &crate::Config) -> Option<crate::env::Task> {
+    let rules = config.env.rules();
+    crate::stages::one_task(rules.as_ref(), "control.task", &config.control.task).ok()
+}
+
+/// The first subgoal transition of the controllers' task that pretraining never shows, as the
+/// `g->h` key of [`crate::eval::RolloutStats::transitions`].
 pub fn first_unseen_transition(config: &crate::Config) -> Option<String> {
     let rules = config.env.rules();
     let labels = |t: &[u8]| rules.subgoal_labels(t);
     let pretrain = rules.tasks(&config.data.tasks).ok()?;
     let seen = transitions(pretrain.iter().map(Vec::as_slice), labels);
-    let task =
-        crate::stages::one_task(rules.as_ref(), "control.task", &config.control.task).ok()?;
+    let task = control_task(config)?;
     rules
         .subgoal_labels(&task)
         .windows(2)
@@ -345,10 +350,10 @@ pub fn control_layers(sweep: &Sweep) -> Option<ControlLayers> {
         .iter()
         .find(|(job, _)| first_unseen_transition(&job.config).is_some())
         .or(jobs.first())?;
-    let task = first.config.control.task.clone();
+    let task = control_task(&first.config);
     control_layers_of(
         jobs.into_iter()
-            .filter(|(job, _)| job.config.control.task == task)
+            .filter(|(job, _)| control_task(&job.config) == task)
             .collect(),
     )
 }
@@ -395,10 +400,8 @@ fn control_layers_of(jobs: Vec<(JobView, &serde_json::Value)>) -> Option<Control
     });
     let stats =
         |m: BTreeMap<usize, Vec<f64>>| m.into_iter().map(|(l, v)| (l, stat_of(&v))).collect();
-    let rules = job.config.env.rules();
-    let task =
-        crate::stages::one_task(rules.as_ref(), "control.task", &job.config.control.task).ok()?;
-    let subgoals = rules.subgoal_labels(&task);
+    let task = control_task(&job.config)?;
+    let subgoals = job.config.env.rules().subgoal_labels(&task);
     let k = subgoals.len();
     let chains = by_layer(&jobs, |_, l| chain_rates(&l["post"], k));
     let uncontrolled_chain: Vec<_> = jobs
