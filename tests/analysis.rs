@@ -213,6 +213,53 @@ fn quantiles_and_aggregation_match_a_hand_computation() {
 }
 
 #[test]
+fn conditions_that_share_their_jobs_are_one_row_of_that_stage_table() {
+    // An rl.task grid over three groups, raw-action RL sharing the frozen group's metacontroller
+    // (as sweeps/rl-cpu-32k.toml): one meta row per metacontroller, one rl row per condition.
+    let dir = tempfile::tempdir().unwrap();
+    let text = "name = \"shared\"\npreset = \"ci\"\nstages = [\"meta\", \"rl\"]\n\
+                seeds = [0, 1]\nseed_keys = [\"meta.seed\", \"rl.seed\"]\n\
+                [grid]\nrl.task = [\"0-1-2-3\", \"post\"]\n[ablations.frozen]\n\
+                [ablations.raw]\nrl.method = \"raw\"\n\
+                [ablations.forced]\nmeta.forced_switch = true\n";
+    let sweep = store(dir.path(), text, |job| {
+        let c = &job.config;
+        match job.stage.as_str() {
+            "meta" => {
+                let f1 = if c.meta.forced_switch { 0.1 } else { 0.9 } + 0.01 * c.meta.seed as f64;
+                Some(json!({"metrics": {"f1": f1}}))
+            }
+            "rl" => Some(json!({"curve": {"last": 0.5 + 0.1 * c.rl.seed as f64}})),
+            _ => None,
+        }
+    });
+    let meta = aggregate(&sweep, &[Column::new("F1", "meta", "metrics.f1")]);
+    let names: Vec<&str> = meta.iter().map(|r| r.condition.as_str()).collect();
+    assert_eq!(
+        names,
+        ["ablation=\"frozen\" or \"raw\"", "ablation=\"forced\""]
+    );
+    for (row, centre) in meta.iter().zip([0.905, 0.105]) {
+        assert_eq!(row.seeds, vec![0, 1], "{}", row.condition);
+        let s = row.cells[0].unwrap();
+        assert_eq!(
+            s.n, 2,
+            "{}: one value per metacontroller job",
+            row.condition
+        );
+        assert!(
+            (s.median - centre).abs() < 1e-12,
+            "{}: {s:?}",
+            row.condition
+        );
+    }
+    let rl = aggregate(&sweep, &[Column::new("success", "rl", "curve.last")]);
+    assert_eq!(rl.len(), 6);
+    assert_eq!(rl[0].condition, "rl.task=\"0-1-2-3\", ablation=\"frozen\"");
+    assert!(rl.iter().all(|r| r.cells[0].unwrap().n == 2));
+}
+
+#[test]
 fn every_claim_passes_on_a_store_that_satisfies_it() {
     let dir = tempfile::tempdir().unwrap();
     let checks = check(&store(dir.path(), SWEEP, paper_like));

@@ -303,6 +303,30 @@ meta.kl_weight = 0.17
 }
 
 #[test]
+fn a_group_overrides_a_set_value_for_its_own_runs() {
+    let spec = parse(
+        "name = \"x\"\npreset = \"ci\"\nstages = [\"meta\"]\n[set]\nmeta.kl_weight = 0.17\n\
+         [ablations.frozen]\n[ablations.high]\nmeta.kl_weight = 0.3\n[ablations.same]\n\
+         meta.kl_weight = 0.17\n",
+    )
+    .unwrap();
+    let runs = expand(&spec).unwrap();
+    let alpha: Vec<(String, f64)> = runs
+        .iter()
+        .map(|(labels, c)| {
+            let group = labels.iter().find(|(k, _)| k == "ablation").unwrap();
+            (group.1.as_str().unwrap().to_string(), c.meta.kl_weight)
+        })
+        .collect();
+    let want = [("frozen", 0.17), ("high", 0.3), ("same", 0.17)];
+    assert_eq!(alpha, want.map(|(g, a)| (g.to_string(), a)));
+    // A group that restates the [set] value shares the other group's jobs.
+    let p = plan(&spec, &Registry::standard(), &[]).unwrap();
+    assert_eq!(p.jobs.iter().filter(|j| j.stage() == "meta").count(), 2);
+    assert_eq!(p.jobs.iter().filter(|j| j.stage() == "base").count(), 1);
+}
+
+#[test]
 fn an_ablation_stage_list_is_checked() {
     let e = parse(
         "name = \"x\"\npreset = \"ci\"\nstages = [\"data\"]\n[ablations.a]\nstages = [\"nosuch\"]\n",

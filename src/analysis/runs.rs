@@ -44,6 +44,8 @@ pub struct RunView<'a> {
     pub run: &'a crate::sweep::plan::Run,
     /// `key=value` of every label but the seed (`ablation=frozen, meta.kl_weight=0.17`).
     pub condition: String,
+    /// The labels the condition names, in the plan's order.
+    pub labels: crate::sweep::plan::Labels,
     /// The run's seed label, when the sweep has seeds.
     pub seed: Option<u64>,
 }
@@ -165,6 +167,7 @@ impl Sweep {
                     } else {
                         describe(&rest)
                     },
+                    labels: rest,
                     seed,
                 }
             })

@@ -2,8 +2,10 @@
 //! 25th–75th percentiles of each metric, as the paper reports (docs/analysis.md,
 //! "Aggregation"), or the mean ± population sd; rendered as Markdown and CSV.
 
-use super::runs::{Sweep, number};
-use std::collections::BTreeMap;
+use super::runs::{RunView, Sweep, number};
+use crate::sweep::plan::Labels;
+use std::collections::{BTreeMap, BTreeSet};
+use toml::Value;
 
 /// How a table states the spread over seeds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -167,17 +169,63 @@ pub struct Row {
 /// Rows per condition, in the order the conditions first appear in the plan. A value counts
 /// once per job: a job shared by the seeds of a condition (the one base model under three
 /// metacontroller seeds) is one sample, not three. A run whose job of a column's stage is not
-/// finished contributes nothing to that column.
+/// finished contributes nothing to that column. Conditions whose runs read the very same jobs,
+/// seed for seed, for every column are one row (the metacontroller an `rl.task` grid or a
+/// raw-action group reuses is shown once), named by what they share (`merged_condition`).
 pub fn aggregate(sweep: &Sweep, columns: &[Column]) -> Vec<Row> {
-    type Group<'a> = (Vec<u64>, Vec<Vec<f64>>, Vec<Vec<&'a str>>);
-    let mut order: Vec<String> = Vec::new();
-    let mut groups: BTreeMap<String, Group> = BTreeMap::new();
-    for view in sweep.runs() {
-        let entry = groups.entry(view.condition.clone()).or_insert_with(|| {
-            order.push(view.condition.clone());
-            let n = columns.len();
-            (Vec::new(), vec![Vec::new(); n], vec![Vec::new(); n])
+    let mut stages: Vec<&str> = columns.iter().map(|c| c.stage.as_str()).collect();
+    stages.sort();
+    stages.dedup();
+    let views = sweep.runs();
+    // Each condition's jobs of the columns' stages, seed by seed.
+    type Signature<'a> = BTreeSet<(Option<u64>, Vec<Option<&'a str>>)>;
+    let mut signatures: BTreeMap<&str, Signature> = BTreeMap::new();
+    for view in &views {
+        let jobs = stages
+            .iter()
+            .map(|st| sweep.plan.job_of(view.run, st).map(|j| j.id.as_str()))
+            .collect();
+        signatures
+            .entry(view.condition.as_str())
+            .or_default()
+            .insert((view.seed, jobs));
+    }
+    struct Group<'a> {
+        signature: &'a Signature<'a>,
+        members: Vec<&'a Labels>,
+        conditions: Vec<&'a str>,
+        seeds: Vec<u64>,
+        values: Vec<Vec<f64>>,
+        ids: Vec<Vec<&'a str>>,
+    }
+    let mut groups: Vec<Group> = Vec::new();
+    for view in &views {
+        let signature = &signatures[view.condition.as_str()];
+        // A condition without any job of the columns' stages keeps its own (empty) row.
+        let shares = signature
+            .iter()
+            .any(|(_, ids)| ids.iter().any(Option::is_some));
+        let at = groups.iter().position(|g| {
+            g.conditions.contains(&view.condition.as_str()) || (shares && g.signature == signature)
         });
+        let g = match at {
+            Some(i) => &mut groups[i],
+            None => {
+                groups.push(Group {
+                    signature,
+                    members: Vec::new(),
+                    conditions: Vec::new(),
+                    seeds: Vec::new(),
+                    values: vec![Vec::new(); columns.len()],
+                    ids: vec![Vec::new(); columns.len()],
+                });
+                groups.last_mut().expect("pushed above")
+            }
+        };
+        if !g.conditions.contains(&view.condition.as_str()) {
+            g.conditions.push(&view.condition);
+            g.members.push(&view.labels);
+        }
         let mut any = false;
         for (c, col) in columns.iter().enumerate() {
             let Some(id) = sweep.plan.job_of(view.run, &col.stage).map(|j| &j.id) else {
@@ -185,28 +233,71 @@ pub fn aggregate(sweep: &Sweep, columns: &[Column]) -> Vec<Row> {
             };
             let value = sweep.summaries.get(id).and_then(|s| number(s, &col.path));
             if let Some(v) = value
-                && !entry.2[c].contains(&id.as_str())
+                && !g.ids[c].contains(&id.as_str())
             {
-                entry.1[c].push(v);
-                entry.2[c].push(id);
+                g.values[c].push(v);
+                g.ids[c].push(id);
                 any = true;
             }
         }
         if any {
-            entry.0.extend(view.seed);
+            g.seeds.extend(view.seed);
         }
     }
-    order
-        .into_iter()
-        .map(|condition| {
-            let (seeds, values, _) = groups.remove(&condition).expect("grouped above");
-            Row {
-                condition,
-                seeds,
-                cells: values.iter().map(|v| Stat::of(v)).collect(),
-            }
+    groups
+        .iter()
+        .map(|g| Row {
+            condition: if g.conditions.len() == 1 {
+                g.conditions[0].to_string()
+            } else {
+                merged_condition(&g.members, &views)
+            },
+            seeds: g.seeds.clone(),
+            cells: g.values.iter().map(|v| Stat::of(v)).collect(),
         })
         .collect()
+}
+
+/// The name of conditions shown as one row: each label key with the value they share
+/// (`ablation="frozen"`), or the values they take (`ablation="frozen" or "raw"`), and none
+/// where they take every value the sweep gives it (the row does not depend on it); `all` when
+/// no key is left.
+fn merged_condition(members: &[&Labels], runs: &[RunView]) -> String {
+    let mut keys: Vec<&str> = Vec::new();
+    for labels in members {
+        for (k, _) in labels.iter() {
+            if !keys.contains(&k.as_str()) {
+                keys.push(k);
+            }
+        }
+    }
+    let mut parts = Vec::new();
+    for key in keys {
+        let here = values_of(members.iter().copied(), key);
+        let everywhere = values_of(runs.iter().map(|r| &r.labels), key);
+        if here.len() == 1 {
+            parts.push(format!("{key}={}", here[0]));
+        } else if here.len() < everywhere.len() {
+            let alternatives: Vec<String> = here.iter().map(|v| v.to_string()).collect();
+            parts.push(format!("{key}={}", alternatives.join(" or ")));
+        }
+    }
+    if parts.is_empty() {
+        "all".into()
+    } else {
+        parts.join(", ")
+    }
+}
+
+/// The distinct values `key` takes over `labels`, in order.
+fn values_of<'a>(labels: impl Iterator<Item = &'a Labels>, key: &str) -> Vec<&'a Value> {
+    let mut out: Vec<&Value> = Vec::new();
+    for (_, v) in labels.flat_map(|l| l.iter().filter(|(k, _)| k == key)) {
+        if !out.contains(&v) {
+            out.push(v);
+        }
+    }
+    out
 }
 
 /// The rows as a Markdown table; conditions with no finished value are left out.

@@ -2,12 +2,12 @@
 //!
 //! A sweep names a preset, fixed overrides (`[set]`), `[grid]` axes (cartesian product), `[zip]`
 //! axes (varied together), named `[ablations.NAME]` groups, a seed list and excludes. A group
-//! may reach its own stages (`stages = [..]` inside it) and pin a `[grid]` axis by setting its
+//! may reach its own stages (`stages = [..]` inside it), pin a `[grid]` axis by setting its
 //! key (its runs are then not repeated along that axis): how one sweep trains the metacontroller
-//! over an α grid and runs RL at one α only. Every key is
-//! a config key spelled as `--set` spells it, and is checked against [`Config`] while parsing, so
-//! an unknown key, a type clash or a malformed file is reported with the file, line and key
-//! before anything runs. Sections that the config does not have yet (`meta.*` before the
+//! over an α grid and runs RL at one α only, and override a `[set]` value for its runs. Every
+//! key is a config key spelled as `--set` spells it, and is checked against [`Config`] while
+//! parsing, so an unknown key, a type clash or a malformed file is reported with the file, line
+//! and key before anything runs. Sections that the config does not have yet (`meta.*` before the
 //! metacontroller lands) are unknown keys like any other; they start working when the section is
 //! added to [`Config`], with no change here.
 //!
@@ -85,8 +85,9 @@ pub struct Axis {
 pub struct Ablation {
     /// The group's name (the `ablation` column of the index).
     pub name: String,
-    /// Its overrides. One that names a `[grid]` key pins that axis for this group: its runs take
-    /// the pinned value and are not repeated along the axis.
+    /// Its overrides, applied after `[set]` (one that names a `[set]` key replaces that value
+    /// for this group's runs). One that names a `[grid]` key pins that axis for this group: its
+    /// runs take the pinned value and are not repeated along the axis.
     pub set: Vec<Entry>,
     /// The stages this group's runs reach (`stages = [..]` in the group); None: the sweep's.
     pub stages: Option<Vec<Spanned<String>>>,
@@ -317,8 +318,12 @@ impl SweepSpec {
         for (key, span, place) in fixed.chain(grid).chain(zip).chain(abl) {
             if place == "ablations" {
                 // Several groups may set the same key; that is what groups are for. A group
-                // may also pin a grid axis (see `Ablation::set`).
-                if seen_ablation.contains(&key.as_str()) || self.grid.iter().any(|a| a.key == *key)
+                // may also pin a grid axis (see `Ablation::set`) or override a `[set]` value
+                // for its runs (groups apply after it, so there is no question which wins).
+                let fixed = self.set.iter().any(|e| e.key == *key);
+                if seen_ablation.contains(&key.as_str())
+                    || fixed
+                    || self.grid.iter().any(|a| a.key == *key)
                 {
                     continue;
                 }
