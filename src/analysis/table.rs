@@ -177,55 +177,45 @@ pub fn aggregate(sweep: &Sweep, columns: &[Column]) -> Vec<Row> {
     stages.sort();
     stages.dedup();
     let views = sweep.runs();
-    // Each condition's jobs of the columns' stages, seed by seed.
+    // Each condition's jobs of the columns' stages, seed by seed, in plan order.
     type Signature<'a> = BTreeSet<(Option<u64>, Vec<Option<&'a str>>)>;
-    let mut signatures: BTreeMap<&str, Signature> = BTreeMap::new();
+    let mut conditions: Vec<(&str, &Labels, Signature)> = Vec::new();
     for view in &views {
         let jobs = stages
             .iter()
             .map(|st| sweep.plan.job_of(view.run, st).map(|j| j.id.as_str()))
             .collect();
-        signatures
-            .entry(view.condition.as_str())
-            .or_default()
-            .insert((view.seed, jobs));
+        match conditions.iter_mut().find(|(c, ..)| *c == view.condition) {
+            Some((.., signature)) => {
+                signature.insert((view.seed, jobs));
+            }
+            None => conditions.push((&view.condition, &view.labels, [(view.seed, jobs)].into())),
+        }
     }
-    struct Group<'a> {
-        signature: &'a Signature<'a>,
-        members: Vec<&'a Labels>,
-        conditions: Vec<&'a str>,
-        seeds: Vec<u64>,
-        values: Vec<Vec<f64>>,
-        ids: Vec<Vec<&'a str>>,
-    }
-    let mut groups: Vec<Group> = Vec::new();
-    for view in &views {
-        let signature = &signatures[view.condition.as_str()];
-        // A condition without any job of the columns' stages keeps its own (empty) row.
-        let shares = signature
+    // The row of each condition: that of the first one with the same jobs, if it has any.
+    let mut row_of: BTreeMap<&str, usize> = BTreeMap::new();
+    let mut members: Vec<Vec<&Labels>> = Vec::new();
+    for (i, (condition, labels, signature)) in conditions.iter().enumerate() {
+        let has_jobs = signature
             .iter()
             .any(|(_, ids)| ids.iter().any(Option::is_some));
-        let at = groups.iter().position(|g| {
-            g.conditions.contains(&view.condition.as_str()) || (shares && g.signature == signature)
+        let shared = conditions[..i]
+            .iter()
+            .find(|(.., other)| has_jobs && other == signature)
+            .map(|(other, ..)| row_of[other]);
+        let row = shared.unwrap_or_else(|| {
+            members.push(Vec::new());
+            members.len() - 1
         });
-        let g = match at {
-            Some(i) => &mut groups[i],
-            None => {
-                groups.push(Group {
-                    signature,
-                    members: Vec::new(),
-                    conditions: Vec::new(),
-                    seeds: Vec::new(),
-                    values: vec![Vec::new(); columns.len()],
-                    ids: vec![Vec::new(); columns.len()],
-                });
-                groups.last_mut().expect("pushed above")
-            }
-        };
-        if !g.conditions.contains(&view.condition.as_str()) {
-            g.conditions.push(&view.condition);
-            g.members.push(&view.labels);
-        }
+        members[row].push(labels);
+        row_of.insert(condition, row);
+    }
+    type Group<'a> = (Vec<u64>, Vec<Vec<f64>>, Vec<Vec<&'a str>>);
+    let n = columns.len();
+    let mut groups: Vec<Group> =
+        vec![(Vec::new(), vec![Vec::new(); n], vec![Vec::new(); n]); members.len()];
+    for view in &views {
+        let entry = &mut groups[row_of[view.condition.as_str()]];
         let mut any = false;
         for (c, col) in columns.iter().enumerate() {
             let Some(id) = sweep.plan.job_of(view.run, &col.stage).map(|j| &j.id) else {
@@ -233,35 +223,32 @@ pub fn aggregate(sweep: &Sweep, columns: &[Column]) -> Vec<Row> {
             };
             let value = sweep.summaries.get(id).and_then(|s| number(s, &col.path));
             if let Some(v) = value
-                && !g.ids[c].contains(&id.as_str())
+                && !entry.2[c].contains(&id.as_str())
             {
-                g.values[c].push(v);
-                g.ids[c].push(id);
+                entry.1[c].push(v);
+                entry.2[c].push(id);
                 any = true;
             }
         }
         if any {
-            g.seeds.extend(view.seed);
+            entry.0.extend(view.seed);
         }
     }
-    groups
+    members
         .iter()
-        .map(|g| Row {
-            condition: if g.conditions.len() == 1 {
-                g.conditions[0].to_string()
-            } else {
-                merged_condition(&g.members, &views)
-            },
-            seeds: g.seeds.clone(),
-            cells: g.values.iter().map(|v| Stat::of(v)).collect(),
+        .zip(groups)
+        .map(|(labels, (seeds, values, _))| Row {
+            condition: merged_condition(labels, &views),
+            seeds,
+            cells: values.iter().map(|v| Stat::of(v)).collect(),
         })
         .collect()
 }
 
-/// The name of conditions shown as one row: each label key with the value they share
+/// The name of the conditions shown as one row: each label key with the value they share
 /// (`ablation="frozen"`), or the values they take (`ablation="frozen" or "raw"`), and none
 /// where they take every value the sweep gives it (the row does not depend on it); `all` when
-/// no key is left.
+/// no key is left. For one condition this is its own name (`RunView::condition`).
 fn merged_condition(members: &[&Labels], runs: &[RunView]) -> String {
     let mut keys: Vec<&str> = Vec::new();
     for labels in members {

@@ -320,9 +320,8 @@ impl SweepSpec {
                 // Several groups may set the same key; that is what groups are for. A group
                 // may also pin a grid axis (see `Ablation::set`) or override a `[set]` value
                 // for its runs (groups apply after it, so there is no question which wins).
-                let fixed = self.set.iter().any(|e| e.key == *key);
                 if seen_ablation.contains(&key.as_str())
-                    || fixed
+                    || self.set.iter().any(|e| e.key == *key)
                     || self.grid.iter().any(|a| a.key == *key)
                 {
                     continue;
