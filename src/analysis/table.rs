@@ -210,37 +210,51 @@ pub fn aggregate(sweep: &Sweep, columns: &[Column]) -> Vec<Row> {
         members[row].push(labels);
         row_of.insert(condition, row);
     }
-    type Group<'a> = (Vec<u64>, Vec<Vec<f64>>, Vec<Vec<&'a str>>);
-    let n = columns.len();
-    let mut groups: Vec<Group> =
-        vec![(Vec::new(), vec![Vec::new(); n], vec![Vec::new(); n]); members.len()];
+    // Per row: the seeds that gave a value, and per column each job's value once.
+    struct Cells<'a> {
+        seeds: Vec<u64>,
+        samples: Vec<Vec<(&'a str, f64)>>,
+    }
+    let mut rows: Vec<Cells> = (0..members.len())
+        .map(|_| Cells {
+            seeds: Vec::new(),
+            samples: vec![Vec::new(); columns.len()],
+        })
+        .collect();
     for view in &views {
-        let entry = &mut groups[row_of[view.condition.as_str()]];
+        let row = &mut rows[row_of[view.condition.as_str()]];
         let mut any = false;
-        for (c, col) in columns.iter().enumerate() {
-            let Some(id) = sweep.plan.job_of(view.run, &col.stage).map(|j| &j.id) else {
+        for (samples, col) in row.samples.iter_mut().zip(columns) {
+            let Some(id) = sweep
+                .plan
+                .job_of(view.run, &col.stage)
+                .map(|j| j.id.as_str())
+            else {
                 continue;
             };
             let value = sweep.summaries.get(id).and_then(|s| number(s, &col.path));
             if let Some(v) = value
-                && !entry.2[c].contains(&id.as_str())
+                && !samples.iter().any(|(seen, _)| *seen == id)
             {
-                entry.1[c].push(v);
-                entry.2[c].push(id);
+                samples.push((id, v));
                 any = true;
             }
         }
         if any {
-            entry.0.extend(view.seed);
+            row.seeds.extend(view.seed);
         }
     }
     members
         .iter()
-        .zip(groups)
-        .map(|(labels, (seeds, values, _))| Row {
+        .zip(rows)
+        .map(|(labels, row)| Row {
             condition: merged_condition(labels, &views),
-            seeds,
-            cells: values.iter().map(|v| Stat::of(v)).collect(),
+            seeds: row.seeds,
+            cells: row
+                .samples
+                .iter()
+                .map(|s| Stat::of(&s.iter().map(|&(_, v)| v).collect::<Vec<_>>()))
+                .collect(),
         })
         .collect()
 }
